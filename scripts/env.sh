@@ -19,7 +19,7 @@ export LD_LIBRARY_PATH="$visdyn_torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 
 # DDS stays on loopback (see ../shared/design/ros2-wire.md): Cyclone by this
 # config, RustDDS by visdyn_ros (VISDYN_DDS_NETWORK, default loopback).
-export CYCLONEDDS_URI=${CYCLONEDDS_URI:-file://$visdyn_root/config/cyclonedds-loopback.xml}
+export CYCLONEDDS_URI=${CYCLONEDDS_URI:-file://$visdyn_root/bridge_py/visdyn_bridge/data/cyclonedds-loopback.xml}
 export ROS_DISTRO=${ROS_DISTRO:-jazzy}
 export RUST_LOG=${RUST_LOG:-warn,rustdds::rtps::writer=error,rustdds::network=error}
 unset visdyn_torch_lib

@@ -353,7 +353,7 @@ def rust_message(m: Message, msgs: dict[str, Message]) -> str:
         ft = f.type
         if ft.array == "bounded":
             out.append(
-                f"        crate::validate::check_max_len(Self::TYPE_NAME, \"{f.name}\", "
+                f'        crate::validate::check_max_len(Self::TYPE_NAME, "{f.name}", '
                 f"self.{f.name}.len(), {ft.array_len})?;\n"
             )
         if ft.string_bound is not None:
@@ -361,17 +361,18 @@ def rust_message(m: Message, msgs: dict[str, Message]) -> str:
             if ft.array:
                 out.append(f"        for s in &{target} {{\n")
                 out.append(
-                    f"            crate::validate::check_max_len(Self::TYPE_NAME, \"{f.name}\", "
+                    f'            crate::validate::check_max_len(Self::TYPE_NAME, "{f.name}", '
                     f"s.len(), {ft.string_bound})?;\n        }}\n"
                 )
             else:
                 out.append(
-                    f"        crate::validate::check_max_len(Self::TYPE_NAME, \"{f.name}\", "
+                    f'        crate::validate::check_max_len(Self::TYPE_NAME, "{f.name}", '
                     f"{target}.len(), {ft.string_bound})?;\n"
                 )
         if not ft.is_primitive:
             if ft.array:
-                out.append(f"        for item in &self.{f.name} {{\n            crate::RosMessage::validate(item)?;\n        }}\n")
+                out.append(f"        for item in &self.{f.name} {{\n")
+                out.append("            crate::RosMessage::validate(item)?;\n        }\n")
             else:
                 out.append(f"        crate::RosMessage::validate(&self.{f.name})?;\n")
     if m.full_name in SEMANTIC_CHECKS:
@@ -392,7 +393,10 @@ def rustfmt(code: str) -> str:
     try:
         res = subprocess.run(
             ["rustfmt", "--edition", "2021", "--emit", "stdout"],
-            input=code, capture_output=True, text=True, check=False,
+            input=code,
+            capture_output=True,
+            text=True,
+            check=False,
         )
     except FileNotFoundError as e:
         raise MsgError("rustfmt not found: install the Rust toolchain's rustfmt") from e
@@ -460,12 +464,15 @@ def generate_rust(msgs: dict[str, Message], topics: list[dict], qos: dict) -> st
     out.append("    /// Reliable delivery (otherwise best effort).\n")
     out.append("    pub const fn is_reliable(self) -> bool {\n        match self {\n")
     for name, q in qos.items():
-        out.append(f"            Self::{camel(name)} => {str(q['reliability'] == 'reliable').lower()},\n")
+        out.append(
+            f"            Self::{camel(name)} => {str(q['reliability'] == 'reliable').lower()},\n"
+        )
     out.append("        }\n    }\n\n")
     out.append("    /// Transient-local durability (late joiners get the last samples).\n")
     out.append("    pub const fn is_transient_local(self) -> bool {\n        match self {\n")
     for name, q in qos.items():
-        out.append(f"            Self::{camel(name)} => {str(q['durability'] == 'transient_local').lower()},\n")
+        latched = str(q["durability"] == "transient_local").lower()
+        out.append(f"            Self::{camel(name)} => {latched},\n")
     out.append("        }\n    }\n\n")
     out.append("    /// History depth (keep last N).\n")
     out.append("    pub const fn depth(self) -> usize {\n        match self {\n")
@@ -587,7 +594,7 @@ def generate_python_pkg(pkg: str, members: list[Message], msgs: dict[str, Messag
     for m in ordered:
         names.append(m.name)
         out.append(
-            f"\n@dataclass\nclass {m.name}(IdlStruct, typename=\"{pkg}::msg::dds_::{m.name}_\"):\n"
+            f'\n@dataclass\nclass {m.name}(IdlStruct, typename="{pkg}::msg::dds_::{m.name}_"):\n'
         )
         out.append(f'    """`{m.full_name}`, generated from `{m.path.relative_to(ROOT)}`."""\n\n')
         for f in m.fields:
@@ -621,10 +628,14 @@ def generate_python_init(msgs: dict[str, Message]) -> str:
     for n in sorted(msgs):
         pkg, _, t = n.split("/")
         out.append(f'    "{n}": {pkg}.{t},\n')
-    out.append("}\n\n#: The `ros2msg` schema text of each type, as rosbag2 writes it.\nSCHEMAS = {\n")
+    out.append(
+        "}\n\n#: The `ros2msg` schema text of each type, as rosbag2 writes it.\nSCHEMAS = {\n"
+    )
     for n in sorted(msgs):
         out.append(f"    {n!r}: {schema_text(msgs[n], msgs)!r},\n")
-    out.append("}\n\n__all__ = [\"ALL_TYPES\", \"SCHEMAS\", " + ", ".join(f'"{p}"' for p in pkgs) + "]\n")
+    out.append(
+        '}\n\n__all__ = ["ALL_TYPES", "SCHEMAS", ' + ", ".join(f'"{p}"' for p in pkgs) + "]\n"
+    )
     return "".join(out)
 
 
@@ -696,8 +707,10 @@ def main() -> int:
             path.write_text(text, encoding="utf-8")
             print(f"wrote {path.relative_to(ROOT)}")
     if stale:
-        print("gen_msgs: stale generated files (run `make gen-msgs`): " + ", ".join(stale),
-              file=sys.stderr)
+        print(
+            "gen_msgs: stale generated files (run `make gen-msgs`): " + ", ".join(stale),
+            file=sys.stderr,
+        )
         return 1
     return 0
 

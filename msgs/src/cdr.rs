@@ -171,8 +171,12 @@ pub fn decode_unvalidated<M: RosMessage>(bytes: &[u8]) -> Result<M, DecodeError>
 fn encapsulation_hint(found: [u8; 2]) -> &'static str {
     match found {
         [0x00, 0x02] | [0x00, 0x03] => "PL_CDR (parameter list), used for mutable types",
-        [0x00, 0x06] | [0x00, 0x07] => "XCDR2 plain: the sender's type is @appendable or XCDR2; declare it @final",
-        [0x00, 0x08] | [0x00, 0x09] => "XCDR2 delimited: the sender's type is @appendable; declare it @final",
+        [0x00, 0x06] | [0x00, 0x07] => {
+            "XCDR2 plain: the sender's type is @appendable or XCDR2; declare it @final"
+        }
+        [0x00, 0x08] | [0x00, 0x09] => {
+            "XCDR2 delimited: the sender's type is @appendable; declare it @final"
+        }
         [0x00, 0x0a] | [0x00, 0x0b] => "XCDR2 parameter list, used for @mutable types",
         _ => "not a known encapsulation: not CDR at all?",
     }

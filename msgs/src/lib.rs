@@ -67,7 +67,11 @@ pub trait RosMessage:
 
     /// The DDS type name ROS 2 uses on the wire (`geometry_msgs::msg::dds_::Twist_`).
     fn dds_type_name() -> String {
-        format!("{}::msg::dds_::{}_", Self::package_name(), Self::short_name())
+        format!(
+            "{}::msg::dds_::{}_",
+            Self::package_name(),
+            Self::short_name()
+        )
     }
 }
 

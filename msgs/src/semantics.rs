@@ -33,12 +33,21 @@ pub(crate) fn check_time(t: &Time) -> Result<(), ValidationError> {
 }
 
 pub(crate) fn check_image(img: &sensor_msgs::Image) -> Result<(), ValidationError> {
-    let err = |field, reason| Err(ValidationError::new(sensor_msgs::Image::TYPE_NAME, field, reason));
+    let err = |field, reason| {
+        Err(ValidationError::new(
+            sensor_msgs::Image::TYPE_NAME,
+            field,
+            reason,
+        ))
+    };
     let Some(bpp) = image_bytes_per_pixel(&img.encoding) else {
         return err("encoding", format!("unknown encoding {:?}", img.encoding));
     };
     if img.is_bigendian > 1 {
-        return err("is_bigendian", format!("{} is not 0 or 1", img.is_bigendian));
+        return err(
+            "is_bigendian",
+            format!("{} is not 0 or 1", img.is_bigendian),
+        );
     }
     let min_step = u64::from(img.width) * u64::from(bpp);
     if u64::from(img.step) < min_step {

@@ -5,16 +5,36 @@ use visdyn_msgs::{msg, schema_of, sensor_msgs, topics, RosMessage, ALL_TYPES};
 #[test]
 fn ros_and_dds_type_names_follow_the_ros2_mapping() {
     assert_eq!(sensor_msgs::Image::TYPE_NAME, "sensor_msgs/msg/Image");
-    assert_eq!(sensor_msgs::Image::dds_type_name(), "sensor_msgs::msg::dds_::Image_");
+    assert_eq!(
+        sensor_msgs::Image::dds_type_name(),
+        "sensor_msgs::msg::dds_::Image_"
+    );
     assert_eq!(msg::Gate::dds_type_name(), "visdyn_msgs::msg::dds_::Gate_");
 }
 
 #[test]
 fn field_tables_list_the_msg_fields_in_order() {
     let names: Vec<_> = sensor_msgs::Image::FIELDS.iter().map(|f| f.name).collect();
-    assert_eq!(names, ["header", "height", "width", "encoding", "is_bigendian", "step", "data"]);
-    let types: Vec<_> = sensor_msgs::CameraInfo::FIELDS.iter().map(|f| f.ros_type).collect();
-    assert_eq!(types[4..8], ["float64[]", "float64[9]", "float64[9]", "float64[12]"]);
+    assert_eq!(
+        names,
+        [
+            "header",
+            "height",
+            "width",
+            "encoding",
+            "is_bigendian",
+            "step",
+            "data"
+        ]
+    );
+    let types: Vec<_> = sensor_msgs::CameraInfo::FIELDS
+        .iter()
+        .map(|f| f.ros_type)
+        .collect();
+    assert_eq!(
+        types[4..8],
+        ["float64[]", "float64[9]", "float64[9]", "float64[12]"]
+    );
 }
 
 #[test]
@@ -51,7 +71,11 @@ fn schemas_hold_the_type_then_each_dependency_once_after_a_delimiter() {
         "geometry_msgs/msg/Twist",
         "geometry_msgs/msg/Vector3",
     ] {
-        assert_eq!(deps.iter().filter(|d| **d == dep).count(), 1, "{dep} in {deps:?}");
+        assert_eq!(
+            deps.iter().filter(|d| **d == dep).count(),
+            1,
+            "{dep} in {deps:?}"
+        );
     }
     assert_eq!(deps.len(), 9);
     assert!(schema_of("no_msgs/msg/Nothing").is_none());
@@ -81,7 +105,13 @@ fn quaternions_default_to_the_identity_as_the_msg_file_says() {
 #[test]
 fn episode_event_constants_come_from_the_msg_file() {
     assert_eq!(
-        [msg::EpisodeEvent::RESET, msg::EpisodeEvent::GATE_PASSED, msg::EpisodeEvent::HIT, msg::EpisodeEvent::CRASH, msg::EpisodeEvent::DONE],
+        [
+            msg::EpisodeEvent::RESET,
+            msg::EpisodeEvent::GATE_PASSED,
+            msg::EpisodeEvent::HIT,
+            msg::EpisodeEvent::CRASH,
+            msg::EpisodeEvent::DONE
+        ],
         [0, 1, 2, 3, 4]
     );
 }

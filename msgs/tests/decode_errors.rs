@@ -23,7 +23,11 @@ fn image(h: u32, w: u32, encoding: &str, data_len: usize) -> sensor_msgs::Image 
 }
 
 fn golden(name: &str) -> Vec<u8> {
-    std::fs::read(format!("{}/tests/golden/{name}.cdr", env!("CARGO_MANIFEST_DIR"))).unwrap()
+    std::fs::read(format!(
+        "{}/tests/golden/{name}.cdr",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap()
 }
 
 #[test]
@@ -55,10 +59,18 @@ fn every_truncation_of_a_valid_message_is_truncated_not_a_panic() {
 #[test]
 fn xcdr2_and_parameter_list_encapsulations_are_refused_by_name() {
     let mut wire = cdr::encode(&geometry_msgs::Twist::default()).unwrap();
-    for (kind, needle) in [(0x07, "XCDR2"), (0x09, "@appendable"), (0x03, "PL_CDR"), (0x42, "not a known")] {
+    for (kind, needle) in [
+        (0x07, "XCDR2"),
+        (0x09, "@appendable"),
+        (0x03, "PL_CDR"),
+        (0x42, "not a known"),
+    ] {
         wire[1] = kind;
         let err = cdr::decode::<geometry_msgs::Twist>(&wire).unwrap_err();
-        assert!(matches!(err, DecodeError::UnsupportedEncapsulation { .. }), "{err:?}");
+        assert!(
+            matches!(err, DecodeError::UnsupportedEncapsulation { .. }),
+            "{err:?}"
+        );
         assert!(err.to_string().contains(needle), "{err}");
     }
 }
@@ -112,13 +124,18 @@ fn invalid_messages_are_not_encoded() {
 fn a_message_of_another_type_leaves_trailing_bytes() {
     let wire = cdr::encode(&geometry_msgs::Twist::default()).unwrap();
     let err = cdr::decode::<geometry_msgs::Vector3>(&wire).unwrap_err();
-    assert!(matches!(err, DecodeError::TrailingBytes { extra: 24, .. }), "{err:?}");
+    assert!(
+        matches!(err, DecodeError::TrailingBytes { extra: 24, .. }),
+        "{err:?}"
+    );
 }
 
 #[test]
 fn garbled_strings_and_bools_are_malformed() {
-    let mut h = std_msgs::Header::default();
-    h.frame_id = "ab".into();
+    let h = std_msgs::Header {
+        frame_id: "ab".into(),
+        ..Default::default()
+    };
     let mut wire = cdr::encode(&h).unwrap();
     let n = wire.len();
     wire[n - 3] = 0xff; // invalid UTF-8 inside frame_id
@@ -148,7 +165,8 @@ fn too_many_projectiles_for_max_projectiles_is_invalid() {
         projectiles: vec![msg::Projectile::default(); 2],
         ..Default::default()
     };
-    let err = cdr::decode::<msg::ProjectileArray>(&cdr::encode_unchecked(&arr).unwrap()).unwrap_err();
+    let err =
+        cdr::decode::<msg::ProjectileArray>(&cdr::encode_unchecked(&arr).unwrap()).unwrap_err();
     assert!(err.to_string().contains("max_projectiles"), "{err}");
 }
 
@@ -161,7 +179,8 @@ fn a_dynamics_estimate_with_a_ragged_token_matrix_is_invalid() {
         token_presence: vec![1.0; 4],
         ..Default::default()
     };
-    let err = cdr::decode::<msg::DynamicsEstimate>(&cdr::encode_unchecked(&est).unwrap()).unwrap_err();
+    let err =
+        cdr::decode::<msg::DynamicsEstimate>(&cdr::encode_unchecked(&est).unwrap()).unwrap_err();
     assert!(err.to_string().contains("tokens"), "{err}");
 }
 
@@ -169,7 +188,8 @@ fn a_dynamics_estimate_with_a_ragged_token_matrix_is_invalid() {
 fn nanoseconds_of_a_second_or_more_are_invalid_anywhere_in_a_message() {
     let mut t = geometry_msgs::TwistStamped::default();
     t.header.stamp.nanosec = 1_000_000_000;
-    let err = cdr::decode::<geometry_msgs::TwistStamped>(&cdr::encode_unchecked(&t).unwrap()).unwrap_err();
+    let err = cdr::decode::<geometry_msgs::TwistStamped>(&cdr::encode_unchecked(&t).unwrap())
+        .unwrap_err();
     assert!(err.to_string().contains("nanosec"), "{err}");
 }
 

@@ -38,7 +38,10 @@ fn check_case<M: RosMessage>(value: &Value, wire: &[u8], case: &str) {
     // Defaults are not always valid content (an Image with no encoding):
     // the wire format is checked for every case, validation for the others.
     let decoded: M = cdr::decode_unvalidated(wire).unwrap_or_else(|e| panic!("{case}: {e}"));
-    assert_eq!(decoded, expected, "{case}: Cyclone's bytes decode to another value");
+    assert_eq!(
+        decoded, expected,
+        "{case}: Cyclone's bytes decode to another value"
+    );
     if !case.ends_with("__default") {
         decoded.validate().unwrap_or_else(|e| panic!("{case}: {e}"));
     }
@@ -58,8 +61,8 @@ fn every_golden_file_decodes_to_its_value_and_encodes_to_the_same_bytes() {
         if path.extension().and_then(|e| e.to_str()) != Some("json") {
             continue;
         }
-        let doc: Value =
-            serde_json::from_str(&std::fs::read_to_string(&path).expect("read json")).expect("json");
+        let doc: Value = serde_json::from_str(&std::fs::read_to_string(&path).expect("read json"))
+            .expect("json");
         let type_name = doc["type"].as_str().expect("type").to_string();
         let wire = std::fs::read(path.with_extension("cdr")).expect("the .cdr beside the .json");
         let case = path.file_stem().unwrap().to_string_lossy().to_string();

@@ -48,7 +48,9 @@ def from_plain(cls: type, data: dict) -> Any:
     unknown = set(data) - set(names)
     missing = set(names) - set(data)
     if unknown or missing:
-        raise KeyError(f"{cls.__name__}: unknown fields {sorted(unknown)}, missing {sorted(missing)}")
+        raise KeyError(
+            f"{cls.__name__}: unknown fields {sorted(unknown)}, missing {sorted(missing)}"
+        )
     kwargs = {}
     for name in names:
         raw = data[name]

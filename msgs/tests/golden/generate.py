@@ -168,9 +168,16 @@ def special_cases() -> dict[tuple[str, str], IdlStruct]:
     from visdyn_bridge.msgs import builtin_interfaces, sensor_msgs, std_msgs, visdyn_msgs
 
     rng = random.Random(224)
-    header = std_msgs.Header(stamp=builtin_interfaces.Time(sec=12, nanosec=345_678_901), frame_id="camera_link")
+    header = std_msgs.Header(
+        stamp=builtin_interfaces.Time(sec=12, nanosec=345_678_901), frame_id="camera_link"
+    )
     image = sensor_msgs.Image(
-        header=header, height=224, width=224, encoding="rgb8", is_bigendian=0, step=224 * 3,
+        header=header,
+        height=224,
+        width=224,
+        encoding="rgb8",
+        is_bigendian=0,
+        step=224 * 3,
         data=bytes(rng.randrange(256) for _ in range(224 * 224 * 3)),
     )
     filler = Filler(7, TYPICAL)
@@ -204,7 +211,9 @@ def render() -> dict[Path, bytes]:
     for (type_name, case), msg in all_cases().items():
         s = stem(type_name, case)
         doc = {"type": type_name, "case": case, "value": to_plain(msg)}
-        files[HERE / f"{s}.json"] = (json.dumps(doc, ensure_ascii=False, indent=None) + "\n").encode()
+        files[HERE / f"{s}.json"] = (
+            json.dumps(doc, ensure_ascii=False, indent=None) + "\n"
+        ).encode()
         files[HERE / f"{s}.cdr"] = msg.serialize()
     return files
 
@@ -219,8 +228,11 @@ def main() -> int:
         bad = [p.name for p, b in files.items() if not p.exists() or p.read_bytes() != b]
         extra = sorted(p.name for p in existing - set(files))
         if bad or extra:
-            print(f"golden: {len(bad)} stale or missing: {bad[:10]}; {len(extra)} unexpected: {extra[:10]}",
-                  file=sys.stderr)
+            print(
+                f"golden: {len(bad)} stale or missing: {bad[:10]}; "
+                f"{len(extra)} unexpected: {extra[:10]}",
+                file=sys.stderr,
+            )
             return 1
         print(f"golden: {len(files)} files verified")
         return 0

@@ -1,7 +1,8 @@
 //! Logging through `tracing`, with RustDDS's per-datagram warnings quieted.
 
 /// The default filter: warnings, without RustDDS's per-datagram noise.
-pub const DEFAULT_FILTER: &str = "info,rustdds=warn,rustdds::rtps::writer=error,rustdds::network=error,ros2_client=warn";
+pub const DEFAULT_FILTER: &str =
+    "info,rustdds=warn,rustdds::rtps::writer=error,rustdds::network=error,ros2_client=warn";
 
 /// Starts logging to stderr; `RUST_LOG` overrides [`DEFAULT_FILTER`].
 pub fn init() {

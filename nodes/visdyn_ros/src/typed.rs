@@ -72,12 +72,16 @@ pub fn create_topic<M: RosMessage>(
             given: M::TYPE_NAME,
         });
     }
-    node.create_topic(&ros_name(name)?, message_type_name::<M>(), &qos_profile(spec.qos))
-        .map_err(|e| TopicError::Create {
-            what: "topic",
-            topic: name.to_string(),
-            reason: format!("{e:?}"),
-        })
+    node.create_topic(
+        &ros_name(name)?,
+        message_type_name::<M>(),
+        &qos_profile(spec.qos),
+    )
+    .map_err(|e| TopicError::Create {
+        what: "topic",
+        topic: name.to_string(),
+        reason: format!("{e:?}"),
+    })
 }
 
 /// A publisher of `M` on `name` with the QoS of `spec`.

@@ -1,0 +1,39 @@
+# visdyn: the two commands are `make demo` and `make test` (README).
+# Every target sets itself up (scripts/setup.sh) and runs in scripts/env.sh.
+SHELL := /bin/bash
+ENV := source scripts/env.sh &&
+
+.PHONY: demo test setup build gen-msgs golden fmt lint help
+
+help:
+	@echo "make demo      headless demo of what exists (see README)"
+	@echo "make test      the whole test suite (what CI runs)"
+	@echo "make setup     venv (exact pins) + Rust build"
+	@echo "make gen-msgs  regenerate Rust/Python types from the .msg files"
+	@echo "make golden    regenerate the golden CDR files from Cyclone DDS"
+	@echo "make fmt       format Rust and Python"
+
+demo:
+	@scripts/demo.sh
+
+test:
+	@scripts/test.sh
+
+setup:
+	@scripts/setup.sh
+
+build: setup
+	@$(ENV) cargo build --workspace --bins --locked
+
+gen-msgs: setup
+	@$(ENV) python msgs/codegen/gen_msgs.py
+
+golden: setup
+	@$(ENV) python msgs/tests/golden/generate.py
+
+fmt: setup
+	@$(ENV) cargo fmt --all && ruff format .
+
+lint: setup
+	@$(ENV) cargo fmt --all --check && ruff check . && ruff format --check . && \
+	  cargo clippy --workspace --all-targets --locked -- -D warnings

@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# The whole test suite (README's `make test`; .ci/run calls exactly that).
+# Sets everything up first (scripts/setup.sh), then: generated code and
+# golden files current, formatting, lints, dependency rules, Rust tests,
+# Python tests (unit, cross-implementation, live DDS on loopback).
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$root"
+
+t0=$(date +%s)
+step() { printf '\n==> %s (t+%ss)\n' "$1" "$(( $(date +%s) - t0 ))"; }
+
+step "setup"
+scripts/setup.sh
+# shellcheck source=scripts/env.sh
+source scripts/env.sh
+
+step "generated code matches the .msg files"
+python msgs/codegen/gen_msgs.py --check
+
+step "formatting and lints"
+cargo fmt --all --check
+ruff check .
+ruff format --check .
+cargo clippy --workspace --all-targets --locked -- -D warnings
+
+step "dependency rules"
+scripts/check-deps.sh
+
+step "rust tests"
+cargo build --workspace --bins --locked
+cargo test --workspace --locked
+
+step "python tests"
+scripts/isolated.sh python -m pytest -q
+
+step "done in $(( $(date +%s) - t0 ))s"
