@@ -9,6 +9,8 @@
 //!   the DDS type name always matches the `.msg` type;
 //! - logging through `tracing` with RustDDS's per-datagram noise quieted.
 
+pub mod args;
+pub mod clock;
 pub mod context;
 pub mod logging;
 pub mod qos;

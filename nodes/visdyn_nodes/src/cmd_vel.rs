@@ -1,0 +1,408 @@
+//! The safety layer between the policy and the drone (`cmd_vel_node`).
+//!
+//! Input: `/visdyn/velocity_target` (TwistStamped, linear velocity in the
+//! world frame, m/s). Output: `/cmd_vel` (Twist, same frame) at the control
+//! rate. On every tick the command is:
+//! - **hover** (zero velocity) when no target arrived yet, when the latest
+//!   target is older than `target_timeout_secs` (by its header stamp, or by
+//!   its arrival when unstamped), or when a target was not finite (it is
+//!   dropped and counted, never forwarded);
+//! - otherwise the target, clamped to `max_speed_mps` (horizontal norm) and
+//!   `max_vertical_speed_mps`, and rate-limited so the commanded velocity
+//!   changes by at most `max_accel_mps2 * dt` per tick.
+//!
+//! Hover goes through the same acceleration limit, so a stale input brakes
+//! the drone instead of stopping it dead.
+
+use visdyn_msgs::geometry_msgs::{Twist, TwistStamped, Vector3};
+
+/// Limits of the safety layer (ROS parameters of `cmd_vel_node`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CmdVelConfig {
+    /// Largest horizontal speed commanded, m/s.
+    pub max_speed_mps: f64,
+    /// Largest vertical speed commanded, m/s.
+    pub max_vertical_speed_mps: f64,
+    /// Largest change of the commanded velocity, m/s^2.
+    pub max_accel_mps2: f64,
+    /// A target older than this is stale: hover, s.
+    pub target_timeout_secs: f64,
+    /// Rate of `/cmd_vel`, Hz.
+    pub rate_hz: f64,
+}
+
+impl Default for CmdVelConfig {
+    fn default() -> Self {
+        Self {
+            max_speed_mps: 3.0,
+            max_vertical_speed_mps: 1.5,
+            max_accel_mps2: 15.0,
+            target_timeout_secs: 0.1,
+            rate_hz: 30.0,
+        }
+    }
+}
+
+/// A configuration value that cannot work.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("cmd_vel_node parameter {name}: {reason} (got {value})")]
+pub struct ConfigError {
+    /// The parameter.
+    pub name: &'static str,
+    /// Its value.
+    pub value: f64,
+    /// Why it is refused.
+    pub reason: &'static str,
+}
+
+impl CmdVelConfig {
+    /// Checks every limit is finite and positive.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        for (name, value) in [
+            ("max_speed_mps", self.max_speed_mps),
+            ("max_vertical_speed_mps", self.max_vertical_speed_mps),
+            ("max_accel_mps2", self.max_accel_mps2),
+            ("target_timeout_secs", self.target_timeout_secs),
+            ("rate_hz", self.rate_hz),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(ConfigError {
+                    name,
+                    value,
+                    reason: "must be finite and > 0",
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why the layer commands what it commands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CmdVelState {
+    /// Following the (clamped) target.
+    Tracking,
+    /// No target yet.
+    HoverNoTarget,
+    /// The latest target is older than the timeout.
+    HoverStale,
+}
+
+/// Counters for logs and tests.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CmdVelStats {
+    /// Targets taken.
+    pub accepted: u64,
+    /// Targets dropped because a value was NaN or infinite.
+    pub rejected_non_finite: u64,
+    /// Ticks on which the target was clamped (speed or acceleration).
+    pub clamped: u64,
+    /// Ticks spent hovering.
+    pub hover_ticks: u64,
+}
+
+/// A target that was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TargetRejected {
+    /// A component was NaN or infinite.
+    #[error("velocity target has a non-finite component {0:?}: dropped")]
+    NonFinite([f64; 3]),
+}
+
+#[derive(Debug, Clone)]
+struct Target {
+    velocity: [f64; 3],
+    /// When the target was valid: its stamp, or its arrival when unstamped, s.
+    valid_at_secs: f64,
+}
+
+/// The safety layer's state.
+#[derive(Debug, Clone)]
+pub struct CmdVelSafety {
+    config: CmdVelConfig,
+    target: Option<Target>,
+    last_command: [f64; 3],
+    last_tick_secs: Option<f64>,
+    stats: CmdVelStats,
+}
+
+impl CmdVelSafety {
+    /// A safety layer with validated limits.
+    pub fn new(config: CmdVelConfig) -> Result<Self, ConfigError> {
+        config.validate()?;
+        Ok(Self {
+            config,
+            target: None,
+            last_command: [0.0; 3],
+            last_tick_secs: None,
+            stats: CmdVelStats::default(),
+        })
+    }
+
+    /// The limits in force.
+    pub fn config(&self) -> &CmdVelConfig {
+        &self.config
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> CmdVelStats {
+        self.stats
+    }
+
+    /// Takes a velocity target that arrived at `now_secs`. A non-finite one
+    /// is dropped (the previous target keeps ageing towards hover).
+    pub fn on_target(&mut self, msg: &TwistStamped, now_secs: f64) -> Result<(), TargetRejected> {
+        let v = [msg.twist.linear.x, msg.twist.linear.y, msg.twist.linear.z];
+        if v.iter().any(|c| !c.is_finite()) {
+            self.stats.rejected_non_finite += 1;
+            return Err(TargetRejected::NonFinite(v));
+        }
+        let stamp = visdyn_ros::clock::time_secs(&msg.header.stamp);
+        let unstamped = msg.header.stamp.sec == 0 && msg.header.stamp.nanosec == 0;
+        self.target = Some(Target {
+            velocity: v,
+            valid_at_secs: if unstamped { now_secs } else { stamp },
+        });
+        self.stats.accepted += 1;
+        Ok(())
+    }
+
+    /// The command for `now_secs`, and why.
+    pub fn tick(&mut self, now_secs: f64) -> (Twist, CmdVelState) {
+        let (wanted, state) = match &self.target {
+            None => ([0.0; 3], CmdVelState::HoverNoTarget),
+            Some(t) if now_secs - t.valid_at_secs > self.config.target_timeout_secs => {
+                ([0.0; 3], CmdVelState::HoverStale)
+            }
+            Some(t) => (t.velocity, CmdVelState::Tracking),
+        };
+        if state != CmdVelState::Tracking {
+            self.stats.hover_ticks += 1;
+        }
+        let limited = self.clamp_speed(wanted);
+        let dt = match self.last_tick_secs {
+            // Time may jump (a reset): never allow more than one period of change.
+            Some(prev) => (now_secs - prev).clamp(0.0, 1.0 / self.config.rate_hz),
+            None => 1.0 / self.config.rate_hz,
+        };
+        let command = self.limit_accel(limited, dt);
+        if command != wanted {
+            self.stats.clamped += u64::from(state == CmdVelState::Tracking);
+        }
+        self.last_command = command;
+        self.last_tick_secs = Some(now_secs);
+        let twist = Twist {
+            linear: Vector3 {
+                x: command[0],
+                y: command[1],
+                z: command[2],
+            },
+            angular: Vector3::default(),
+        };
+        (twist, state)
+    }
+
+    fn clamp_speed(&self, v: [f64; 3]) -> [f64; 3] {
+        let horizontal = v[0].hypot(v[1]);
+        let scale = if horizontal > self.config.max_speed_mps {
+            self.config.max_speed_mps / horizontal
+        } else {
+            1.0
+        };
+        let vz_max = self.config.max_vertical_speed_mps;
+        [v[0] * scale, v[1] * scale, v[2].clamp(-vz_max, vz_max)]
+    }
+
+    fn limit_accel(&self, v: [f64; 3], dt: f64) -> [f64; 3] {
+        let d = [
+            v[0] - self.last_command[0],
+            v[1] - self.last_command[1],
+            v[2] - self.last_command[2],
+        ];
+        let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        let max_step = self.config.max_accel_mps2 * dt;
+        if norm <= max_step {
+            return v;
+        }
+        let s = max_step / norm;
+        [
+            self.last_command[0] + d[0] * s,
+            self.last_command[1] + d[1] * s,
+            self.last_command[2] + d[2] * s,
+        ]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use visdyn_ros::clock::time_from_secs;
+
+    fn target(v: [f64; 3], stamp_secs: f64) -> TwistStamped {
+        let mut t = TwistStamped::default();
+        t.header.stamp = time_from_secs(stamp_secs);
+        t.twist.linear = Vector3 {
+            x: v[0],
+            y: v[1],
+            z: v[2],
+        };
+        t
+    }
+
+    fn lin(t: &Twist) -> [f64; 3] {
+        [t.linear.x, t.linear.y, t.linear.z]
+    }
+
+    fn layer() -> CmdVelSafety {
+        CmdVelSafety::new(CmdVelConfig {
+            max_accel_mps2: 1e9, // no rate limit unless a test wants one
+            ..Default::default()
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn without_a_target_the_drone_hovers() {
+        let mut s = layer();
+        let (cmd, state) = s.tick(10.0);
+        assert_eq!(lin(&cmd), [0.0; 3]);
+        assert_eq!(state, CmdVelState::HoverNoTarget);
+    }
+
+    #[test]
+    fn a_fresh_target_within_limits_passes_unchanged() {
+        let mut s = layer();
+        s.on_target(&target([1.0, -0.5, 0.25], 10.0), 10.0).unwrap();
+        let (cmd, state) = s.tick(10.05);
+        assert_eq!(lin(&cmd), [1.0, -0.5, 0.25]);
+        assert_eq!(state, CmdVelState::Tracking);
+    }
+
+    #[test]
+    fn a_target_older_than_the_timeout_makes_the_drone_hover() {
+        let mut s = layer();
+        s.on_target(&target([1.0, 0.0, 0.0], 10.0), 10.0).unwrap();
+        assert_eq!(s.tick(10.1).1, CmdVelState::Tracking);
+        let (cmd, state) = s.tick(10.1001);
+        assert_eq!(state, CmdVelState::HoverStale);
+        assert_eq!(lin(&cmd), [0.0; 3]);
+    }
+
+    #[test]
+    fn staleness_counts_from_the_stamp_not_the_arrival() {
+        let mut s = layer();
+        s.on_target(&target([1.0, 0.0, 0.0], 9.0), 10.0).unwrap(); // a second old on arrival
+        assert_eq!(s.tick(10.0).1, CmdVelState::HoverStale);
+    }
+
+    #[test]
+    fn an_unstamped_target_ages_from_its_arrival() {
+        let mut s = layer();
+        let mut t = target([1.0, 0.0, 0.0], 0.0);
+        t.header.stamp = Default::default();
+        s.on_target(&t, 50.0).unwrap();
+        assert_eq!(s.tick(50.05).1, CmdVelState::Tracking);
+        assert_eq!(s.tick(50.2).1, CmdVelState::HoverStale);
+    }
+
+    #[test]
+    fn non_finite_targets_are_dropped_and_never_commanded() {
+        let mut s = layer();
+        s.on_target(&target([0.5, 0.0, 0.0], 1.0), 1.0).unwrap();
+        for bad in [
+            [f64::NAN, 0.0, 0.0],
+            [0.0, f64::INFINITY, 0.0],
+            [0.0, 0.0, f64::NEG_INFINITY],
+        ] {
+            assert!(s.on_target(&target(bad, 1.01), 1.01).is_err());
+        }
+        let (cmd, _) = s.tick(1.02);
+        assert_eq!(lin(&cmd), [0.5, 0.0, 0.0], "the last good target is kept");
+        assert_eq!(s.stats().rejected_non_finite, 3);
+        let (cmd, state) = s.tick(1.5);
+        assert_eq!((lin(&cmd), state), ([0.0; 3], CmdVelState::HoverStale));
+    }
+
+    #[test]
+    fn speed_is_clamped_preserving_the_horizontal_direction() {
+        let mut s = layer();
+        s.on_target(&target([30.0, 40.0, -9.0], 1.0), 1.0).unwrap();
+        let (cmd, _) = s.tick(1.0);
+        let v = lin(&cmd);
+        assert!((v[0].hypot(v[1]) - 3.0).abs() < 1e-12);
+        assert!((v[1] / v[0] - 40.0 / 30.0).abs() < 1e-12);
+        assert_eq!(v[2], -1.5);
+        assert_eq!(s.stats().clamped, 1);
+    }
+
+    #[test]
+    fn acceleration_is_limited_per_tick_and_hover_brakes_smoothly() {
+        let mut s = CmdVelSafety::new(CmdVelConfig {
+            max_accel_mps2: 3.0,
+            ..Default::default()
+        })
+        .unwrap();
+        s.on_target(&target([2.0, 0.0, 0.0], 0.0), 0.0).unwrap();
+        let (cmd, _) = s.tick(0.0);
+        assert!(
+            (cmd.linear.x - 0.1).abs() < 1e-12,
+            "3 m/s^2 over 1/30 s: {}",
+            cmd.linear.x
+        );
+        let mut t = 0.0;
+        for _ in 0..29 {
+            t += 1.0 / 30.0;
+            s.on_target(&target([2.0, 0.0, 0.0], t), t).unwrap();
+            s.tick(t);
+        }
+        let (cmd, _) = s.tick(t);
+        assert!(
+            (cmd.linear.x - 2.0).abs() < 1e-9,
+            "reached after 2/3 s: {}",
+            cmd.linear.x
+        );
+        // The target goes stale: hover is approached at the same limit.
+        let (cmd, state) = s.tick(t + 1.0 / 30.0 + 0.2);
+        assert_eq!(state, CmdVelState::HoverStale);
+        assert!((cmd.linear.x - 1.9).abs() < 1e-9, "{}", cmd.linear.x);
+    }
+
+    #[test]
+    fn invalid_limits_are_refused_naming_the_parameter() {
+        let err = CmdVelSafety::new(CmdVelConfig {
+            target_timeout_secs: 0.0,
+            ..Default::default()
+        })
+        .unwrap_err();
+        assert_eq!(err.name, "target_timeout_secs");
+        assert!(CmdVelSafety::new(CmdVelConfig {
+            max_speed_mps: f64::NAN,
+            ..Default::default()
+        })
+        .is_err());
+    }
+
+    proptest! {
+        #[test]
+        fn no_input_sequence_makes_a_command_exceed_the_limits_or_go_non_finite(
+            inputs in proptest::collection::vec((proptest::array::uniform3(proptest::num::f64::ANY), 0.0f64..0.3), 1..60)
+        ) {
+            let mut s = CmdVelSafety::new(CmdVelConfig::default()).unwrap();
+            let mut now = 0.0;
+            let mut prev = [0.0f64; 3];
+            for (v, dt) in inputs {
+                now += dt;
+                let _ = s.on_target(&target(v, now), now);
+                let (cmd, _) = s.tick(now);
+                let c = lin(&cmd);
+                prop_assert!(c.iter().all(|x| x.is_finite()));
+                prop_assert!(c[0].hypot(c[1]) <= 3.0 + 1e-9);
+                prop_assert!(c[2].abs() <= 1.5 + 1e-9);
+                let step = ((c[0]-prev[0]).powi(2) + (c[1]-prev[1]).powi(2) + (c[2]-prev[2]).powi(2)).sqrt();
+                prop_assert!(step <= 15.0 / 30.0 + 1e-9);
+                prev = c;
+            }
+        }
+    }
+}

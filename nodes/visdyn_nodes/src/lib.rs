@@ -1,0 +1,6 @@
+//! visdyn's Rust ROS 2 nodes as plain "sans-io" logic: each node is a struct
+//! with `on_<input>(&mut self, msg, now)` methods that return what to
+//! publish, unit-tested without DDS. The binaries in `src/bin/` only wire a
+//! context, a node struct, the spinner and the streams.
+
+pub mod cmd_vel;
