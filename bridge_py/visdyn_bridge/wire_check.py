@@ -13,6 +13,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 
@@ -75,6 +76,8 @@ def run_exchange(probe_path: str, domain_id: int, timeout_s: float = 25.0) -> Ex
     """Runs the probe on `domain_id` and the exchange from this side."""
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
     start = time.monotonic()
+    # Logs go to a file: a pipe read only at the end can fill up and block the probe.
+    log = tempfile.TemporaryFile(mode="w+")
     probe = subprocess.Popen(
         [
             probe_path,
@@ -86,7 +89,7 @@ def run_exchange(probe_path: str, domain_id: int, timeout_s: float = 25.0) -> Ex
             str(timeout_s),
         ],
         stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        stderr=log,
         text=True,
         env=env,
     )
@@ -117,7 +120,7 @@ def run_exchange(probe_path: str, domain_id: int, timeout_s: float = 25.0) -> Ex
             if not result.saw_probe:
                 result.saw_probe = f"{NAMESPACE}/{PROBE}" in node.discovered_nodes()
             time.sleep(0.1)
-        out, err = probe.communicate(timeout=15)
+        out, _ = probe.communicate(timeout=15)
     finally:
         if probe.poll() is None:
             probe.kill()
@@ -126,7 +129,8 @@ def run_exchange(probe_path: str, domain_id: int, timeout_s: float = 25.0) -> Ex
     lines = [json.loads(ln) for ln in out.splitlines() if ln.startswith("{")]
     result.probe_summary = lines[-1] if lines and lines[-1].get("event") == "summary" else {}
     result.probe_returncode = probe.returncode
-    result.probe_stderr = err
+    log.seek(0)
+    result.probe_stderr = log.read()
     result.elapsed_s = time.monotonic() - start
     return result
 

@@ -1,0 +1,80 @@
+//! `cmd_vel_node`: the safety layer. Subscribes `/visdyn/velocity_target`,
+//! publishes `/cmd_vel`: clamped in speed and acceleration, hover when the
+//! target is stale or not finite (see `visdyn_nodes::cmd_vel`).
+//!
+//! Publishing: at once for every accepted target (no added latency), and on
+//! its own at `rate_hz` when no target came for a period. Under
+//! `use_sim_time` (lockstep) the node publishes on its own only to hover, so
+//! each simulator step sees exactly the command made for its frame.
+//!
+//! Parameters: `max_speed_mps`, `max_vertical_speed_mps`, `max_accel_mps2`,
+//! `target_timeout_secs`, `rate_hz`, `use_sim_time`.
+
+use anyhow::Result;
+use visdyn_msgs::{geometry_msgs, topics};
+use visdyn_nodes::cmd_vel::{CmdVelConfig, CmdVelSafety, CmdVelState};
+use visdyn_ros::runtime::NodeRuntime;
+
+const PARAMS: &[&str] = &[
+    "max_speed_mps",
+    "max_vertical_speed_mps",
+    "max_accel_mps2",
+    "target_timeout_secs",
+    "rate_hz",
+];
+
+fn main() -> Result<()> {
+    let mut rt = NodeRuntime::start("cmd_vel_node", PARAMS)?;
+    let d = CmdVelConfig::default();
+    let config = CmdVelConfig {
+        max_speed_mps: rt.args.param("max_speed_mps", d.max_speed_mps)?,
+        max_vertical_speed_mps: rt
+            .args
+            .param("max_vertical_speed_mps", d.max_vertical_speed_mps)?,
+        max_accel_mps2: rt.args.param("max_accel_mps2", d.max_accel_mps2)?,
+        target_timeout_secs: rt
+            .args
+            .param("target_timeout_secs", d.target_timeout_secs)?,
+        rate_hz: rt.args.param("rate_hz", d.rate_hz)?,
+    };
+    let mut safety = CmdVelSafety::new(config)?;
+    let period = 1.0 / safety.config().rate_hz;
+    let targets = rt.subscription::<geometry_msgs::TwistStamped>(&topics::VELOCITY_TARGET)?;
+    let cmd_pub = rt.publisher::<geometry_msgs::Twist>(&topics::CMD_VEL)?;
+    let sim = rt.clock.uses_sim_time();
+    let mut last_publish: Option<f64> = None;
+    let mut last_state = None;
+
+    while rt.running() {
+        let Some(now) = rt.now_secs() else {
+            rt.idle(); // sim time: no /clock yet
+            continue;
+        };
+        let mut publish_now = false;
+        while let Some(target) = rt.take(&targets, topics::VELOCITY_TARGET.name) {
+            match safety.on_target(&target, now) {
+                Ok(()) => publish_now = true,
+                Err(e) => tracing::warn!("{e}"),
+            }
+        }
+        let due = last_publish.is_none_or(|t| now - t >= period || now < t);
+        if publish_now || due {
+            let (cmd, state) = safety.tick(now);
+            if publish_now || !sim || state != CmdVelState::Tracking {
+                if let Err(e) = cmd_pub.publish(cmd) {
+                    tracing::warn!("/cmd_vel publish failed: {e:?}");
+                }
+                last_publish = Some(now);
+            }
+            if last_state != Some(state) {
+                tracing::info!(?state, "command state");
+                last_state = Some(state);
+            }
+        }
+        rt.idle();
+    }
+    let stats = safety.stats();
+    tracing::info!(?stats, "cmd_vel_node done");
+    rt.stop();
+    Ok(())
+}

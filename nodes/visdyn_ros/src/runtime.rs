@@ -1,0 +1,193 @@
+//! What every visdyn node binary does around its logic: parse the ROS
+//! arguments, join the domain (loopback by default), create the node with its
+//! name and namespace (remappable), run the spinner, keep the clock
+//! (`use_sim_time` from a standard `/clock`), take only valid messages, and
+//! stop cleanly on SIGINT/SIGTERM.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, Result};
+use ros2_client::{Context, Node, NodeName, NodeOptions, Publisher, Subscription};
+use visdyn_msgs::{rosgraph_msgs, topic::TopicSpec, topics, RosMessage};
+
+use crate::args::RosArgs;
+use crate::clock::NodeClock;
+use crate::{
+    create_publisher, create_subscription, domain_id_from_env, make_context, NetworkScope,
+};
+
+/// A running node: ROS args, the ros2-client node, its clock and shutdown flag.
+pub struct NodeRuntime {
+    /// The ROS arguments (parameters resolved for this node).
+    pub args: RosArgs,
+    /// The application's own arguments (for clap).
+    pub app_args: Vec<String>,
+    /// The ros2-client node.
+    pub node: Node,
+    /// Wall or simulated time.
+    pub clock: NodeClock,
+    clock_sub: Option<Subscription<rosgraph_msgs::Clock>>,
+    shutdown: Arc<AtomicBool>,
+    // Keeps the DomainParticipant alive as long as the node.
+    _context: Context,
+    dropped: DropCounter,
+}
+
+/// Counts dropped (malformed or invalid) messages and logs them at most
+/// once a second, so a flood of bad input cannot flood the log.
+struct DropCounter {
+    count: u64,
+    last_log: Option<Instant>,
+}
+
+impl NodeRuntime {
+    /// Starts a node named `default_name` (overridable by `-r __node:=`).
+    /// `known_params` are the parameters the node declares; any other
+    /// parameter given is an error, so a typo does not pass silently.
+    pub fn start(default_name: &str, known_params: &[&str]) -> Result<Self> {
+        crate::logging::init();
+        let (app_args, mut args) = RosArgs::split(std::env::args().skip(1))?;
+        let name = args
+            .node_name
+            .clone()
+            .unwrap_or_else(|| default_name.to_string());
+        let namespace = args.namespace.clone().unwrap_or_else(|| "/".to_string());
+        let node_name = NodeName::new(&namespace, &name)
+            .map_err(|e| anyhow::anyhow!("bad node name {namespace}/{name}: {e:?}"))?;
+        args.resolve_params(&node_name.fully_qualified_name())?;
+        args.check_known(&name, known_params)?;
+        let use_sim_time = args.param("use_sim_time", false)?;
+
+        let domain = domain_id_from_env()?;
+        let context = make_context(domain, &NetworkScope::from_env()?)?;
+        let mut node = context
+            .new_node(node_name, NodeOptions::new())
+            .context("creating the node")?;
+        let spinner = node.spinner().context("node spinner")?;
+        std::thread::Builder::new()
+            .name("ros2-spinner".into())
+            .spawn(move || smol::block_on(spinner.spin()))
+            .context("spinner thread")?;
+        let clock_sub = if use_sim_time {
+            Some(create_subscription::<rosgraph_msgs::Clock>(
+                &mut node,
+                &topics::CLOCK,
+                &args.remap(topics::CLOCK.name),
+            )?)
+        } else {
+            None
+        };
+
+        let shutdown = Arc::new(AtomicBool::new(false));
+        let flag = shutdown.clone();
+        ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).context("signal handler")?;
+        tracing::info!(
+            node = %node.fully_qualified_name(),
+            domain,
+            use_sim_time,
+            "node started"
+        );
+        Ok(Self {
+            args,
+            app_args,
+            node,
+            clock: NodeClock::new(use_sim_time),
+            clock_sub,
+            shutdown,
+            _context: context,
+            dropped: DropCounter {
+                count: 0,
+                last_log: None,
+            },
+        })
+    }
+
+    /// False once SIGINT or SIGTERM arrived.
+    pub fn running(&self) -> bool {
+        !self.shutdown.load(Ordering::SeqCst)
+    }
+
+    /// Takes pending `/clock` messages; returns now (`None` while a
+    /// sim-time node has not heard `/clock`).
+    pub fn now_secs(&mut self) -> Option<f64> {
+        if let Some(sub) = &self.clock_sub {
+            while let Some(clock) = take_valid(sub, &mut self.dropped, topics::CLOCK.name) {
+                self.clock.on_clock(&clock);
+            }
+        }
+        self.clock.now_secs()
+    }
+
+    /// A publisher on `spec` (after remaps).
+    pub fn publisher<M: RosMessage>(&mut self, spec: &TopicSpec) -> Result<Publisher<M>> {
+        let name = self.args.remap(spec.name);
+        Ok(create_publisher::<M>(&mut self.node, spec, &name)?)
+    }
+
+    /// A subscription to `spec` (after remaps).
+    pub fn subscription<M: RosMessage + 'static>(
+        &mut self,
+        spec: &TopicSpec,
+    ) -> Result<Subscription<M>> {
+        let name = self.args.remap(spec.name);
+        Ok(create_subscription::<M>(&mut self.node, spec, &name)?)
+    }
+
+    /// The next valid message of `sub`, if any: malformed and invalid ones
+    /// are logged (rate-limited) and dropped; the node keeps running.
+    pub fn take<M: RosMessage + 'static>(
+        &mut self,
+        sub: &Subscription<M>,
+        topic: &str,
+    ) -> Option<M> {
+        take_valid(sub, &mut self.dropped, topic)
+    }
+
+    /// Messages dropped so far (malformed or invalid).
+    pub fn dropped(&self) -> u64 {
+        self.dropped.count
+    }
+
+    /// Sleeps a little: the main loops poll at about 1 kHz.
+    pub fn idle(&self) {
+        std::thread::sleep(Duration::from_micros(500));
+    }
+
+    /// Leaves the graph cleanly.
+    pub fn stop(self) {
+        tracing::info!(node = %self.node.fully_qualified_name(), dropped = self.dropped.count, "node stopping");
+        self.node.stop_spinner();
+    }
+}
+
+fn take_valid<M: RosMessage + 'static>(
+    sub: &Subscription<M>,
+    dropped: &mut DropCounter,
+    topic: &str,
+) -> Option<M> {
+    loop {
+        let reason = match sub.take() {
+            Ok(None) => return None,
+            Ok(Some((msg, _info))) => match msg.validate() {
+                Ok(()) => return Some(msg),
+                Err(e) => e.to_string(),
+            },
+            Err(e) => format!("undecodable sample: {e:?}"),
+        };
+        dropped.count += 1;
+        let now = Instant::now();
+        if dropped
+            .last_log
+            .is_none_or(|t| now.duration_since(t) >= Duration::from_secs(1))
+        {
+            dropped.last_log = Some(now);
+            tracing::warn!(
+                topic,
+                total_dropped = dropped.count,
+                "dropped a message: {reason}"
+            );
+        }
+    }
+}
