@@ -3,7 +3,7 @@
 SHELL := /bin/bash
 ENV := source scripts/env.sh &&
 
-.PHONY: demo test setup build gen-msgs golden fmt lint help
+.PHONY: demo test setup build gen-msgs golden fmt lint help bench-sim expert-eval pictures
 
 help:
 	@echo "make demo      headless demo of what exists (see README)"
@@ -12,6 +12,9 @@ help:
 	@echo "make gen-msgs  regenerate Rust/Python types from the .msg files"
 	@echo "make golden    regenerate the golden CDR files from Cyclone DDS"
 	@echo "make fmt       format Rust and Python"
+	@echo "make bench-sim the simulator benchmark (bench/results/sim.json)"
+	@echo "make expert-eval  the scripted expert on 100 seeds x presets (docs/sim.md)"
+	@echo "make pictures  course overviews and onboard strips per preset (docs/img)"
 
 demo:
 	@scripts/demo.sh
@@ -37,3 +40,12 @@ fmt: setup
 lint: setup
 	@$(ENV) cargo fmt --all --check && ruff check . && ruff format --check . && \
 	  cargo clippy --workspace --all-targets --locked -- -D warnings
+
+bench-sim: setup
+	@$(ENV) python bench/bench_sim.py
+
+expert-eval: setup
+	@$(ENV) python bench/expert_eval.py
+
+pictures: setup
+	@$(ENV) python scripts/render_conditions.py

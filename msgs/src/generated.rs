@@ -1188,6 +1188,10 @@ pub mod visdyn_msgs {
         /// Gate centre minus drone position, world-frame axes, m.
         /// `.msg`: `geometry_msgs/Vector3 relative_position`
         pub relative_position: crate::geometry_msgs::Vector3,
+        /// Gate velocity minus drone velocity, world-frame axes, m/s (the gate is
+        /// static, so this is minus the drone's velocity).
+        /// `.msg`: `geometry_msgs/Vector3 relative_velocity`
+        pub relative_velocity: crate::geometry_msgs::Vector3,
         /// Gate yaw minus drone yaw, wrapped to [-pi, pi), rad.
         /// `.msg`: `float64 relative_yaw`
         pub relative_yaw: f64,
@@ -1210,6 +1214,7 @@ pub mod visdyn_msgs {
                 course_complete: false,
                 pose: Default::default(),
                 relative_position: Default::default(),
+                relative_velocity: Default::default(),
                 relative_yaw: 0.0,
                 distance: 0.0,
                 opening_width: 0.0,
@@ -1220,8 +1225,8 @@ pub mod visdyn_msgs {
 
     impl crate::RosMessage for Gate {
         const TYPE_NAME: &'static str = "visdyn_msgs/msg/Gate";
-        const MSG_TEXT: &'static str = "# The target gate: the next gate the drone must pass (privileged truth).\n# header.frame_id is the world frame (\"world\").\n\nstd_msgs/Header header\n\n# Index of this gate in the course (0-based) and the number of gates.\nuint32 gate_index\nuint32 gate_count\n\n# True once every gate has been passed; pose then holds the last gate.\nbool course_complete\n\n# Gate centre and orientation in the world frame. The gate's +x axis is the\n# direction of passage (the normal of its opening).\ngeometry_msgs/Pose pose\n\n# Gate centre minus drone position, world-frame axes, m.\ngeometry_msgs/Vector3 relative_position\n\n# Gate yaw minus drone yaw, wrapped to [-pi, pi), rad.\nfloat64 relative_yaw\n\n# Norm of relative_position, m.\nfloat64 distance\n\n# Size of the opening, m.\nfloat64 opening_width\nfloat64 opening_height\n";
-        const SCHEMA: &'static str = "# The target gate: the next gate the drone must pass (privileged truth).\n# header.frame_id is the world frame (\"world\").\n\nstd_msgs/Header header\n\n# Index of this gate in the course (0-based) and the number of gates.\nuint32 gate_index\nuint32 gate_count\n\n# True once every gate has been passed; pose then holds the last gate.\nbool course_complete\n\n# Gate centre and orientation in the world frame. The gate's +x axis is the\n# direction of passage (the normal of its opening).\ngeometry_msgs/Pose pose\n\n# Gate centre minus drone position, world-frame axes, m.\ngeometry_msgs/Vector3 relative_position\n\n# Gate yaw minus drone yaw, wrapped to [-pi, pi), rad.\nfloat64 relative_yaw\n\n# Norm of relative_position, m.\nfloat64 distance\n\n# Size of the opening, m.\nfloat64 opening_width\nfloat64 opening_height\n================================================================================\nMSG: std_msgs/msg/Header\n# Standard metadata for higher-level stamped data types.\n\n# Two-integer timestamp that is expressed as seconds and nanoseconds.\nbuiltin_interfaces/Time stamp\n\n# Transform frame with which this data is associated.\nstring frame_id\n================================================================================\nMSG: builtin_interfaces/msg/Time\n# Time indicates a specific point in time, relative to a clock's 0 point.\n\n# The seconds component, valid over all int32 values.\nint32 sec\n\n# The nanoseconds component, valid in the range [0, 1e9), to be added to the seconds component.\nuint32 nanosec\n================================================================================\nMSG: geometry_msgs/msg/Pose\n# A representation of pose in free space, composed of position and orientation.\n\nPoint position\nQuaternion orientation\n================================================================================\nMSG: geometry_msgs/msg/Point\n# This contains the position of a point in free space\nfloat64 x\nfloat64 y\nfloat64 z\n================================================================================\nMSG: geometry_msgs/msg/Quaternion\n# This represents an orientation in free space in quaternion form.\n\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n================================================================================\nMSG: geometry_msgs/msg/Vector3\n# This represents a vector in free space.\n\nfloat64 x\nfloat64 y\nfloat64 z\n";
+        const MSG_TEXT: &'static str = "# The target gate: the next gate the drone must pass (privileged truth).\n# header.frame_id is the world frame (\"world\").\n\nstd_msgs/Header header\n\n# Index of this gate in the course (0-based) and the number of gates.\nuint32 gate_index\nuint32 gate_count\n\n# True once every gate has been passed; pose then holds the last gate.\nbool course_complete\n\n# Gate centre and orientation in the world frame. The gate's +x axis is the\n# direction of passage (the normal of its opening).\ngeometry_msgs/Pose pose\n\n# Gate centre minus drone position, world-frame axes, m.\ngeometry_msgs/Vector3 relative_position\n\n# Gate velocity minus drone velocity, world-frame axes, m/s (the gate is\n# static, so this is minus the drone's velocity).\ngeometry_msgs/Vector3 relative_velocity\n\n# Gate yaw minus drone yaw, wrapped to [-pi, pi), rad.\nfloat64 relative_yaw\n\n# Norm of relative_position, m.\nfloat64 distance\n\n# Size of the opening, m.\nfloat64 opening_width\nfloat64 opening_height\n";
+        const SCHEMA: &'static str = "# The target gate: the next gate the drone must pass (privileged truth).\n# header.frame_id is the world frame (\"world\").\n\nstd_msgs/Header header\n\n# Index of this gate in the course (0-based) and the number of gates.\nuint32 gate_index\nuint32 gate_count\n\n# True once every gate has been passed; pose then holds the last gate.\nbool course_complete\n\n# Gate centre and orientation in the world frame. The gate's +x axis is the\n# direction of passage (the normal of its opening).\ngeometry_msgs/Pose pose\n\n# Gate centre minus drone position, world-frame axes, m.\ngeometry_msgs/Vector3 relative_position\n\n# Gate velocity minus drone velocity, world-frame axes, m/s (the gate is\n# static, so this is minus the drone's velocity).\ngeometry_msgs/Vector3 relative_velocity\n\n# Gate yaw minus drone yaw, wrapped to [-pi, pi), rad.\nfloat64 relative_yaw\n\n# Norm of relative_position, m.\nfloat64 distance\n\n# Size of the opening, m.\nfloat64 opening_width\nfloat64 opening_height\n================================================================================\nMSG: std_msgs/msg/Header\n# Standard metadata for higher-level stamped data types.\n\n# Two-integer timestamp that is expressed as seconds and nanoseconds.\nbuiltin_interfaces/Time stamp\n\n# Transform frame with which this data is associated.\nstring frame_id\n================================================================================\nMSG: builtin_interfaces/msg/Time\n# Time indicates a specific point in time, relative to a clock's 0 point.\n\n# The seconds component, valid over all int32 values.\nint32 sec\n\n# The nanoseconds component, valid in the range [0, 1e9), to be added to the seconds component.\nuint32 nanosec\n================================================================================\nMSG: geometry_msgs/msg/Pose\n# A representation of pose in free space, composed of position and orientation.\n\nPoint position\nQuaternion orientation\n================================================================================\nMSG: geometry_msgs/msg/Point\n# This contains the position of a point in free space\nfloat64 x\nfloat64 y\nfloat64 z\n================================================================================\nMSG: geometry_msgs/msg/Quaternion\n# This represents an orientation in free space in quaternion form.\n\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n================================================================================\nMSG: geometry_msgs/msg/Vector3\n# This represents a vector in free space.\n\nfloat64 x\nfloat64 y\nfloat64 z\n";
         const FIELDS: &'static [crate::FieldInfo] = &[
             crate::FieldInfo {
                 name: "header",
@@ -1248,6 +1253,10 @@ pub mod visdyn_msgs {
                 ros_type: "geometry_msgs/Vector3",
             },
             crate::FieldInfo {
+                name: "relative_velocity",
+                ros_type: "geometry_msgs/Vector3",
+            },
+            crate::FieldInfo {
                 name: "relative_yaw",
                 ros_type: "float64",
             },
@@ -1269,6 +1278,7 @@ pub mod visdyn_msgs {
             crate::RosMessage::validate(&self.header)?;
             crate::RosMessage::validate(&self.pose)?;
             crate::RosMessage::validate(&self.relative_position)?;
+            crate::RosMessage::validate(&self.relative_velocity)?;
             Ok(())
         }
     }

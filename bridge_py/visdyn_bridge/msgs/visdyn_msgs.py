@@ -64,6 +64,7 @@ class Gate(IdlStruct, typename="visdyn_msgs::msg::dds_::Gate_"):
     course_complete: bool = False
     pose: geometry_msgs.Pose = field(default_factory=geometry_msgs.Pose)
     relative_position: geometry_msgs.Vector3 = field(default_factory=geometry_msgs.Vector3)
+    relative_velocity: geometry_msgs.Vector3 = field(default_factory=geometry_msgs.Vector3)
     relative_yaw: types.float64 = 0.0
     distance: types.float64 = 0.0
     opening_width: types.float64 = 0.0

@@ -17,6 +17,10 @@ geometry_msgs/Pose pose
 # Gate centre minus drone position, world-frame axes, m.
 geometry_msgs/Vector3 relative_position
 
+# Gate velocity minus drone velocity, world-frame axes, m/s (the gate is
+# static, so this is minus the drone's velocity).
+geometry_msgs/Vector3 relative_velocity
+
 # Gate yaw minus drone yaw, wrapped to [-pi, pi), rad.
 float64 relative_yaw
 

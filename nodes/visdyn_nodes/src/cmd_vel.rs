@@ -16,7 +16,8 @@
 
 use visdyn_msgs::geometry_msgs::{Twist, TwistStamped, Vector3};
 
-/// Limits of the safety layer (ROS parameters of `cmd_vel_node`).
+/// Limits of the safety layer (ROS parameters of `cmd_vel_node`). The
+/// defaults mirror the simulated drone's own speed cap (3 m/s, docs/sim.md).
 #[derive(Debug, Clone, PartialEq)]
 pub struct CmdVelConfig {
     /// Largest horizontal speed commanded, m/s.
@@ -35,7 +36,7 @@ impl Default for CmdVelConfig {
     fn default() -> Self {
         Self {
             max_speed_mps: 3.0,
-            max_vertical_speed_mps: 1.5,
+            max_vertical_speed_mps: 3.0,
             max_accel_mps2: 15.0,
             target_timeout_secs: 0.1,
             rate_hz: 30.0,
@@ -149,9 +150,11 @@ impl CmdVelSafety {
         self.stats
     }
 
-    /// Takes a velocity target that arrived at `now_secs`. A non-finite one
-    /// is dropped (the previous target keeps ageing towards hover).
-    pub fn on_target(&mut self, msg: &TwistStamped, now_secs: f64) -> Result<(), TargetRejected> {
+    /// Takes a velocity target that arrived at `now_secs`; returns the time
+    /// it is valid for (its stamp, or `now_secs` when unstamped). A
+    /// non-finite one is dropped (the previous target keeps ageing towards
+    /// hover).
+    pub fn on_target(&mut self, msg: &TwistStamped, now_secs: f64) -> Result<f64, TargetRejected> {
         let v = [msg.twist.linear.x, msg.twist.linear.y, msg.twist.linear.z];
         if v.iter().any(|c| !c.is_finite()) {
             self.stats.rejected_non_finite += 1;
@@ -159,30 +162,54 @@ impl CmdVelSafety {
         }
         let stamp = visdyn_ros::clock::time_secs(&msg.header.stamp);
         let unstamped = msg.header.stamp.sec == 0 && msg.header.stamp.nanosec == 0;
+        let valid_at_secs = if unstamped { now_secs } else { stamp };
         self.target = Some(Target {
             velocity: v,
-            valid_at_secs: if unstamped { now_secs } else { stamp },
+            valid_at_secs,
         });
         self.stats.accepted += 1;
-        Ok(())
+        Ok(valid_at_secs)
     }
 
-    /// The command for `now_secs`, and why.
-    pub fn tick(&mut self, now_secs: f64) -> (Twist, CmdVelState) {
-        let (wanted, state) = match &self.target {
-            None => ([0.0; 3], CmdVelState::HoverNoTarget),
+    /// Starts over, as at power-up: no target, the drone at rest. Called for
+    /// a new episode, so every episode is commanded the same way whatever
+    /// came before.
+    pub fn reset(&mut self) {
+        self.target = None;
+        self.last_command = [0.0; 3];
+        self.last_tick_secs = None;
+    }
+
+    /// What [`CmdVelSafety::tick`] would do at `now_secs`, without doing it.
+    pub fn state_at(&self, now_secs: f64) -> CmdVelState {
+        match &self.target {
+            None => CmdVelState::HoverNoTarget,
             Some(t) if now_secs - t.valid_at_secs > self.config.target_timeout_secs => {
-                ([0.0; 3], CmdVelState::HoverStale)
+                CmdVelState::HoverStale
             }
-            Some(t) => (t.velocity, CmdVelState::Tracking),
+            Some(_) => CmdVelState::Tracking,
+        }
+    }
+
+    /// The command for `now_secs`, and why. Time going backwards (a new
+    /// simulation) starts the layer over. Every tick is a command sent: the
+    /// rate limit counts from the last one.
+    pub fn tick(&mut self, now_secs: f64) -> (Twist, CmdVelState) {
+        if self.last_tick_secs.is_some_and(|t| now_secs < t) {
+            self.reset();
+        }
+        let state = self.state_at(now_secs);
+        let wanted = match (&self.target, state) {
+            (Some(t), CmdVelState::Tracking) => t.velocity,
+            _ => [0.0; 3],
         };
         if state != CmdVelState::Tracking {
             self.stats.hover_ticks += 1;
         }
         let limited = self.clamp_speed(wanted);
         let dt = match self.last_tick_secs {
-            // Time may jump (a reset): never allow more than one period of change.
-            Some(prev) => (now_secs - prev).clamp(0.0, 1.0 / self.config.rate_hz),
+            // Never allow more than one period of change.
+            Some(prev) => (now_secs - prev).min(1.0 / self.config.rate_hz),
             None => 1.0 / self.config.rate_hz,
         };
         let command = self.limit_accel(limited, dt);
@@ -332,7 +359,7 @@ mod tests {
         let v = lin(&cmd);
         assert!((v[0].hypot(v[1]) - 3.0).abs() < 1e-12);
         assert!((v[1] / v[0] - 40.0 / 30.0).abs() < 1e-12);
-        assert_eq!(v[2], -1.5);
+        assert_eq!(v[2], -3.0);
         assert_eq!(s.stats().clamped, 1);
     }
 
@@ -369,6 +396,30 @@ mod tests {
     }
 
     #[test]
+    fn time_going_backwards_or_a_reset_starts_the_layer_over() {
+        let mut s = CmdVelSafety::new(CmdVelConfig {
+            max_accel_mps2: 3.0,
+            ..Default::default()
+        })
+        .unwrap();
+        for i in 0..40 {
+            let t = 100.0 + f64::from(i) / 30.0;
+            s.on_target(&target([2.0, 0.0, 0.0], t), t).unwrap();
+            s.tick(t);
+        }
+        // A new simulation starts at t = 0: the first command is as from rest.
+        s.on_target(&target([2.0, 0.0, 0.0], 0.0), 0.0).unwrap();
+        let (cmd, state) = s.tick(0.0);
+        assert_eq!(state, CmdVelState::HoverNoTarget, "the old target is gone");
+        assert_eq!(lin(&cmd), [0.0; 3]);
+        s.on_target(&target([2.0, 0.0, 0.0], 0.0), 0.0).unwrap();
+        s.reset();
+        s.on_target(&target([2.0, 0.0, 0.0], 0.0), 0.0).unwrap();
+        let (cmd, _) = s.tick(0.0);
+        assert!((cmd.linear.x - 0.1).abs() < 1e-12, "{}", cmd.linear.x);
+    }
+
+    #[test]
     fn invalid_limits_are_refused_naming_the_parameter() {
         let err = CmdVelSafety::new(CmdVelConfig {
             target_timeout_secs: 0.0,
@@ -398,7 +449,7 @@ mod tests {
                 let c = lin(&cmd);
                 prop_assert!(c.iter().all(|x| x.is_finite()));
                 prop_assert!(c[0].hypot(c[1]) <= 3.0 + 1e-9);
-                prop_assert!(c[2].abs() <= 1.5 + 1e-9);
+                prop_assert!(c[2].abs() <= 3.0 + 1e-9);
                 let step = ((c[0]-prev[0]).powi(2) + (c[1]-prev[1]).powi(2) + (c[2]-prev[2]).powi(2)).sqrt();
                 prop_assert!(step <= 15.0 / 30.0 + 1e-9);
                 prev = c;

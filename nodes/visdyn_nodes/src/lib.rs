@@ -4,3 +4,5 @@
 //! context, a node struct, the spinner and the streams.
 
 pub mod cmd_vel;
+pub mod expert;
+pub mod policy;

@@ -4,14 +4,15 @@
 //!
 //! Publishing: at once for every accepted target (no added latency), and on
 //! its own at `rate_hz` when no target came for a period. Under
-//! `use_sim_time` (lockstep) the node publishes on its own only to hover, so
-//! each simulator step sees exactly the command made for its frame.
+//! `use_sim_time` (lockstep) the node publishes on its own only to hover
+//! after a target went stale, so each simulator step sees exactly the
+//! command made for its frame.
 //!
 //! Parameters: `max_speed_mps`, `max_vertical_speed_mps`, `max_accel_mps2`,
 //! `target_timeout_secs`, `rate_hz`, `use_sim_time`.
 
 use anyhow::Result;
-use visdyn_msgs::{geometry_msgs, topics};
+use visdyn_msgs::{geometry_msgs, msg, topics};
 use visdyn_nodes::cmd_vel::{CmdVelConfig, CmdVelSafety, CmdVelState};
 use visdyn_ros::runtime::NodeRuntime;
 
@@ -40,6 +41,7 @@ fn main() -> Result<()> {
     let mut safety = CmdVelSafety::new(config)?;
     let period = 1.0 / safety.config().rate_hz;
     let targets = rt.subscription::<geometry_msgs::TwistStamped>(&topics::VELOCITY_TARGET)?;
+    let episodes = rt.subscription::<msg::EpisodeEvent>(&topics::EPISODE)?;
     let cmd_pub = rt.publisher::<geometry_msgs::Twist>(&topics::CMD_VEL)?;
     let sim = rt.clock.uses_sim_time();
     let mut last_publish: Option<f64> = None;
@@ -50,22 +52,38 @@ fn main() -> Result<()> {
             rt.idle(); // sim time: no /clock yet
             continue;
         };
-        let mut publish_now = false;
+        while let Some(e) = rt.take(&episodes, topics::EPISODE.name) {
+            if e.event == msg::EpisodeEvent::RESET {
+                safety.reset(); // a new episode starts from rest
+                last_publish = None;
+            }
+        }
+        // A target is commanded at the time it is for (its stamp), so the
+        // rate limit does not depend on whether /clock or the target arrived
+        // first: lockstep runs stay deterministic.
+        let mut publish_at: Option<f64> = None;
         while let Some(target) = rt.take(&targets, topics::VELOCITY_TARGET.name) {
             match safety.on_target(&target, now) {
-                Ok(()) => publish_now = true,
+                Ok(valid_at) => publish_at = Some(now.max(valid_at)),
                 Err(e) => tracing::warn!("{e}"),
             }
         }
         let due = last_publish.is_none_or(|t| now - t >= period || now < t);
-        if publish_now || due {
-            let (cmd, state) = safety.tick(now);
-            if publish_now || !sim || state != CmdVelState::Tracking {
-                if let Err(e) = cmd_pub.publish(cmd) {
-                    tracing::warn!("/cmd_vel publish failed: {e:?}");
-                }
-                last_publish = Some(now);
+        // Lockstep (sim time): the bridge advances one step per command, so
+        // the node speaks on its own only when a target it had went stale
+        // (a dead policy); before the first target the bridge's own timeout
+        // hovers.
+        let tick_at = match publish_at {
+            Some(t) => Some(t),
+            None if due && (!sim || safety.state_at(now) == CmdVelState::HoverStale) => Some(now),
+            None => None,
+        };
+        if let Some(t) = tick_at {
+            let (cmd, state) = safety.tick(t);
+            if let Err(e) = cmd_pub.publish(cmd) {
+                tracing::warn!("/cmd_vel publish failed: {e:?}");
             }
+            last_publish = Some(now);
             if last_state != Some(state) {
                 tracing::info!(?state, "command state");
                 last_state = Some(state);

@@ -1,0 +1,436 @@
+"""The simulator bridge node: runs the world and speaks ROS 2.
+
+Publishes `/clock`, `/camera/image_raw` (+ `/camera/camera_info`),
+`/visdyn/projectiles`, `/visdyn/target_gate`, `/odom`, `/visdyn/episode`;
+subscribes `/cmd_vel` (linear velocity, world frame, m/s).
+
+Modes:
+- `lockstep`: after publishing the state of control step k the world waits
+  for the next `/cmd_vel` (or `lockstep_timeout_s`, then hovers for that
+  step) and advances one step with it, so a run is deterministic and as fast
+  as the nodes allow;
+- `realtime`: the world advances at wall-clock speed, applying the latest
+  command (none yet: hover).
+
+Per control step the order is `/clock`, privileged truth and `/odom`, then
+the image: a node that acts on the image has everything of that step. The
+final state of an episode is published without an image (nothing acts on
+it), then the DONE event. A lockstep run is deterministic when it had no
+timeouts (the scoreboard counts them).
+
+    python -m visdyn_bridge.bridge_node --ros-args -p seed:=7 -p mode:=lockstep
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from visdyn_bridge import dds, topics
+from visdyn_bridge.msgs import (
+    builtin_interfaces,
+    geometry_msgs,
+    nav_msgs,
+    rosgraph_msgs,
+    sensor_msgs,
+    std_msgs,
+    visdyn_msgs,
+)
+from visdyn_bridge.rosargs import RosArgs, RosArgsError, typed
+
+EVENT_CODES = {
+    "gate_passed": visdyn_msgs.EpisodeEvent.GATE_PASSED,
+    "hit": visdyn_msgs.EpisodeEvent.HIT,
+    "crash": visdyn_msgs.EpisodeEvent.CRASH,
+    "done": visdyn_msgs.EpisodeEvent.DONE,
+}
+
+#: The node's parameters and their defaults (types are checked).
+DEFAULTS: dict[str, Any] = {
+    "mode": "lockstep",
+    "seed": 0,
+    "episodes": 1,
+    "condition": "nominal",
+    "lockstep_timeout_s": 1.0,
+    "camera_width": 64,
+    "camera_height": 64,
+    "gates": 5,
+    "max_projectiles": 3,
+    "time_limit_s": 20.0,
+    "fake_world": False,
+    "scoreboard_path": "",
+}
+
+
+class WorldLike(Protocol):
+    """What the bridge needs of a world (the PyBullet `World`, or `FakeWorld`)."""
+
+    dt_s: float
+    p_max: int
+
+    def reset(self, seed: int, condition: str | None = None) -> Any: ...
+    def step(self, action) -> Any: ...
+    def truth(self) -> Any: ...
+
+
+def stamp(secs: float) -> builtin_interfaces.Time:
+    whole = math.floor(secs)
+    nanos = int(round((secs - whole) * 1e9))
+    if nanos >= 1_000_000_000:
+        whole, nanos = whole + 1, nanos - 1_000_000_000
+    return builtin_interfaces.Time(sec=int(whole), nanosec=nanos)
+
+
+def _vec(v) -> geometry_msgs.Vector3:
+    return geometry_msgs.Vector3(float(v[0]), float(v[1]), float(v[2]))
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def image_msg(image: np.ndarray, t: builtin_interfaces.Time) -> sensor_msgs.Image:
+    h, w, _ = image.shape
+    return sensor_msgs.Image(
+        header=std_msgs.Header(stamp=t, frame_id="camera_link"),
+        height=h,
+        width=w,
+        encoding="rgb8",
+        is_bigendian=0,
+        step=w * 3,
+        data=np.ascontiguousarray(image, dtype=np.uint8).tobytes(),
+    )
+
+
+def camera_info_msg(width: int, height: int, fov_deg: float, t) -> sensor_msgs.CameraInfo:
+    """Pinhole intrinsics of the onboard camera (fov is vertical, square pixels)."""
+    fy = (height / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
+    fx = fy
+    cx, cy = width / 2.0, height / 2.0
+    return sensor_msgs.CameraInfo(
+        header=std_msgs.Header(stamp=t, frame_id="camera_link"),
+        height=height,
+        width=width,
+        distortion_model="plumb_bob",
+        d=[0.0] * 5,
+        k=[fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+        r=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p=[fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+    )
+
+
+def projectiles_msg(truth, p_max: int, t) -> visdyn_msgs.ProjectileArray:
+    dp, dv = truth.drone_position, truth.drone_velocity
+    items = []
+    for pr in truth.projectiles[:p_max]:
+        rel = [pr.position[i] - dp[i] for i in range(3)]
+        items.append(
+            visdyn_msgs.Projectile(
+                projectile_id=int(pr.projectile_id),
+                position=geometry_msgs.Point(*map(float, pr.position)),
+                velocity=_vec(pr.velocity),
+                relative_position=_vec(rel),
+                relative_velocity=_vec([pr.velocity[i] - dv[i] for i in range(3)]),
+                distance=math.sqrt(sum(x * x for x in rel)),
+                radius=float(pr.radius_m),
+            )
+        )
+    return visdyn_msgs.ProjectileArray(
+        header=std_msgs.Header(stamp=t, frame_id="world"), max_projectiles=p_max, projectiles=items
+    )
+
+
+def gate_msg(truth, t) -> visdyn_msgs.Gate:
+    g, dp = truth.gate, truth.drone_position
+    rel = [g.centre[i] - dp[i] for i in range(3)]
+    qx, qy, qz, qw = g.quaternion
+    return visdyn_msgs.Gate(
+        header=std_msgs.Header(stamp=t, frame_id="world"),
+        gate_index=int(truth.gate_index),
+        gate_count=int(truth.gate_count),
+        course_complete=bool(truth.course_complete),
+        pose=geometry_msgs.Pose(
+            position=geometry_msgs.Point(*map(float, g.centre)),
+            orientation=geometry_msgs.Quaternion(qx, qy, qz, qw),
+        ),
+        relative_position=_vec(rel),
+        relative_velocity=_vec([-x for x in truth.drone_velocity]),
+        relative_yaw=_wrap(g.yaw - truth.drone_yaw),
+        distance=math.sqrt(sum(x * x for x in rel)),
+        opening_width=float(g.width_m),
+        opening_height=float(g.height_m),
+    )
+
+
+def odom_msg(truth, quat, ang_vel, t) -> nav_msgs.Odometry:
+    return nav_msgs.Odometry(
+        header=std_msgs.Header(stamp=t, frame_id="world"),
+        child_frame_id="base_link",
+        pose=geometry_msgs.PoseWithCovariance(
+            pose=geometry_msgs.Pose(
+                position=geometry_msgs.Point(*map(float, truth.drone_position)),
+                orientation=geometry_msgs.Quaternion(*map(float, quat)),
+            )
+        ),
+        twist=geometry_msgs.TwistWithCovariance(
+            # Linear velocity in the world frame here (the truth the evaluator wants).
+            twist=geometry_msgs.Twist(linear=_vec(truth.drone_velocity), angular=_vec(ang_vel))
+        ),
+    )
+
+
+@dataclass
+class EpisodeRecord:
+    seed: int
+    condition: str
+    outcome: str | None = None
+    gates_passed: int = 0
+    gate_count: int = 0
+    hits: int = 0
+    time_s: float = 0.0
+    mean_time_between_gates_s: float | None = None
+    steps: int = 0
+    lockstep_timeouts: int = 0
+    trajectory: list[tuple[float, float, float]] = field(default_factory=list)
+    commands: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+class BridgeNode:
+    """The bridge: one world, one ROS node."""
+
+    def __init__(self, world: WorldLike, node: dds.RosNode, args: RosArgs, params: dict[str, Any]):
+        self.world, self.node, self.args, self.params = world, node, args, params
+        w = lambda spec: node.create_writer(spec, args.remap(spec.name))  # noqa: E731
+        self.pub_clock = w(topics.CLOCK)
+        self.pub_image = w(topics.CAMERA_IMAGE)
+        self.pub_info = w(topics.CAMERA_INFO)
+        self.pub_projectiles = w(topics.PROJECTILES)
+        self.pub_gate = w(topics.TARGET_GATE)
+        self.pub_odom = w(topics.ODOM)
+        self.pub_episode = w(topics.EPISODE)
+        self.sub_cmd = node.create_reader(topics.CMD_VEL, args.remap(topics.CMD_VEL.name))
+        self.clock_offset_s = 0.0  # /clock stays monotonic across episodes
+        self.last_cmd = (0.0, 0.0, 0.0)
+        self.rejected_cmds = 0
+
+    # -- publishing
+
+    def _now(self) -> float:
+        return self.clock_offset_s + float(self.world.truth().time_s)
+
+    def publish_step(self, obs, record: EpisodeRecord, image: bool = True) -> None:
+        truth = self.world.truth()
+        t = stamp(self.clock_offset_s + float(truth.time_s))
+        self.pub_clock.write(rosgraph_msgs.Clock(clock=t))
+        self.pub_projectiles.write(projectiles_msg(truth, self.world.p_max, t))
+        self.pub_gate.write(gate_msg(truth, t))
+        quat = getattr(
+            self.world,
+            "quat",
+            (0.0, 0.0, math.sin(truth.drone_yaw / 2), math.cos(truth.drone_yaw / 2)),
+        )
+        self.pub_odom.write(
+            odom_msg(truth, quat, getattr(self.world, "ang_vel", (0.0, 0.0, 0.0)), t)
+        )
+        h, wd, _ = obs.image.shape
+        self.pub_info.write(camera_info_msg(wd, h, self.params.get("fov_deg", 60.0), t))
+        if image:
+            self.pub_image.write(image_msg(obs.image, t))
+        record.trajectory.append(tuple(float(x) for x in truth.drone_position))
+
+    def publish_event(
+        self,
+        code: int,
+        record: EpisodeRecord,
+        index: int,
+        step: int,
+        gate: int,
+        outcome: str = "",
+        detail: str = "",
+    ) -> None:
+        self.pub_episode.write(
+            visdyn_msgs.EpisodeEvent(
+                header=std_msgs.Header(stamp=stamp(self._now()), frame_id="world"),
+                event=code,
+                episode_seed=record.seed,
+                episode_index=index,
+                step=step,
+                gate_index=gate,
+                gates_passed=record.gates_passed,
+                hits=record.hits,
+                condition=record.condition,
+                outcome=outcome,
+                detail=detail,
+            )
+        )
+
+    # -- commands
+
+    def _take_commands(self) -> bool:
+        """Takes /cmd_vel samples; True when a valid one arrived."""
+        got = False
+        for c in self.sub_cmd.take(N=64):
+            v = (c.linear.x, c.linear.y, c.linear.z)
+            if not all(math.isfinite(x) for x in v):
+                self.rejected_cmds += 1  # never into the physics
+                continue
+            self.last_cmd = v
+            got = True
+        return got
+
+    def _wait_for_command(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self._take_commands():
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.0002)
+
+    # -- the run
+
+    def run_episode(self, index: int, seed: int) -> EpisodeRecord:
+        condition = self.params["condition"]
+        obs = self.world.reset(seed, condition)
+        record = EpisodeRecord(
+            seed=seed, condition=condition, gate_count=self.world.truth().gate_count
+        )
+        self.last_cmd = (0.0, 0.0, 0.0)
+        self._take_commands()  # drop commands made for the previous episode
+        self.last_cmd = (0.0, 0.0, 0.0)
+        self.publish_event(visdyn_msgs.EpisodeEvent.RESET, record, index, 0, 0)
+        self.publish_step(obs, record)
+        lockstep = self.params["mode"] == "lockstep"
+        timeout = float(self.params["lockstep_timeout_s"])
+        next_wall = time.monotonic()
+        dt = float(self.world.dt_s)
+        while True:
+            if lockstep:
+                if not self._wait_for_command(timeout):
+                    record.lockstep_timeouts += 1
+                    self.last_cmd = (0.0, 0.0, 0.0)  # no command for this step: hover
+            else:
+                next_wall += dt
+                delay = next_wall - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                self._take_commands()
+            record.commands.append(tuple(float(x) for x in self.last_cmd))
+            res = self.world.step(np.asarray(self.last_cmd, dtype=np.float32))
+            info = res.info
+            record.steps = int(info["step"])
+            record.gates_passed = int(info["gates_passed"])
+            record.hits = int(info["hits"])
+            for ev in res.events:
+                if ev in EVENT_CODES and ev != "done":
+                    self.publish_event(
+                        EVENT_CODES[ev],
+                        record,
+                        index,
+                        record.steps,
+                        int(info["gate_index"]),
+                        detail=ev,
+                    )
+            over = res.terminated or res.truncated
+            # No image for the final state: nothing must act on it, so no
+            # stray command can reach the next episode's first step.
+            self.publish_step(res.observation, record, image=not over)
+            if over:
+                ep = info.get("episode", {})
+                record.outcome = ep.get("outcome") or ("timeout" if res.truncated else "done")
+                record.time_s = float(ep.get("time_s", info["time_s"]))
+                record.mean_time_between_gates_s = ep.get("mean_time_between_gates_s")
+                self.publish_event(
+                    visdyn_msgs.EpisodeEvent.DONE,
+                    record,
+                    index,
+                    record.steps,
+                    int(info["gate_index"]),
+                    outcome=record.outcome,
+                )
+                self.clock_offset_s = self._now() + dt
+                return record
+
+    def run(self) -> list[EpisodeRecord]:
+        seed0 = int(self.params["seed"])
+        return [self.run_episode(i, seed0 + i) for i in range(int(self.params["episodes"]))]
+
+
+def scoreboard(records: list[EpisodeRecord]) -> str:
+    lines = ["episode  seed  condition   outcome        gates   hits  time_s  s/gate  timeouts"]
+    for i, r in enumerate(records):
+        tbg = f"{r.mean_time_between_gates_s:6.2f}" if r.mean_time_between_gates_s else "     -"
+        lines.append(
+            f"{i:7d}  {r.seed:4d}  {r.condition:10s}  {str(r.outcome):13s}  "
+            f"{r.gates_passed}/{r.gate_count:<3d}  {r.hits:4d}  {r.time_s:6.2f}  {tbg}  "
+            f"{r.lockstep_timeouts:8d}"
+        )
+    ok = sum(r.outcome == "success" for r in records)
+    gates = sum(r.gates_passed for r in records)
+    total = sum(r.gate_count for r in records)
+    lines.append(
+        f"success {ok}/{len(records)}, gates {gates}/{total}, hits {sum(r.hits for r in records)}"
+    )
+    return "\n".join(lines)
+
+
+def make_world(params: dict[str, Any]) -> WorldLike:
+    if params["fake_world"]:
+        from visdyn_bridge.fake_world import FakeWorld
+
+        return FakeWorld(
+            width=params["camera_width"],
+            height=params["camera_height"],
+            p_max=params["max_projectiles"],
+        )
+    from visdyn_bridge.sim.config import CameraConfig, CourseConfig, ProjectileConfig, SimConfig
+    from visdyn_bridge.sim.world import World
+
+    cfg = SimConfig(
+        time_limit_s=params["time_limit_s"],
+        camera=CameraConfig(width=params["camera_width"], height=params["camera_height"]),
+        course=CourseConfig(num_gates=params["gates"]),
+        projectiles=ProjectileConfig(max_in_flight=params["max_projectiles"]),
+    )
+    return World(cfg)
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        _, ros = RosArgs.split(sys.argv[1:] if argv is None else argv)
+        name = ros.node_name or "visdyn_bridge"
+        ns = ros.namespace or "/"
+        ros.resolve_params(f"{ns.rstrip('/')}/{name}")
+        ros.check_known(name, set(DEFAULTS))
+        params = {k: typed(ros.params, k, v) for k, v in DEFAULTS.items()}
+        if params["mode"] not in ("lockstep", "realtime"):
+            raise RosArgsError(
+                f"parameter mode: expected lockstep or realtime, got {params['mode']!r}"
+            )
+    except RosArgsError as e:
+        print(f"visdyn_bridge: {e}", file=sys.stderr)
+        return 2
+    world = make_world(params)
+    node = dds.RosNode(name, namespace=ns)
+    bridge = BridgeNode(world, node, ros, params)
+    try:
+        records = bridge.run()
+    except KeyboardInterrupt:
+        records = []
+    finally:
+        node.close()
+    print(scoreboard(records))
+    if params["scoreboard_path"]:
+        with open(params["scoreboard_path"], "w") as f:
+            json.dump([r.__dict__ for r in records], f)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

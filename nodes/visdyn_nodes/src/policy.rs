@@ -1,0 +1,392 @@
+//! The policy node's logic: one velocity target per camera frame, from the
+//! image, the privileged truth (or the dynamics estimate) of that frame and
+//! the previous action, through a [`Policy`].
+//!
+//! Inputs of one control step arrive on different topics, so in any order:
+//! the node holds the newest image and acts once the privileged truth with
+//! the same stamp is in (the bridge publishes it first; a truth that stays
+//! missing for `match_timeout_secs` makes it act on the newest it has). The
+//! target carries the image's stamp, so the safety layer ages it from the
+//! moment the frame was taken.
+
+use visdyn_msgs::{geometry_msgs, msg, sensor_msgs, std_msgs};
+
+use crate::expert::{Expert, ExpertConfig, GateView, ProjectileView, Situation};
+
+/// What a policy sees at one control step.
+#[derive(Debug, Clone, Copy)]
+pub struct PolicyInput<'a> {
+    /// The camera frame.
+    pub image: &'a sensor_msgs::Image,
+    /// Privileged truth: projectiles.
+    pub projectiles: Option<&'a msg::ProjectileArray>,
+    /// Privileged truth: the target gate.
+    pub gate: Option<&'a msg::Gate>,
+    /// The dynamics module's estimate, when one runs.
+    pub dynamics: Option<&'a msg::DynamicsEstimate>,
+    /// The previous velocity target, m/s (world frame).
+    pub prev_action: [f64; 3],
+}
+
+/// Why a policy could not act.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PolicyError {
+    /// An input this policy needs is missing.
+    #[error("policy {policy} needs {input}, which has not arrived")]
+    MissingInput {
+        /// The policy.
+        policy: &'static str,
+        /// The input.
+        input: &'static str,
+    },
+    /// The policy produced a non-finite action (never published).
+    #[error("policy {policy} produced a non-finite action {action:?}")]
+    NonFinite {
+        /// The policy.
+        policy: &'static str,
+        /// The action.
+        action: [f64; 3],
+    },
+}
+
+/// A velocity policy: the learned transformer policy and the scripted expert
+/// implement it.
+pub trait Policy {
+    /// A short name for logs and results.
+    fn name(&self) -> &'static str;
+    /// The velocity target (world frame, m/s).
+    fn act(&mut self, input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError>;
+}
+
+/// The scripted expert as a policy (privileged truth in, no image needed).
+pub struct ExpertPolicy {
+    expert: Expert,
+}
+
+impl ExpertPolicy {
+    /// The expert with its default constants.
+    pub fn new(cfg: ExpertConfig) -> Self {
+        Self {
+            expert: Expert::new(cfg),
+        }
+    }
+}
+
+fn v3(v: &geometry_msgs::Vector3) -> [f64; 3] {
+    [v.x, v.y, v.z]
+}
+
+/// The expert's view of the world from the privileged topics: the drone's
+/// position is the gate centre minus the relative position; its velocity is
+/// minus the gate's relative velocity (the gate is static).
+pub fn situation(gate: &msg::Gate, projectiles: &msg::ProjectileArray) -> Situation {
+    let q = &gate.pose.orientation;
+    let yaw = (2.0 * (q.w * q.z + q.x * q.y)).atan2(1.0 - 2.0 * (q.y * q.y + q.z * q.z));
+    let c = &gate.pose.position;
+    let rel = v3(&gate.relative_position);
+    let drone_position = [c.x - rel[0], c.y - rel[1], c.z - rel[2]];
+    let rv = v3(&gate.relative_velocity);
+    Situation {
+        drone_position,
+        drone_velocity: [-rv[0], -rv[1], -rv[2]],
+        gate: GateView {
+            centre: [c.x, c.y, c.z],
+            yaw,
+            width_m: gate.opening_width,
+            height_m: gate.opening_height,
+        },
+        projectiles: projectiles
+            .projectiles
+            .iter()
+            .map(|p| ProjectileView {
+                position: [p.position.x, p.position.y, p.position.z],
+                velocity: v3(&p.velocity),
+                radius_m: p.radius,
+            })
+            .collect(),
+    }
+}
+
+impl Policy for ExpertPolicy {
+    fn name(&self) -> &'static str {
+        "scripted_expert"
+    }
+
+    fn act(&mut self, input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError> {
+        let missing = |input| PolicyError::MissingInput {
+            policy: "scripted_expert",
+            input,
+        };
+        let gate = input.gate.ok_or(missing("/visdyn/target_gate"))?;
+        let projectiles = input.projectiles.ok_or(missing("/visdyn/projectiles"))?;
+        if gate.course_complete {
+            return Ok([0.0; 3]); // all gates passed: hover
+        }
+        Ok(self.expert.act(&situation(gate, projectiles)))
+    }
+}
+
+/// The policy node's state.
+pub struct PolicyNode<P: Policy> {
+    policy: P,
+    match_timeout_secs: f64,
+    image: Option<(sensor_msgs::Image, f64)>,
+    projectiles: Option<msg::ProjectileArray>,
+    gate: Option<msg::Gate>,
+    dynamics: Option<msg::DynamicsEstimate>,
+    prev_action: [f64; 3],
+    /// Targets published.
+    pub published: u64,
+    /// Frames for which the policy failed (logged, nothing published).
+    pub failures: u64,
+    /// Frames acted on without their own truth (it did not come in time).
+    pub truth_timeouts: u64,
+}
+
+fn stamp_secs(h: &std_msgs::Header) -> f64 {
+    f64::from(h.stamp.sec) + f64::from(h.stamp.nanosec) * 1e-9
+}
+
+impl<P: Policy> PolicyNode<P> {
+    /// A node around `policy`.
+    pub fn new(policy: P, match_timeout_secs: f64) -> Self {
+        Self {
+            policy,
+            match_timeout_secs,
+            image: None,
+            projectiles: None,
+            gate: None,
+            dynamics: None,
+            prev_action: [0.0; 3],
+            published: 0,
+            failures: 0,
+            truth_timeouts: 0,
+        }
+    }
+
+    /// The policy's name.
+    pub fn policy_name(&self) -> &'static str {
+        self.policy.name()
+    }
+
+    /// A new camera frame (replaces one not yet acted on); `arrived_secs`
+    /// is wall time, as is `poll`'s (waiting is about messages in transit).
+    pub fn on_image(&mut self, img: sensor_msgs::Image, arrived_secs: f64) {
+        self.image = Some((img, arrived_secs));
+    }
+
+    /// New privileged truth: projectiles.
+    pub fn on_projectiles(&mut self, p: msg::ProjectileArray) {
+        self.projectiles = Some(p);
+    }
+
+    /// New privileged truth: the target gate.
+    pub fn on_gate(&mut self, g: msg::Gate) {
+        self.gate = Some(g);
+    }
+
+    /// A new dynamics estimate.
+    pub fn on_dynamics(&mut self, d: msg::DynamicsEstimate) {
+        self.dynamics = Some(d);
+    }
+
+    /// Forgets the previous action and everything heard (a new episode).
+    pub fn reset(&mut self) {
+        self.prev_action = [0.0; 3];
+        self.image = None;
+        self.projectiles = None;
+        self.gate = None;
+        self.dynamics = None;
+    }
+
+    /// The bridge stamps a step's truth and image alike: a match is equality.
+    fn truth_matches(&self, frame_secs: f64) -> bool {
+        let same = |h: Option<&std_msgs::Header>| {
+            h.is_some_and(|h| (stamp_secs(h) - frame_secs).abs() < 1e-6)
+        };
+        same(self.gate.as_ref().map(|g| &g.header))
+            && same(self.projectiles.as_ref().map(|p| &p.header))
+    }
+
+    /// The velocity target for the pending frame, when it is time to act.
+    pub fn poll(
+        &mut self,
+        now_secs: f64,
+    ) -> Option<Result<geometry_msgs::TwistStamped, PolicyError>> {
+        let (img, arrived) = self.image.as_ref()?;
+        let frame = stamp_secs(&img.header);
+        if !self.truth_matches(frame) && now_secs - arrived < self.match_timeout_secs {
+            return None; // wait for this frame's truth
+        }
+        if !self.truth_matches(frame) {
+            self.truth_timeouts += 1;
+            tracing::warn!(
+                frame_secs = frame,
+                "acting without this frame's privileged truth"
+            );
+        }
+        let (img, _) = self.image.take()?;
+        let input = PolicyInput {
+            image: &img,
+            projectiles: self.projectiles.as_ref(),
+            gate: self.gate.as_ref(),
+            dynamics: self.dynamics.as_ref(),
+            prev_action: self.prev_action,
+        };
+        let action = match self.policy.act(&input) {
+            Ok(a) if a.iter().all(|x| x.is_finite()) => a,
+            Ok(a) => {
+                self.failures += 1;
+                return Some(Err(PolicyError::NonFinite {
+                    policy: self.policy.name(),
+                    action: a,
+                }));
+            }
+            Err(e) => {
+                self.failures += 1;
+                return Some(Err(e));
+            }
+        };
+        self.prev_action = action;
+        self.published += 1;
+        Some(Ok(geometry_msgs::TwistStamped {
+            header: std_msgs::Header {
+                stamp: img.header.stamp.clone(),
+                frame_id: "world".into(),
+            },
+            twist: geometry_msgs::Twist {
+                linear: geometry_msgs::Vector3 {
+                    x: action[0],
+                    y: action[1],
+                    z: action[2],
+                },
+                angular: Default::default(),
+            },
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use visdyn_msgs::builtin_interfaces::Time;
+
+    fn header(sec: i32) -> std_msgs::Header {
+        std_msgs::Header {
+            stamp: Time { sec, nanosec: 0 },
+            frame_id: "world".into(),
+        }
+    }
+
+    fn gate(sec: i32) -> msg::Gate {
+        let mut g = msg::Gate {
+            header: header(sec),
+            gate_count: 1,
+            opening_width: 0.8,
+            opening_height: 0.8,
+            ..Default::default()
+        };
+        g.pose.position = geometry_msgs::Point {
+            x: 3.0,
+            y: 0.0,
+            z: 1.0,
+        };
+        g.relative_position = geometry_msgs::Vector3 {
+            x: 3.0,
+            y: 0.0,
+            z: 0.0,
+        };
+        g
+    }
+
+    fn image(sec: i32) -> sensor_msgs::Image {
+        sensor_msgs::Image {
+            header: header(sec),
+            height: 1,
+            width: 1,
+            encoding: "rgb8".into(),
+            step: 3,
+            data: vec![0; 3],
+            ..Default::default()
+        }
+    }
+
+    fn arr(sec: i32) -> msg::ProjectileArray {
+        msg::ProjectileArray {
+            header: header(sec),
+            max_projectiles: 3,
+            projectiles: vec![],
+        }
+    }
+
+    #[test]
+    fn the_situation_is_rebuilt_from_the_privileged_topics() {
+        let mut g = gate(0);
+        g.relative_velocity = geometry_msgs::Vector3 {
+            x: -1.0,
+            y: 0.5,
+            z: 0.0,
+        };
+        let s = situation(&g, &arr(0));
+        assert_eq!(s.drone_position, [0.0, 0.0, 1.0]);
+        assert_eq!(s.drone_velocity, [1.0, -0.5, -0.0]);
+        assert!(s.gate.yaw.abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_node_waits_for_the_frames_truth_then_acts_once_with_the_image_stamp() {
+        let mut n = PolicyNode::new(ExpertPolicy::new(ExpertConfig::default()), 0.5);
+        n.on_gate(gate(4));
+        n.on_projectiles(arr(4));
+        n.on_image(image(5), 100.0);
+        assert!(n.poll(100.1).is_none(), "truth of frame 5 not in yet");
+        n.on_gate(gate(5));
+        n.on_projectiles(arr(5));
+        let t = n.poll(100.2).unwrap().unwrap();
+        assert_eq!(t.header.stamp.sec, 5);
+        assert!(t.twist.linear.x > 2.0);
+        assert!(n.poll(100.3).is_none(), "one target per frame");
+    }
+
+    #[test]
+    fn truth_from_another_time_does_not_match_and_a_reset_forgets_it() {
+        let mut n = PolicyNode::new(ExpertPolicy::new(ExpertConfig::default()), 0.5);
+        n.on_gate(gate(8));
+        n.on_projectiles(arr(8));
+        n.on_image(image(0), 0.0); // a new simulation: its time starts again
+        assert!(n.poll(0.1).is_none(), "newer truth is not this frame's");
+        n.reset();
+        assert!(n.poll(1.0).is_none(), "the pending frame is gone too");
+    }
+
+    #[test]
+    fn a_missing_truth_is_an_error_after_the_match_timeout_not_a_hang() {
+        let mut n = PolicyNode::new(ExpertPolicy::new(ExpertConfig::default()), 0.05);
+        n.on_image(image(1), 10.0);
+        assert!(n.poll(10.0).is_none());
+        let err = n.poll(10.1).unwrap().unwrap_err();
+        assert!(matches!(err, PolicyError::MissingInput { .. }), "{err}");
+        assert_eq!(n.failures, 1);
+    }
+
+    struct NanPolicy;
+    impl Policy for NanPolicy {
+        fn name(&self) -> &'static str {
+            "nan"
+        }
+        fn act(&mut self, _: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError> {
+            Ok([f64::NAN, 0.0, 0.0])
+        }
+    }
+
+    #[test]
+    fn a_non_finite_action_is_never_published() {
+        let mut n = PolicyNode::new(NanPolicy, 0.0);
+        n.on_image(image(1), 0.0);
+        assert!(matches!(
+            n.poll(1.0),
+            Some(Err(PolicyError::NonFinite { .. }))
+        ));
+        assert_eq!(n.published, 0);
+    }
+}
