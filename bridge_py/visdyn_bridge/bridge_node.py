@@ -12,6 +12,10 @@ Modes:
 - `realtime`: the world advances at wall-clock speed, applying the latest
   command (none yet: hover).
 
+The bridge is the clock of the graph in both modes: it publishes `/clock`
+(sim time, monotonic across episodes) and stamps everything with it, so the
+other nodes run with `use_sim_time:=true`, as with any ROS 2 simulator.
+
 Per control step the order is `/clock`, privileged truth and `/odom`, then
 the image: a node that acts on the image has everything of that step. The
 final state of an episode is published without an image (nothing acts on

@@ -46,6 +46,7 @@ fn main() -> Result<()> {
     let sim = rt.clock.uses_sim_time();
     let mut last_publish: Option<f64> = None;
     let mut last_state = None;
+    let mut warned_time_base = false;
 
     while rt.running() {
         let Some(now) = rt.now_secs() else {
@@ -64,7 +65,18 @@ fn main() -> Result<()> {
         let mut publish_at: Option<f64> = None;
         while let Some(target) = rt.take(&targets, topics::VELOCITY_TARGET.name) {
             match safety.on_target(&target, now) {
-                Ok(valid_at) => publish_at = Some(now.max(valid_at)),
+                Ok(valid_at) => {
+                    if !sim && (now - valid_at).abs() > 3600.0 && !warned_time_base {
+                        warned_time_base = true;
+                        tracing::warn!(
+                            stamp_secs = valid_at,
+                            now_secs = now,
+                            "targets are stamped in another time base (they look stale): \
+                             run with use_sim_time:=true when a simulator publishes /clock"
+                        );
+                    }
+                    publish_at = Some(now.max(valid_at));
+                }
                 Err(e) => tracing::warn!("{e}"),
             }
         }
