@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# `make demo`: the most complete headless run of what exists today.
-# Today that is the ROS 2 wire check: a Rust ros2-client node and a Python
-# Cyclone DDS node exchange camera images and velocity commands on loopback
-# and find each other in the ROS graph. The demo flight with the shipped
-# policy, its scoreboard and its recorded bag come with later issues
-# (world, graph, models, bags); this script says what it ran.
+# `make demo`: the most complete headless run of what exists today: the ROS 2
+# graph flies a seeded course in the PyBullet world, in lockstep, with the
+# scripted expert as the policy (the learned vision-only policy, the
+# recorded bag and the video come with later issues), and prints the
+# scoreboard. Everything stays on loopback, in a network namespace of its own
+# where possible.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -13,10 +13,21 @@ scripts/setup.sh
 source scripts/env.sh
 echo "==> building the Rust nodes"
 cargo build --workspace --bins --locked --quiet
-echo "==> demo: ROS 2 wire check (Rust ros2-client <-> Python Cyclone DDS, loopback only)"
-scripts/isolated.sh python -m visdyn_bridge.wire_check \
-  --probe "$CARGO_TARGET_DIR/debug/visdyn_wire_probe" --domain "${ROS_DOMAIN_ID:-42}"
-echo
-echo "demo: ran the ROS 2 wire check. Not yet built: the simulated flight, the"
-echo "policy, the scoreboard and the recorded bag (open issues: world, graph,"
-echo "models, bags, training, experiment)."
+exec scripts/isolated.sh bash -c '
+  set -euo pipefail
+  export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-42}
+  bin="$CARGO_TARGET_DIR/debug"
+  logs=$(mktemp -d)
+  "$bin/cmd_vel_node" --ros-args -p use_sim_time:=true 2>"$logs/cmd_vel_node.log" &
+  cmd=$!
+  "$bin/policy_node" --ros-args -p use_sim_time:=true 2>"$logs/policy_node.log" &
+  pol=$!
+  trap "kill $cmd $pol 2>/dev/null; wait $cmd $pol 2>/dev/null || true" EXIT
+  seed=${VISDYN_DEMO_SEED:-3}
+  echo "==> demo: bridge_node (PyBullet, lockstep, seed $seed) + policy_node (scripted expert) + cmd_vel_node"
+  python -m visdyn_bridge.bridge_node --ros-args -p seed:=$seed -p episodes:=${VISDYN_DEMO_EPISODES:-2} \
+    -p lockstep_timeout_s:=2.0 -p scoreboard_path:="$logs/scoreboard.json"
+  echo
+  echo "demo: flew the ROS 2 graph with the scripted expert (node logs: $logs)."
+  echo "Not built yet: the learned vision-only policy, the recorded bag and the video."
+'
