@@ -1,0 +1,96 @@
+"""What `ros2 node list` / `ros2 topic list -t` would show on a ROS 2 host:
+every node of the graph under its ROS name (ros_discovery_info) and every
+topic under its ROS 2 DDS name and type (DDS builtin topics), as
+`cyclonedds ls` reports them."""
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+from cyclonedds.builtin import (
+    BuiltinDataReader,
+    BuiltinTopicDcpsPublication,
+    BuiltinTopicDcpsSubscription,
+)
+
+from visdyn_bridge import dds, topics
+
+
+def test_every_node_and_topic_is_visible_under_its_ros2_name_and_type(rust_bin, domain_id):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
+    sim = ["--ros-args", "-p", "use_sim_time:=true"]
+    procs = [
+        subprocess.Popen(
+            args, env=env, stdout=subprocess.DEVNULL, stderr=tempfile.TemporaryFile(), text=True
+        )
+        for args in (
+            [
+                sys.executable,
+                "-m",
+                "visdyn_bridge.bridge_node",
+                "--ros-args",
+                "-p",
+                "fake_world:=true",
+                "-p",
+                "mode:=realtime",
+                "-p",
+                "time_limit_s:=60.0",
+            ],
+            [str(rust_bin("cmd_vel_node")), *sim],
+            [str(rust_bin("policy_node")), *sim],
+        )
+    ]
+    node = dds.RosNode("graph_inspector", domain_id=domain_id)
+    pubs = BuiltinDataReader(node.participant, BuiltinTopicDcpsPublication)
+    subs = BuiltinDataReader(node.participant, BuiltinTopicDcpsSubscription)
+    writers: set[tuple[str, str]] = set()
+    readers: set[tuple[str, str]] = set()
+    nodes: set[str] = set()
+    try:
+        deadline = time.monotonic() + 15
+        want = {"/visdyn_bridge", "/cmd_vel_node", "/policy_node"}
+        while time.monotonic() < deadline:
+            writers |= {(s.topic_name, s.type_name) for s in pubs.take(N=500)}
+            readers |= {(s.topic_name, s.type_name) for s in subs.take(N=500)}
+            nodes |= node.discovered_nodes()
+            if want <= nodes and len(writers) >= 10:
+                break
+            time.sleep(0.1)
+        time.sleep(0.5)
+        writers |= {(s.topic_name, s.type_name) for s in pubs.take(N=500)}
+        readers |= {(s.topic_name, s.type_name) for s in subs.take(N=500)}
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=10)
+        node.close()
+    assert want <= nodes, nodes
+
+    def dds_type(t):
+        pkg, _, name = t.type_name.split("/")
+        return f"{pkg}::msg::dds_::{name}_"
+
+    published = {
+        topics.CLOCK,
+        topics.CAMERA_IMAGE,
+        topics.CAMERA_INFO,
+        topics.PROJECTILES,
+        topics.TARGET_GATE,
+        topics.ODOM,
+        topics.EPISODE,
+        topics.VELOCITY_TARGET,
+        topics.CMD_VEL,
+    }
+    for t in published:
+        assert (t.dds_name, dds_type(t)) in writers, f"no writer of {t.name} [{t.type_name}]"
+    for t in (topics.CMD_VEL, topics.VELOCITY_TARGET, topics.CAMERA_IMAGE, topics.TARGET_GATE):
+        assert (t.dds_name, dds_type(t)) in readers, f"no reader of {t.name} [{t.type_name}]"
+    # No endpoint of ours speaks a type other than its topic's.
+    ours = {t.dds_name: dds_type(t) for t in topics.ALL}
+    wrong = {(n, ty) for n, ty in writers | readers if n in ours and ty != ours[n]}
+    # ros2-client's spinner subscribes /clock as builtin_interfaces/Time (a
+    # known defect, see ros2-wire.md); everything else must match.
+    assert wrong <= {("rt/clock", "builtin_interfaces::msg::dds_::Time_")}, wrong
