@@ -3,7 +3,7 @@
 SHELL := /bin/bash
 ENV := source scripts/env.sh &&
 
-.PHONY: demo test setup build gen-msgs golden fmt lint help bench-sim expert-eval pictures
+.PHONY: demo test setup build gen-msgs golden fmt lint help bench-sim bench-inference expert-eval pictures
 
 help:
 	@echo "make demo      headless demo of what exists (see README)"
@@ -13,6 +13,7 @@ help:
 	@echo "make golden    regenerate the golden CDR files from Cyclone DDS"
 	@echo "make fmt       format Rust and Python"
 	@echo "make bench-sim the simulator benchmark (bench/results/sim.json)"
+	@echo "make bench-inference  policy + dynamics and DINOv2 in Rust vs PyTorch (bench/results/inference.json)"
 	@echo "make expert-eval  the scripted expert on 100 seeds x presets (docs/sim.md)"
 	@echo "make pictures  course overviews and onboard strips per preset (docs/img)"
 
@@ -49,3 +50,6 @@ expert-eval: setup
 
 pictures: setup
 	@$(ENV) python scripts/render_conditions.py
+
+bench-inference: setup
+	@$(ENV) python bench/bench_inference.py
