@@ -40,9 +40,13 @@ def test_every_node_and_topic_is_visible_under_its_ros2_name_and_type(rust_bin, 
             ],
             [str(rust_bin("cmd_vel_node")), *sim],
             [str(rust_bin("policy_node")), *sim],
+            [str(rust_bin("dynamics_node")), *sim],
         )
     ]
     node = dds.RosNode("graph_inspector", domain_id=domain_id)
+    estimates = node.create_reader(topics.DYNAMICS)
+    gates = node.create_reader(topics.TARGET_GATE)
+    got_estimates, got_gates = [], {}
     pubs = BuiltinDataReader(node.participant, BuiltinTopicDcpsPublication)
     subs = BuiltinDataReader(node.participant, BuiltinTopicDcpsSubscription)
     writers: set[tuple[str, str]] = set()
@@ -50,12 +54,16 @@ def test_every_node_and_topic_is_visible_under_its_ros2_name_and_type(rust_bin, 
     nodes: set[str] = set()
     try:
         deadline = time.monotonic() + 15
-        want = {"/visdyn_bridge", "/cmd_vel_node", "/policy_node"}
+        want = {"/visdyn_bridge", "/cmd_vel_node", "/policy_node", "/dynamics_node"}
         while time.monotonic() < deadline:
+            got_estimates += estimates.take(N=100)
+            got_gates |= {
+                (g.header.stamp.sec, g.header.stamp.nanosec): g for g in gates.take(N=100)
+            }
             writers |= {(s.topic_name, s.type_name) for s in pubs.take(N=500)}
             readers |= {(s.topic_name, s.type_name) for s in subs.take(N=500)}
             nodes |= node.discovered_nodes()
-            if want <= nodes and len(writers) >= 10:
+            if want <= nodes and len(writers) >= 10 and len(got_estimates) > 5:
                 break
             time.sleep(0.1)
         time.sleep(0.5)
@@ -94,3 +102,17 @@ def test_every_node_and_topic_is_visible_under_its_ros2_name_and_type(rust_bin, 
     # ros2-client's spinner subscribes /clock as builtin_interfaces/Time (a
     # known defect, see ros2-wire.md); everything else must match.
     assert wrong <= {("rt/clock", "builtin_interfaces::msg::dds_::Time_")}, wrong
+
+    # The pass-through estimate of a frame is that frame's truth, row for row.
+    matched = 0
+    for est in got_estimates:
+        g = got_gates.get((est.header.stamp.sec, est.header.stamp.nanosec))
+        if g is None:
+            continue
+        assert est.model_id == "passthrough" and est.token_dim == 9 and est.token_count == 4
+        gate_row = est.tokens[27:36]
+        rel = (g.relative_position.x, g.relative_position.y, g.relative_position.z)
+        assert all(abs(a - b) < 1e-5 for a, b in zip(gate_row[:3], rel, strict=True))
+        assert abs(gate_row[6] - g.distance) < 1e-5
+        matched += 1
+    assert matched > 0, f"{len(got_estimates)} estimates, none matched a gate message"

@@ -4,5 +4,6 @@
 //! context, a node struct, the spinner and the streams.
 
 pub mod cmd_vel;
+pub mod dynamics;
 pub mod expert;
 pub mod policy;

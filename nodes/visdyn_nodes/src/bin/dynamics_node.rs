@@ -1,0 +1,82 @@
+//! `dynamics_node`: keeps the last N (image, action) pairs and publishes
+//! `/visdyn/dynamics` for every frame through a dynamics model.
+//!
+//! Parameters: `model` (`passthrough`: copies the frame's privileged truth,
+//! for graph tests; the learned module comes with training), `window_length`
+//! (N, default 4), `max_projectiles` (P_max, default 3),
+//! `match_timeout_secs` (wall time a frame waits for its truth, default
+//! 0.25 s), `use_sim_time`.
+
+use anyhow::{bail, Result};
+use visdyn_msgs::{geometry_msgs, msg, sensor_msgs, topics};
+use visdyn_nodes::dynamics::{DynamicsNode, PrivilegedPassthrough};
+use visdyn_ros::runtime::NodeRuntime;
+
+const PARAMS: &[&str] = &[
+    "model",
+    "window_length",
+    "max_projectiles",
+    "match_timeout_secs",
+];
+
+fn main() -> Result<()> {
+    let mut rt = NodeRuntime::start("dynamics_node", PARAMS)?;
+    let model: String = rt.args.param("model", "passthrough".to_string())?;
+    if model != "passthrough" {
+        bail!("parameter model: {model:?} is not available (available: passthrough)");
+    }
+    let window = rt.args.param("window_length", 4u64)? as usize;
+    let p_max = rt.args.param("max_projectiles", 3u64)? as usize;
+    let timeout: f64 = rt.args.param("match_timeout_secs", 0.25)?;
+    let mut node = DynamicsNode::new(
+        PrivilegedPassthrough {
+            max_projectiles: p_max,
+        },
+        window,
+        timeout,
+    );
+    let images = rt.subscription::<sensor_msgs::Image>(&topics::CAMERA_IMAGE)?;
+    let targets = rt.subscription::<geometry_msgs::TwistStamped>(&topics::VELOCITY_TARGET)?;
+    let projectiles = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;
+    let gates = rt.subscription::<msg::Gate>(&topics::TARGET_GATE)?;
+    let episodes = rt.subscription::<msg::EpisodeEvent>(&topics::EPISODE)?;
+    let out = rt.publisher::<msg::DynamicsEstimate>(&topics::DYNAMICS)?;
+    let wall = std::time::Instant::now();
+
+    while rt.running() {
+        if rt.now_secs().is_none() {
+            rt.idle();
+            continue;
+        }
+        let now = wall.elapsed().as_secs_f64();
+        while let Some(e) = rt.take(&episodes, topics::EPISODE.name) {
+            if e.event == msg::EpisodeEvent::RESET {
+                node.reset();
+            }
+        }
+        while let Some(t) = rt.take(&targets, topics::VELOCITY_TARGET.name) {
+            node.on_action(&t);
+        }
+        while let Some(p) = rt.take(&projectiles, topics::PROJECTILES.name) {
+            node.on_projectiles(p);
+        }
+        while let Some(g) = rt.take(&gates, topics::TARGET_GATE.name) {
+            node.on_gate(g);
+        }
+        while let Some(img) = rt.take(&images, topics::CAMERA_IMAGE.name) {
+            node.on_image(img, now);
+        }
+        match node.poll(now) {
+            Some(Ok(est)) => {
+                if let Err(e) = out.publish(est) {
+                    tracing::warn!("/visdyn/dynamics publish failed: {e:?}");
+                }
+            }
+            Some(Err(e)) => tracing::warn!("{e}"),
+            None => rt.idle(),
+        }
+    }
+    tracing::info!(published = node.published, "dynamics node done");
+    rt.stop();
+    Ok(())
+}

@@ -1,0 +1,388 @@
+//! The dynamics node's logic: keep the last N (image, action) pairs and
+//! publish an estimate of the privileged tokens for every frame through a
+//! [`DynamicsModel`].
+//!
+//! The learned module (visdyn-models) predicts the MLP-encoded tokens from
+//! the window alone. Until it is wired in, [`PrivilegedPassthrough`] is the
+//! model: it is *not* an estimate, it copies the privileged truth of the
+//! frame into the message (raw features, not MLP-encoded; `model_id`
+//! "passthrough"), so the graph can be tested end to end.
+//!
+//! Token layout (rows of [`ROW_FEATURES`], as the simulator's privileged
+//! vector, docs/sim.md): rows 0..P_max are the projectiles, nearest first
+//! (relative position 3, relative velocity 3, distance, 0, 0), row P_max the
+//! target gate (relative position 3, relative velocity 3, distance, cos yaw,
+//! sin yaw); absent projectiles are zero rows with presence 0.
+
+use std::collections::VecDeque;
+
+use visdyn_msgs::{geometry_msgs, msg, sensor_msgs, std_msgs};
+
+/// Features per token row (the simulator's `TOKEN_WIDTH`).
+pub const ROW_FEATURES: usize = 9;
+
+/// One (observation, action) pair of the window.
+#[derive(Debug, Clone)]
+pub struct Pair {
+    /// The camera frame.
+    pub image: sensor_msgs::Image,
+    /// The velocity target acted on just before this frame, m/s.
+    pub action: [f64; 3],
+}
+
+/// What a model gets for one frame.
+#[derive(Debug, Clone, Copy)]
+pub struct DynamicsInput<'a> {
+    /// The last pairs, oldest first; the newest is this frame.
+    pub window: &'a VecDeque<Pair>,
+    /// This frame's privileged truth, when the model may use it.
+    pub truth: Option<(&'a msg::ProjectileArray, &'a msg::Gate)>,
+}
+
+/// A model's output: `rows` tokens of `dim` values, and per-token presence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Estimate {
+    /// Row-major (rows, dim).
+    pub tokens: Vec<f32>,
+    /// Presence probability per row.
+    pub presence: Vec<f32>,
+    /// Values per row.
+    pub dim: usize,
+}
+
+/// Why a model could not estimate.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DynamicsError {
+    /// The model needs the frame's truth and it is missing.
+    #[error("model {model} needs the privileged truth of the frame")]
+    MissingTruth {
+        /// The model.
+        model: &'static str,
+    },
+    /// The model produced non-finite values (never published).
+    #[error("model {model} produced a non-finite token")]
+    NonFinite {
+        /// The model.
+        model: &'static str,
+    },
+}
+
+/// A dynamics model.
+pub trait DynamicsModel {
+    /// `model_id` in the published message.
+    fn id(&self) -> &'static str;
+    /// Whether it reads the frame's privileged truth (the pass-through does).
+    fn needs_truth(&self) -> bool;
+    /// The estimate for the newest frame of the window.
+    fn estimate(&mut self, input: &DynamicsInput<'_>) -> Result<Estimate, DynamicsError>;
+}
+
+/// Copies the frame's privileged truth (see the module docs). For graph
+/// tests only: it makes the vision-only path runnable, it estimates nothing.
+pub struct PrivilegedPassthrough {
+    /// P_max: projectile rows.
+    pub max_projectiles: usize,
+}
+
+fn row(
+    rel: &geometry_msgs::Vector3,
+    vel: &geometry_msgs::Vector3,
+    dist: f64,
+    extra: [f64; 2],
+) -> [f32; ROW_FEATURES] {
+    [
+        rel.x, rel.y, rel.z, vel.x, vel.y, vel.z, dist, extra[0], extra[1],
+    ]
+    .map(|v| v as f32)
+}
+
+impl DynamicsModel for PrivilegedPassthrough {
+    fn id(&self) -> &'static str {
+        "passthrough"
+    }
+
+    fn needs_truth(&self) -> bool {
+        true
+    }
+
+    fn estimate(&mut self, input: &DynamicsInput<'_>) -> Result<Estimate, DynamicsError> {
+        let (projectiles, gate) = input.truth.ok_or(DynamicsError::MissingTruth {
+            model: "passthrough",
+        })?;
+        let p_max = self.max_projectiles;
+        let mut tokens = Vec::with_capacity((p_max + 1) * ROW_FEATURES);
+        let mut presence = Vec::with_capacity(p_max + 1);
+        for i in 0..p_max {
+            match projectiles.projectiles.get(i) {
+                Some(p) => {
+                    tokens.extend(row(
+                        &p.relative_position,
+                        &p.relative_velocity,
+                        p.distance,
+                        [0.0, 0.0],
+                    ));
+                    presence.push(1.0);
+                }
+                None => {
+                    tokens.extend([0.0f32; ROW_FEATURES]);
+                    presence.push(0.0);
+                }
+            }
+        }
+        let q = &gate.pose.orientation;
+        let yaw = (2.0 * (q.w * q.z + q.x * q.y)).atan2(1.0 - 2.0 * (q.y * q.y + q.z * q.z));
+        tokens.extend(row(
+            &gate.relative_position,
+            &gate.relative_velocity,
+            gate.distance,
+            [yaw.cos(), yaw.sin()],
+        ));
+        presence.push(1.0);
+        Ok(Estimate {
+            tokens,
+            presence,
+            dim: ROW_FEATURES,
+        })
+    }
+}
+
+fn stamp_secs(h: &std_msgs::Header) -> f64 {
+    f64::from(h.stamp.sec) + f64::from(h.stamp.nanosec) * 1e-9
+}
+
+/// The dynamics node's state.
+pub struct DynamicsNode<M: DynamicsModel> {
+    model: M,
+    window_len: usize,
+    match_timeout_secs: f64,
+    window: VecDeque<Pair>,
+    pending: Option<(f64, f64)>, // (frame stamp, wall arrival)
+    last_action: [f64; 3],
+    projectiles: Option<msg::ProjectileArray>,
+    gate: Option<msg::Gate>,
+    /// Estimates published.
+    pub published: u64,
+}
+
+impl<M: DynamicsModel> DynamicsNode<M> {
+    /// A node keeping the last `window_len` pairs.
+    pub fn new(model: M, window_len: usize, match_timeout_secs: f64) -> Self {
+        Self {
+            model,
+            window_len: window_len.max(1),
+            match_timeout_secs,
+            window: VecDeque::new(),
+            pending: None,
+            last_action: [0.0; 3],
+            projectiles: None,
+            gate: None,
+            published: 0,
+        }
+    }
+
+    /// The pairs held (oldest first).
+    pub fn window(&self) -> &VecDeque<Pair> {
+        &self.window
+    }
+
+    /// A new episode: the window starts empty.
+    pub fn reset(&mut self) {
+        self.window.clear();
+        self.pending = None;
+        self.last_action = [0.0; 3];
+        self.projectiles = None;
+        self.gate = None;
+    }
+
+    /// The policy's latest velocity target (the action of the next pair).
+    pub fn on_action(&mut self, t: &geometry_msgs::TwistStamped) {
+        let a = [t.twist.linear.x, t.twist.linear.y, t.twist.linear.z];
+        if a.iter().all(|x| x.is_finite()) {
+            self.last_action = a;
+        }
+    }
+
+    /// A camera frame: it joins the window with the latest action.
+    pub fn on_image(&mut self, image: sensor_msgs::Image, arrived_wall_secs: f64) {
+        let stamp = stamp_secs(&image.header);
+        self.window.push_back(Pair {
+            image,
+            action: self.last_action,
+        });
+        while self.window.len() > self.window_len {
+            self.window.pop_front();
+        }
+        self.pending = Some((stamp, arrived_wall_secs));
+    }
+
+    /// Privileged truth: projectiles.
+    pub fn on_projectiles(&mut self, p: msg::ProjectileArray) {
+        self.projectiles = Some(p);
+    }
+
+    /// Privileged truth: the target gate.
+    pub fn on_gate(&mut self, g: msg::Gate) {
+        self.gate = Some(g);
+    }
+
+    /// The estimate for the pending frame, when it is time.
+    pub fn poll(
+        &mut self,
+        now_wall_secs: f64,
+    ) -> Option<Result<msg::DynamicsEstimate, DynamicsError>> {
+        let (frame, arrived) = self.pending?;
+        let same = |h: &std_msgs::Header| (stamp_secs(h) - frame).abs() < 1e-6;
+        let truth = match (&self.projectiles, &self.gate) {
+            (Some(p), Some(g)) if same(&p.header) && same(&g.header) => Some((p, g)),
+            _ => None,
+        };
+        if self.model.needs_truth()
+            && truth.is_none()
+            && now_wall_secs - arrived < self.match_timeout_secs
+        {
+            return None;
+        }
+        self.pending = None;
+        let header = self.window.back()?.image.header.clone();
+        let started = std::time::Instant::now();
+        let input = DynamicsInput {
+            window: &self.window,
+            truth,
+        };
+        let est = match self.model.estimate(&input) {
+            Ok(e) if e.tokens.iter().all(|v| v.is_finite()) => e,
+            Ok(_) => {
+                return Some(Err(DynamicsError::NonFinite {
+                    model: self.model.id(),
+                }))
+            }
+            Err(e) => return Some(Err(e)),
+        };
+        self.published += 1;
+        Some(Ok(msg::DynamicsEstimate {
+            header,
+            window_length: self.window.len() as u32,
+            token_count: est.presence.len() as u32,
+            token_dim: est.dim as u32,
+            tokens: est.tokens,
+            token_presence: est.presence,
+            inference_ms: (started.elapsed().as_secs_f64() * 1e3) as f32,
+            model_id: self.model.id().to_string(),
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use visdyn_msgs::{builtin_interfaces::Time, RosMessage};
+
+    fn header(sec: i32) -> std_msgs::Header {
+        std_msgs::Header {
+            stamp: Time { sec, nanosec: 0 },
+            frame_id: "world".into(),
+        }
+    }
+
+    fn image(sec: i32) -> sensor_msgs::Image {
+        sensor_msgs::Image {
+            header: header(sec),
+            height: 1,
+            width: 1,
+            encoding: "rgb8".into(),
+            step: 3,
+            data: vec![1, 2, 3],
+            ..Default::default()
+        }
+    }
+
+    fn truth(sec: i32) -> (msg::ProjectileArray, msg::Gate) {
+        let p = msg::Projectile {
+            relative_position: geometry_msgs::Vector3 {
+                x: 1.0,
+                y: 2.0,
+                z: 3.0,
+            },
+            relative_velocity: geometry_msgs::Vector3 {
+                x: -4.0,
+                y: 0.0,
+                z: 0.5,
+            },
+            distance: 14f64.sqrt(),
+            ..Default::default()
+        };
+        let arr = msg::ProjectileArray {
+            header: header(sec),
+            max_projectiles: 3,
+            projectiles: vec![p],
+        };
+        let mut g = msg::Gate {
+            header: header(sec),
+            distance: 3.0,
+            ..Default::default()
+        };
+        g.relative_position.x = 3.0;
+        (arr, g)
+    }
+
+    #[test]
+    fn the_window_keeps_the_last_n_pairs_with_the_action_before_each_frame() {
+        let mut n = DynamicsNode::new(PrivilegedPassthrough { max_projectiles: 3 }, 2, 0.1);
+        for (sec, vx) in [(1, 0.5), (2, 1.0), (3, 1.5)] {
+            let mut t = geometry_msgs::TwistStamped::default();
+            t.twist.linear.x = vx;
+            n.on_action(&t);
+            n.on_image(image(sec), 0.0);
+        }
+        let w: Vec<_> = n
+            .window()
+            .iter()
+            .map(|p| (p.image.header.stamp.sec, p.action[0]))
+            .collect();
+        assert_eq!(w, [(2, 1.0), (3, 1.5)]);
+        n.reset();
+        assert!(n.window().is_empty());
+    }
+
+    #[test]
+    fn the_passthrough_publishes_the_frames_truth_as_padded_rows() {
+        let mut n = DynamicsNode::new(PrivilegedPassthrough { max_projectiles: 3 }, 4, 0.1);
+        n.on_image(image(5), 0.0);
+        assert!(n.poll(0.0).is_none(), "waits for the frame's truth");
+        let (arr, gate) = truth(5);
+        n.on_projectiles(arr);
+        n.on_gate(gate);
+        let est = n.poll(0.01).unwrap().unwrap();
+        est.validate().unwrap();
+        assert_eq!(
+            (est.token_count, est.token_dim, est.window_length),
+            (4, 9, 1)
+        );
+        assert_eq!(est.model_id, "passthrough");
+        assert_eq!(
+            &est.tokens[..7],
+            &[1.0, 2.0, 3.0, -4.0, 0.0, 0.5, 14f32.sqrt()]
+        );
+        assert_eq!(est.token_presence, [1.0, 0.0, 0.0, 1.0]);
+        assert!(
+            est.tokens[9..27].iter().all(|v| *v == 0.0),
+            "absent projectiles are zero rows"
+        );
+        assert_eq!(
+            &est.tokens[27..36],
+            &[3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 1.0, 0.0]
+        );
+        assert_eq!(est.header.stamp.sec, 5);
+    }
+
+    #[test]
+    fn without_truth_the_passthrough_reports_an_error_after_the_timeout() {
+        let mut n = DynamicsNode::new(PrivilegedPassthrough { max_projectiles: 3 }, 4, 0.1);
+        n.on_image(image(1), 0.0);
+        assert!(n.poll(0.05).is_none());
+        assert!(matches!(
+            n.poll(0.2),
+            Some(Err(DynamicsError::MissingTruth { .. }))
+        ));
+    }
+}
