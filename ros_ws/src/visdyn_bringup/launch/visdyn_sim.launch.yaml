@@ -1,0 +1,57 @@
+# The visdyn graph in simulation: the bridge (PyBullet world) and the Rust
+# nodes. `ros2 launch visdyn_bringup visdyn_sim.launch.yaml seed:=3` on a
+# ROS 2 host; `python -m visdyn_bridge.launch` runs the same file here.
+# The bridge is the clock: every other node runs with use_sim_time.
+launch:
+- arg: {name: seed, default: "0"}
+- arg: {name: episodes, default: "1"}
+- arg: {name: mode, default: "lockstep"}
+- arg: {name: fake_world, default: "false"}
+- arg: {name: condition, default: "nominal"}
+- arg: {name: scoreboard_path, default: ""}
+
+- node:
+    pkg: visdyn_nodes
+    exec: cmd_vel_node
+    name: cmd_vel_node
+    respawn: "true"
+    respawn_delay: 0.5
+    param:
+    - {from: "$(find-pkg-share visdyn_bringup)/config/visdyn.params.yaml"}
+    - {name: use_sim_time, value: true}
+
+- node:
+    pkg: visdyn_nodes
+    exec: dynamics_node
+    name: dynamics_node
+    respawn: "true"
+    respawn_delay: 0.5
+    param:
+    - {from: "$(find-pkg-share visdyn_bringup)/config/visdyn.params.yaml"}
+    - {name: use_sim_time, value: true}
+
+- node:
+    pkg: visdyn_nodes
+    exec: policy_node
+    name: policy_node
+    respawn: "true"
+    respawn_delay: 0.5
+    param:
+    - {from: "$(find-pkg-share visdyn_bringup)/config/visdyn.params.yaml"}
+    - {name: use_sim_time, value: true}
+
+# When the bridge ends (its episodes are flown), the whole graph ends.
+- node:
+    pkg: visdyn_bridge
+    exec: bridge_node
+    name: visdyn_bridge
+    on_exit: shutdown
+    output: screen
+    param:
+    - {name: seed, value: "$(var seed)"}
+    - {name: episodes, value: "$(var episodes)"}
+    - {name: mode, value: "$(var mode)"}
+    - {name: fake_world, value: "$(var fake_world)"}
+    - {name: condition, value: "$(var condition)"}
+    - {name: scoreboard_path, value: "$(var scoreboard_path)"}
+    - {name: lockstep_timeout_s, value: 2.0}
