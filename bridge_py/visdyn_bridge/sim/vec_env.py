@@ -20,6 +20,7 @@ rest); ``close()`` stops the workers (joined, then terminated if stuck).
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import traceback
 from typing import Any
 
@@ -69,6 +70,16 @@ def _views(buffers: dict[str, Any], shapes: dict[str, tuple], dtypes: dict[str, 
     return {k: np.frombuffer(buffers[k], dtype=dtypes[k]).reshape((n, *shapes[k])) for k in buffers}
 
 
+def _pin(index: int, n: int) -> None:
+    """One core per worker when there are cores enough: the scheduler then
+    never migrates a worker mid-step or stacks two on one core."""
+    if not hasattr(os, "sched_getaffinity"):
+        return
+    cpus = sorted(os.sched_getaffinity(0))
+    if n <= len(cpus):
+        os.sched_setaffinity(0, {cpus[index]})
+
+
 def _worker(
     index: int,
     conn,
@@ -84,6 +95,7 @@ def _worker(
     from .world import ActionClampWarning
 
     warnings.simplefilter("ignore", ActionClampWarning)  # counted in the episode stats
+    _pin(index, n)
     env = None
     try:
         env = VisdynEnv(SimConfig.from_dict(config_dict))
