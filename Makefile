@@ -3,7 +3,7 @@
 SHELL := /bin/bash
 ENV := source scripts/env.sh &&
 
-.PHONY: demo test setup build gen-msgs golden fmt lint help bench-sim bench-inference expert-eval pictures
+.PHONY: demo test setup build gen-msgs golden fmt lint help bench-sim bench-inference bench-latency expert-eval pictures
 
 help:
 	@echo "make demo      headless demo of what exists (see README)"
@@ -14,6 +14,7 @@ help:
 	@echo "make fmt       format Rust and Python"
 	@echo "make bench-sim the simulator benchmark (bench/results/sim.json)"
 	@echo "make bench-inference  policy + dynamics and DINOv2 in Rust vs PyTorch (bench/results/inference.json)"
+	@echo "make bench-latency  camera publish -> /cmd_vel through the graph, 60 s real time (bench/results/latency.json)"
 	@echo "make expert-eval  the scripted expert on 100 seeds x presets (docs/sim.md)"
 	@echo "make pictures  course overviews and onboard strips per preset (docs/img)"
 
@@ -53,3 +54,6 @@ pictures: setup
 
 bench-inference: setup
 	@$(ENV) python bench/bench_inference.py
+
+bench-latency: setup
+	@$(ENV) scripts/isolated.sh python bench/bench_latency.py

@@ -69,6 +69,7 @@ DEFAULTS: dict[str, Any] = {
     "time_limit_s": 20.0,
     "fake_world": False,
     "scoreboard_path": "",
+    "latency_path": "",
 }
 
 
@@ -189,6 +190,37 @@ def odom_msg(truth, quat, ang_vel, t) -> nav_msgs.Odometry:
     )
 
 
+class LatencyProbe:
+    """Image publication -> first /cmd_vel arrival, wall clock, per frame."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self._lock = threading.Lock()
+        self._pending: float | None = None
+        self.samples_s: list[float] = []
+        self.frames = 0
+        self.answered = 0
+
+    def published(self) -> None:
+        with self._lock:
+            self.frames += 1
+            self._pending = time.perf_counter()
+
+    def arrived(self) -> None:
+        now = time.perf_counter()
+        with self._lock:
+            if self._pending is not None:
+                self.samples_s.append(now - self._pending)
+                self.answered += 1
+                self._pending = None
+
+    @property
+    def dropped(self) -> int:
+        """Frames that no command answered before the next frame."""
+        return self.frames - self.answered
+
+
 @dataclass
 class EpisodeRecord:
     seed: int
@@ -219,6 +251,14 @@ class BridgeNode:
         self.pub_odom = w(topics.ODOM)
         self.pub_episode = w(topics.EPISODE)
         self.sub_cmd = node.create_reader(topics.CMD_VEL, args.remap(topics.CMD_VEL.name))
+        # Latency: wall time of each image publication, and of the first
+        # /cmd_vel that arrives after it (stamped by a listener in Cyclone's
+        # receive thread, so the bridge's own loop does not add to it).
+        self.latency = LatencyProbe()
+        from cyclonedds.core import Listener
+
+        self._cmd_listener = Listener(on_data_available=lambda _r: self.latency.arrived())
+        self.sub_cmd.set_listener(self._cmd_listener)
         self.clock_offset_s = 0.0  # /clock stays monotonic across episodes
         self.last_cmd = (0.0, 0.0, 0.0)
         self.rejected_cmds = 0
@@ -245,7 +285,9 @@ class BridgeNode:
         h, wd, _ = obs.image.shape
         self.pub_info.write(camera_info_msg(wd, h, self.params.get("fov_deg", 60.0), t))
         if image:
-            self.pub_image.write(image_msg(obs.image, t))
+            msg = image_msg(obs.image, t)
+            self.latency.published()
+            self.pub_image.write(msg)
         record.trajectory.append(tuple(float(x) for x in truth.drone_position))
 
     def publish_event(
@@ -433,6 +475,10 @@ def main(argv: list[str] | None = None) -> int:
     if params["scoreboard_path"]:
         with open(params["scoreboard_path"], "w") as f:
             json.dump([r.__dict__ for r in records], f)
+    if params["latency_path"]:
+        with open(params["latency_path"], "w") as f:
+            lat = bridge.latency
+            json.dump({"samples_s": lat.samples_s, "frames": lat.frames, "dropped": lat.dropped}, f)
     return 0
 
 

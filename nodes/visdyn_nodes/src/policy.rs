@@ -58,6 +58,30 @@ pub trait Policy {
     fn act(&mut self, input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError>;
 }
 
+impl Policy for Box<dyn Policy> {
+    fn name(&self) -> &'static str {
+        self.as_ref().name()
+    }
+
+    fn act(&mut self, input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError> {
+        self.as_mut().act(input)
+    }
+}
+
+/// Hover: always zero velocity. The null policy: a baseline, and what the
+/// latency benchmark runs to measure the graph without model time.
+pub struct HoverPolicy;
+
+impl Policy for HoverPolicy {
+    fn name(&self) -> &'static str {
+        "hover"
+    }
+
+    fn act(&mut self, _input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError> {
+        Ok([0.0; 3])
+    }
+}
+
 /// The scripted expert as a policy (privileged truth in, no image needed).
 pub struct ExpertPolicy {
     expert: Expert,
@@ -129,6 +153,8 @@ impl Policy for ExpertPolicy {
 /// The policy node's state.
 pub struct PolicyNode<P: Policy> {
     policy: P,
+    /// Time spent in `Policy::act` per frame, s (for the latency benchmark).
+    pub act_secs: Vec<f64>,
     match_timeout_secs: f64,
     image: Option<(sensor_msgs::Image, f64)>,
     projectiles: Option<msg::ProjectileArray>,
@@ -152,6 +178,7 @@ impl<P: Policy> PolicyNode<P> {
     pub fn new(policy: P, match_timeout_secs: f64) -> Self {
         Self {
             policy,
+            act_secs: Vec::new(),
             match_timeout_secs,
             image: None,
             projectiles: None,
@@ -233,7 +260,10 @@ impl<P: Policy> PolicyNode<P> {
             dynamics: self.dynamics.as_ref(),
             prev_action: self.prev_action,
         };
-        let action = match self.policy.act(&input) {
+        let started = std::time::Instant::now();
+        let result = self.policy.act(&input);
+        self.act_secs.push(started.elapsed().as_secs_f64());
+        let action = match result {
             Ok(a) if a.iter().all(|x| x.is_finite()) => a,
             Ok(a) => {
                 self.failures += 1;

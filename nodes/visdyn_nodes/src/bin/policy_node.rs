@@ -2,14 +2,14 @@
 //! `/visdyn/velocity_target`, from the image, the privileged truth (or the
 //! dynamics estimate) and the previous action, through a policy.
 //!
-//! Parameters: `policy` (`scripted_expert`; the learned policies come with
-//! the models), `match_timeout_secs` (how long a frame waits for its truth,
+//! Parameters: `policy` (`scripted_expert`, or `hover`, the null policy;
+//! the learned policies come with training), `match_timeout_secs` (how long a frame waits for its truth,
 //! wall time, default 0.25 s), `use_sim_time`.
 
 use anyhow::{bail, Result};
 use visdyn_msgs::{geometry_msgs, msg, sensor_msgs, topics};
 use visdyn_nodes::expert::ExpertConfig;
-use visdyn_nodes::policy::{ExpertPolicy, PolicyNode};
+use visdyn_nodes::policy::{ExpertPolicy, HoverPolicy, Policy, PolicyNode};
 use visdyn_ros::runtime::NodeRuntime;
 
 const PARAMS: &[&str] = &["policy", "match_timeout_secs"];
@@ -18,10 +18,14 @@ fn main() -> Result<()> {
     let mut rt = NodeRuntime::start("policy_node", PARAMS)?;
     let policy_name: String = rt.args.param("policy", "scripted_expert".to_string())?;
     let match_timeout: f64 = rt.args.param("match_timeout_secs", 0.25)?;
-    if policy_name != "scripted_expert" {
-        bail!("parameter policy: {policy_name:?} is not available (available: scripted_expert)");
-    }
-    let mut node = PolicyNode::new(ExpertPolicy::new(ExpertConfig::default()), match_timeout);
+    let policy: Box<dyn Policy> = match policy_name.as_str() {
+        "scripted_expert" => Box::new(ExpertPolicy::new(ExpertConfig::default())),
+        "hover" => Box::new(HoverPolicy),
+        other => bail!(
+            "parameter policy: {other:?} is not available (available: scripted_expert, hover)"
+        ),
+    };
+    let mut node = PolicyNode::new(policy, match_timeout);
     let images = rt.subscription::<sensor_msgs::Image>(&topics::CAMERA_IMAGE)?;
     let projectiles = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;
     let gates = rt.subscription::<msg::Gate>(&topics::TARGET_GATE)?;
@@ -65,6 +69,20 @@ fn main() -> Result<()> {
         published = node.published,
         failures = node.failures,
         "policy node done"
+    );
+    // One JSON line on stdout: the model time per frame, for benchmarks.
+    let mut act_ms: Vec<f64> = node.act_secs.iter().map(|s| s * 1e3).collect();
+    act_ms.sort_by(f64::total_cmp);
+    let pct = |q: f64| {
+        let i = ((act_ms.len() as f64 - 1.0) * q).round().max(0.0) as usize;
+        act_ms.get(i).copied().unwrap_or(0.0)
+    };
+    println!(
+        "{{\"event\":\"policy_stats\",\"policy\":\"{}\",\"frames\":{},\"act_p50_ms\":{:.4},\"act_p99_ms\":{:.4}}}",
+        node.policy_name(),
+        act_ms.len(),
+        pct(0.5),
+        pct(0.99)
     );
     rt.stop();
     Ok(())
