@@ -16,7 +16,9 @@
 
 use std::collections::VecDeque;
 
-use visdyn_msgs::{geometry_msgs, msg, sensor_msgs, std_msgs};
+use visdyn_msgs::{geometry_msgs, msg, sensor_msgs};
+
+use crate::truth::{header_secs, LatestTruth};
 
 /// Features per token row (the simulator's `TOKEN_WIDTH`).
 pub const ROW_FEATURES: usize = 9;
@@ -146,10 +148,6 @@ impl DynamicsModel for PrivilegedPassthrough {
     }
 }
 
-fn stamp_secs(h: &std_msgs::Header) -> f64 {
-    f64::from(h.stamp.sec) + f64::from(h.stamp.nanosec) * 1e-9
-}
-
 /// The dynamics node's state.
 pub struct DynamicsNode<M: DynamicsModel> {
     model: M,
@@ -158,8 +156,7 @@ pub struct DynamicsNode<M: DynamicsModel> {
     window: VecDeque<Pair>,
     pending: Option<(f64, f64)>, // (frame stamp, wall arrival)
     last_action: [f64; 3],
-    projectiles: Option<msg::ProjectileArray>,
-    gate: Option<msg::Gate>,
+    truth: LatestTruth,
     /// Estimates published.
     pub published: u64,
 }
@@ -174,8 +171,7 @@ impl<M: DynamicsModel> DynamicsNode<M> {
             window: VecDeque::new(),
             pending: None,
             last_action: [0.0; 3],
-            projectiles: None,
-            gate: None,
+            truth: LatestTruth::default(),
             published: 0,
         }
     }
@@ -190,8 +186,7 @@ impl<M: DynamicsModel> DynamicsNode<M> {
         self.window.clear();
         self.pending = None;
         self.last_action = [0.0; 3];
-        self.projectiles = None;
-        self.gate = None;
+        self.truth.clear();
     }
 
     /// The policy's latest velocity target (the action of the next pair).
@@ -204,7 +199,7 @@ impl<M: DynamicsModel> DynamicsNode<M> {
 
     /// A camera frame: it joins the window with the latest action.
     pub fn on_image(&mut self, image: sensor_msgs::Image, arrived_wall_secs: f64) {
-        let stamp = stamp_secs(&image.header);
+        let stamp = header_secs(&image.header);
         self.window.push_back(Pair {
             image,
             action: self.last_action,
@@ -217,12 +212,12 @@ impl<M: DynamicsModel> DynamicsNode<M> {
 
     /// Privileged truth: projectiles.
     pub fn on_projectiles(&mut self, p: msg::ProjectileArray) {
-        self.projectiles = Some(p);
+        self.truth.on_projectiles(p);
     }
 
     /// Privileged truth: the target gate.
     pub fn on_gate(&mut self, g: msg::Gate) {
-        self.gate = Some(g);
+        self.truth.on_gate(g);
     }
 
     /// The estimate for the pending frame, when it is time.
@@ -231,11 +226,7 @@ impl<M: DynamicsModel> DynamicsNode<M> {
         now_wall_secs: f64,
     ) -> Option<Result<msg::DynamicsEstimate, DynamicsError>> {
         let (frame, arrived) = self.pending?;
-        let same = |h: &std_msgs::Header| (stamp_secs(h) - frame).abs() < 1e-6;
-        let truth = match (&self.projectiles, &self.gate) {
-            (Some(p), Some(g)) if same(&p.header) && same(&g.header) => Some((p, g)),
-            _ => None,
-        };
+        let truth = self.truth.for_frame(frame);
         if self.model.needs_truth()
             && truth.is_none()
             && now_wall_secs - arrived < self.match_timeout_secs
@@ -275,7 +266,7 @@ impl<M: DynamicsModel> DynamicsNode<M> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use visdyn_msgs::{builtin_interfaces::Time, RosMessage};
+    use visdyn_msgs::{builtin_interfaces::Time, std_msgs, RosMessage};
 
     fn header(sec: i32) -> std_msgs::Header {
         std_msgs::Header {

@@ -7,3 +7,4 @@ pub mod cmd_vel;
 pub mod dynamics;
 pub mod expert;
 pub mod policy;
+pub mod truth;

@@ -12,6 +12,7 @@
 use visdyn_msgs::{geometry_msgs, msg, sensor_msgs, std_msgs};
 
 use crate::expert::{Expert, ExpertConfig, GateView, ProjectileView, Situation};
+use crate::truth::{header_secs, LatestTruth};
 
 /// What a policy sees at one control step.
 #[derive(Debug, Clone, Copy)]
@@ -157,8 +158,7 @@ pub struct PolicyNode<P: Policy> {
     pub act_secs: Vec<f64>,
     match_timeout_secs: f64,
     image: Option<(sensor_msgs::Image, f64)>,
-    projectiles: Option<msg::ProjectileArray>,
-    gate: Option<msg::Gate>,
+    truth: LatestTruth,
     dynamics: Option<msg::DynamicsEstimate>,
     prev_action: [f64; 3],
     /// Targets published.
@@ -169,10 +169,6 @@ pub struct PolicyNode<P: Policy> {
     pub truth_timeouts: u64,
 }
 
-fn stamp_secs(h: &std_msgs::Header) -> f64 {
-    f64::from(h.stamp.sec) + f64::from(h.stamp.nanosec) * 1e-9
-}
-
 impl<P: Policy> PolicyNode<P> {
     /// A node around `policy`.
     pub fn new(policy: P, match_timeout_secs: f64) -> Self {
@@ -181,8 +177,7 @@ impl<P: Policy> PolicyNode<P> {
             act_secs: Vec::new(),
             match_timeout_secs,
             image: None,
-            projectiles: None,
-            gate: None,
+            truth: LatestTruth::default(),
             dynamics: None,
             prev_action: [0.0; 3],
             published: 0,
@@ -204,12 +199,12 @@ impl<P: Policy> PolicyNode<P> {
 
     /// New privileged truth: projectiles.
     pub fn on_projectiles(&mut self, p: msg::ProjectileArray) {
-        self.projectiles = Some(p);
+        self.truth.on_projectiles(p);
     }
 
     /// New privileged truth: the target gate.
     pub fn on_gate(&mut self, g: msg::Gate) {
-        self.gate = Some(g);
+        self.truth.on_gate(g);
     }
 
     /// A new dynamics estimate.
@@ -221,18 +216,12 @@ impl<P: Policy> PolicyNode<P> {
     pub fn reset(&mut self) {
         self.prev_action = [0.0; 3];
         self.image = None;
-        self.projectiles = None;
-        self.gate = None;
+        self.truth.clear();
         self.dynamics = None;
     }
 
-    /// The bridge stamps a step's truth and image alike: a match is equality.
     fn truth_matches(&self, frame_secs: f64) -> bool {
-        let same = |h: Option<&std_msgs::Header>| {
-            h.is_some_and(|h| (stamp_secs(h) - frame_secs).abs() < 1e-6)
-        };
-        same(self.gate.as_ref().map(|g| &g.header))
-            && same(self.projectiles.as_ref().map(|p| &p.header))
+        self.truth.for_frame(frame_secs).is_some()
     }
 
     /// The velocity target for the pending frame, when it is time to act.
@@ -241,7 +230,7 @@ impl<P: Policy> PolicyNode<P> {
         now_secs: f64,
     ) -> Option<Result<geometry_msgs::TwistStamped, PolicyError>> {
         let (img, arrived) = self.image.as_ref()?;
-        let frame = stamp_secs(&img.header);
+        let frame = header_secs(&img.header);
         if !self.truth_matches(frame) && now_secs - arrived < self.match_timeout_secs {
             return None; // wait for this frame's truth
         }
@@ -255,8 +244,8 @@ impl<P: Policy> PolicyNode<P> {
         let (img, _) = self.image.take()?;
         let input = PolicyInput {
             image: &img,
-            projectiles: self.projectiles.as_ref(),
-            gate: self.gate.as_ref(),
+            projectiles: self.truth.projectiles(),
+            gate: self.truth.gate(),
             dynamics: self.dynamics.as_ref(),
             prev_action: self.prev_action,
         };
