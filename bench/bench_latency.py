@@ -100,7 +100,7 @@ def main() -> int:
     ap.add_argument("--profile", default="release", choices=["release", "debug"])
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "latency.json"))
     args = ap.parse_args()
-    build = ["cargo", "build", "--locked", "-q", "-p", "visdyn-nodes", "--bins"]
+    build = ["cargo", "build", "--locked", "-q", "-p", "visdyn_nodes", "--bins"]
     if args.profile == "release":
         build.append("--release")
     print(f"building the nodes ({args.profile}) ...", flush=True)

@@ -4,7 +4,7 @@
   <name>visdyn_msgs</name>
   <version>0.1.0</version>
   <description>Messages of visdyn: privileged truth (projectiles, target gate), the dynamics estimate and episode events.</description>
-  <maintainer email="visdyn@localhost">visdyn developers</maintainer>
+  <maintainer email="visdyn-dev@example.com">visdyn developers</maintainer>
   <license>Apache-2.0</license>
 
   <buildtool_depend>ament_cmake</buildtool_depend>
