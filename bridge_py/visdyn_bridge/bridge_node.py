@@ -4,6 +4,10 @@ Publishes `/clock`, `/camera/image_raw` (+ `/camera/camera_info`),
 `/visdyn/projectiles`, `/visdyn/target_gate`, `/odom`, `/visdyn/episode`;
 subscribes `/cmd_vel` (linear velocity, world frame, m/s).
 
+Transport: Cyclone DDS (`transport:=cyclonedds`, the default, no ROS 2
+install needed) or rclpy where a ROS 2 install provides it
+(`transport:=rclpy`): same topics, types, QoS and behaviour.
+
 Modes:
 - `lockstep`: after publishing the state of control step k the world waits
   for the next `/cmd_vel` (or `lockstep_timeout_s`, then hovers for that
@@ -70,6 +74,7 @@ DEFAULTS: dict[str, Any] = {
     "fake_world": False,
     "scoreboard_path": "",
     "latency_path": "",
+    "transport": "cyclonedds",
 }
 
 
@@ -257,8 +262,11 @@ class BridgeNode:
         self.latency = LatencyProbe()
         from cyclonedds.core import Listener
 
-        self._cmd_listener = Listener(on_data_available=lambda _r: self.latency.arrived())
-        self.sub_cmd.set_listener(self._cmd_listener)
+        if hasattr(self.sub_cmd, "set_listener"):  # Cyclone DDS
+            self._cmd_listener = Listener(on_data_available=lambda _r: self.latency.arrived())
+            self.sub_cmd.set_listener(self._cmd_listener)
+        else:  # rclpy: the subscription callback stamps arrivals
+            self.sub_cmd.on_arrival = self.latency.arrived
         self.clock_offset_s = 0.0  # /clock stays monotonic across episodes
         self.last_cmd = (0.0, 0.0, 0.0)
         self.rejected_cmds = 0
@@ -455,6 +463,10 @@ def main(argv: list[str] | None = None) -> int:
         ros.resolve_params(f"{ns.rstrip('/')}/{name}")
         ros.check_known(name, set(DEFAULTS))
         params = {k: typed(ros.params, k, v) for k, v in DEFAULTS.items()}
+        if params["transport"] not in ("cyclonedds", "rclpy"):
+            raise RosArgsError(
+                f"parameter transport: expected cyclonedds or rclpy, got {params['transport']!r}"
+            )
         if params["mode"] not in ("lockstep", "realtime"):
             raise RosArgsError(
                 f"parameter mode: expected lockstep or realtime, got {params['mode']!r}"
@@ -463,7 +475,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"visdyn_bridge: {e}", file=sys.stderr)
         return 2
     world = make_world(params)
-    node = dds.RosNode(name, namespace=ns)
+    if params["transport"] == "rclpy":
+        from visdyn_bridge.rclpy_transport import RclpyNode
+
+        node = RclpyNode(name, namespace=ns, domain_id=dds.domain_id_from_env())
+    else:
+        node = dds.RosNode(name, namespace=ns)
     bridge = BridgeNode(world, node, ros, params)
     try:
         records = bridge.run()
