@@ -14,7 +14,7 @@ from cyclonedds.pub import DataWriter
 from cyclonedds.topic import Topic
 
 from visdyn_bridge import dds, topics
-from visdyn_bridge.msgs import sensor_msgs, std_msgs
+from visdyn_bridge.msgs import sensor_msgs, std_msgs, visdyn_msgs
 
 
 def rogue_writer(dp, spec):
@@ -68,14 +68,22 @@ def test_garbage_on_every_input_topic_is_dropped_and_the_graph_keeps_flying(rust
             topics.CLOCK,
         )
     ]
-    # A well-formed image whose data disagrees with height x step (invalid).
+    # A well-formed image whose data disagrees with height x step (invalid),
+    # and an oversize projectile array: 5000 entries where max_projectiles is 3.
     bad_image = observer.create_writer(topics.CAMERA_IMAGE)
+    bad_projectiles = observer.create_writer(topics.PROJECTILES)
+    oversize = visdyn_msgs.ProjectileArray(
+        header=std_msgs.Header(frame_id="world"),
+        max_projectiles=3,
+        projectiles=[visdyn_msgs.Projectile(projectile_id=i) for i in range(5000)],
+    )
     try:
         time.sleep(2.0)
         end = time.monotonic() + 3.0
         while time.monotonic() < end:
             for writer, cls in attacks:
                 writer.write(cls(text="x" * 100))
+            bad_projectiles.write(oversize)
             bad_image.write(
                 sensor_msgs.Image(
                     header=std_msgs.Header(),
