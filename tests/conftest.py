@@ -37,3 +37,55 @@ def domain_id() -> int:
     """A DDS domain for this test alone: 100..199, by process and test order,
     so parallel runs and tests do not cross-talk."""
     return 100 + (os.getpid() * 7 + next(_domains)) % 100
+
+
+class NodeProcess:
+    """A node of the graph under test: its log goes to a file (a pipe nobody
+    reads fills up and blocks the node)."""
+
+    def __init__(self, args: list[str], env: dict):
+        import subprocess
+        import tempfile
+
+        self.args = args
+        self.log = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=self.log)
+
+    def log_text(self) -> str:
+        self.log.seek(0)
+        return self.log.read()
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        """SIGTERM, then SIGKILL if it does not exit; returns the exit code."""
+        import subprocess
+
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        try:
+            self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        return self.proc.returncode
+
+
+def bridge_cmd(*params: str) -> list[str]:
+    """`python -m visdyn_bridge.bridge_node --ros-args -p <param> ...`."""
+    import sys
+
+    args = [sys.executable, "-m", "visdyn_bridge.bridge_node", "--ros-args"]
+    for p in params:
+        args += ["-p", p]
+    return args
+
+
+#: The real-time fake-world bridge the fault and visibility tests fly.
+REALTIME_FAKE_BRIDGE = ("fake_world:=true", "mode:=realtime", "time_limit_s:=60.0")
+
+
+def sim_node_cmd(path, *params: str) -> list[str]:
+    """A Rust node under `use_sim_time` (the bridge publishes /clock)."""
+    args = [str(path), "--ros-args", "-p", "use_sim_time:=true"]
+    for p in params:
+        args += ["-p", p]
+    return args

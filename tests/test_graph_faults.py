@@ -3,39 +3,18 @@ policy node mid-flight and the drone hovers within the timeout while the
 bridge keeps running; restart it and the flight resumes."""
 
 import os
-import subprocess
-import sys
-import tempfile
 import time
+
+from conftest import REALTIME_FAKE_BRIDGE, NodeProcess, bridge_cmd, sim_node_cmd
 
 from visdyn_bridge import dds, topics
 
 
-def start(args, env):
-    log = tempfile.TemporaryFile(mode="w+")
-    return subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=log, text=True), log
-
-
 def test_killing_the_policy_makes_the_drone_hover_and_a_restart_resumes(rust_bin, domain_id):
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-    bridge, bridge_log = start(
-        [
-            sys.executable,
-            "-m",
-            "visdyn_bridge.bridge_node",
-            "--ros-args",
-            "-p",
-            "fake_world:=true",
-            "-p",
-            "mode:=realtime",
-            "-p",
-            "time_limit_s:=60.0",
-        ],
-        env,
-    )
-    sim = ["--ros-args", "-p", "use_sim_time:=true"]  # the bridge publishes /clock
-    cmd_vel, _ = start([str(rust_bin("cmd_vel_node")), *sim], env)
-    policy, _ = start([str(rust_bin("policy_node")), *sim], env)
+    bridge = NodeProcess(bridge_cmd(*REALTIME_FAKE_BRIDGE), env)
+    cmd_vel = NodeProcess(sim_node_cmd(rust_bin("cmd_vel_node")), env)
+    policy = NodeProcess(sim_node_cmd(rust_bin("policy_node")), env)
     node = dds.RosNode("fault_observer", domain_id=domain_id)
     cmds = node.create_reader(topics.CMD_VEL)
 
@@ -49,8 +28,8 @@ def test_killing_the_policy_makes_the_drone_hover_and_a_restart_resumes(rust_bin
     try:
         flying = watch(2.0)
         assert any(vx > 0.5 for _, vx in flying), "the expert flies forward"
-        policy.kill()
-        policy.wait()
+        policy.proc.kill()
+        policy.proc.wait()
         killed_at = time.monotonic()
         after = watch(1.0)
         hover = [t for t, vx in after if vx == 0.0]
@@ -59,21 +38,15 @@ def test_killing_the_policy_makes_the_drone_hover_and_a_restart_resumes(rust_bin
         # (0.2 s): commands reach zero well within 0.5 s.
         assert hover[0] - killed_at < 0.5, hover[0] - killed_at
         assert all(vx == 0.0 for t, vx in after if t > hover[0])
-        assert bridge.poll() is None, "the bridge keeps running"
-        policy, policy_log = start([str(rust_bin("policy_node")), *sim], env)
+        assert bridge.proc.poll() is None, "the bridge keeps running"
+        policy = NodeProcess(sim_node_cmd(rust_bin("policy_node")), env)
         resumed = watch(3.0)
-        policy_log.seek(0)
         assert any(vx > 0.5 for _, vx in resumed), (
-            f"the flight resumes after a restart: {resumed[-5:]}\n{policy_log.read()[-1500:]}"
+            f"the flight resumes after a restart: {resumed[-5:]}\n{policy.log_text()[-1500:]}"
         )
     finally:
-        for p in (policy, cmd_vel, bridge):
-            if p.poll() is None:
-                p.terminate()
-        for p in (policy, cmd_vel, bridge):
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        codes = {
+            n: p.stop() for n, p in (("policy", policy), ("cmd_vel", cmd_vel), ("bridge", bridge))
+        }
         node.close()
-    assert cmd_vel.returncode == 0
+    assert codes["cmd_vel"] == 0

@@ -2,12 +2,10 @@
 dropped; every node keeps running and the flight goes on."""
 
 import os
-import subprocess
-import sys
-import tempfile
 import time
 from dataclasses import dataclass
 
+from conftest import REALTIME_FAKE_BRIDGE, NodeProcess, bridge_cmd, sim_node_cmd
 from cyclonedds.domain import DomainParticipant
 from cyclonedds.idl import IdlStruct
 from cyclonedds.pub import DataWriter
@@ -29,30 +27,13 @@ def rogue_writer(dp, spec):
 
 def test_garbage_on_every_input_topic_is_dropped_and_the_graph_keeps_flying(rust_bin, domain_id):
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-    sim = ["--ros-args", "-p", "use_sim_time:=true"]
-    logs = {}
-    procs = {}
-    for name, args in {
-        "bridge": [
-            sys.executable,
-            "-m",
-            "visdyn_bridge.bridge_node",
-            "--ros-args",
-            "-p",
-            "fake_world:=true",
-            "-p",
-            "mode:=realtime",
-            "-p",
-            "time_limit_s:=60.0",
-            "-p",
-            "episodes:=1000",
-        ],
-        "cmd_vel_node": [str(rust_bin("cmd_vel_node")), *sim],
-        "policy_node": [str(rust_bin("policy_node")), *sim],
-        "dynamics_node": [str(rust_bin("dynamics_node")), *sim],
-    }.items():
-        logs[name] = tempfile.TemporaryFile(mode="w+")
-        procs[name] = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=logs[name])
+    procs = {
+        "bridge": NodeProcess(bridge_cmd(*REALTIME_FAKE_BRIDGE, "episodes:=1000"), env),
+        **{
+            n: NodeProcess(sim_node_cmd(rust_bin(n)), env)
+            for n in ("cmd_vel_node", "policy_node", "dynamics_node")
+        },
+    }
     observer = dds.RosNode("malformed_observer", domain_id=domain_id)
     cmds = observer.create_reader(topics.CMD_VEL)
     rogue = DomainParticipant(domain_id)
@@ -101,16 +82,12 @@ def test_garbage_on_every_input_topic_is_dropped_and_the_graph_keeps_flying(rust
             moving = [c for c in cmds.take(N=100) if c.linear.x > 0.5]
             time.sleep(0.05)
         for name, p in procs.items():
-            logs[name].seek(0)
-            assert p.poll() is None, f"{name} died:\n{logs[name].read()[-2000:]}"
+            assert p.proc.poll() is None, f"{name} died:\n{p.log_text()[-2000:]}"
         assert moving, "the expert still flies after the garbage"
     finally:
         for p in procs.values():
-            p.terminate()
-        for p in procs.values():
-            p.wait(timeout=10)
+            p.stop()
         observer.close()
     for name in ("cmd_vel_node", "policy_node", "dynamics_node"):
-        logs[name].seek(0)
-        text = logs[name].read()
+        text = procs[name].log_text()
         assert "dropped a message" in text, f"{name}:\n{text[-1500:]}"

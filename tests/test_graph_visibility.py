@@ -4,11 +4,9 @@ topic under its ROS 2 DDS name and type (DDS builtin topics), as
 `cyclonedds ls` reports them."""
 
 import os
-import subprocess
-import sys
-import tempfile
 import time
 
+from conftest import REALTIME_FAKE_BRIDGE, NodeProcess, bridge_cmd, sim_node_cmd
 from cyclonedds.builtin import (
     BuiltinDataReader,
     BuiltinTopicDcpsPublication,
@@ -20,28 +18,9 @@ from visdyn_bridge import dds, topics
 
 def test_every_node_and_topic_is_visible_under_its_ros2_name_and_type(rust_bin, domain_id):
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
-    sim = ["--ros-args", "-p", "use_sim_time:=true"]
-    procs = [
-        subprocess.Popen(
-            args, env=env, stdout=subprocess.DEVNULL, stderr=tempfile.TemporaryFile(), text=True
-        )
-        for args in (
-            [
-                sys.executable,
-                "-m",
-                "visdyn_bridge.bridge_node",
-                "--ros-args",
-                "-p",
-                "fake_world:=true",
-                "-p",
-                "mode:=realtime",
-                "-p",
-                "time_limit_s:=60.0",
-            ],
-            [str(rust_bin("cmd_vel_node")), *sim],
-            [str(rust_bin("policy_node")), *sim],
-            [str(rust_bin("dynamics_node")), *sim],
-        )
+    procs = [NodeProcess(bridge_cmd(*REALTIME_FAKE_BRIDGE), env)] + [
+        NodeProcess(sim_node_cmd(rust_bin(n)), env)
+        for n in ("cmd_vel_node", "policy_node", "dynamics_node")
     ]
     node = dds.RosNode("graph_inspector", domain_id=domain_id)
     estimates = node.create_reader(topics.DYNAMICS)
@@ -71,9 +50,7 @@ def test_every_node_and_topic_is_visible_under_its_ros2_name_and_type(rust_bin, 
         readers |= {(s.topic_name, s.type_name) for s in subs.take(N=500)}
     finally:
         for p in procs:
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=10)
+            p.stop()
         node.close()
     assert want <= nodes, nodes
 
