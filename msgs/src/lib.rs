@@ -18,6 +18,7 @@
 
 pub mod cdr;
 mod generated;
+pub mod privileged;
 mod semantics;
 pub mod topic;
 mod validate;

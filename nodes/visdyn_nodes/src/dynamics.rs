@@ -21,7 +21,7 @@ use visdyn_msgs::{geometry_msgs, msg, sensor_msgs};
 use crate::truth::{header_secs, LatestTruth};
 
 /// Features per token row (the simulator's `TOKEN_WIDTH`).
-pub const ROW_FEATURES: usize = 9;
+pub use visdyn_msgs::privileged::ROW_FEATURES;
 
 /// One (observation, action) pair of the window.
 #[derive(Debug, Clone)]
@@ -86,18 +86,6 @@ pub struct PrivilegedPassthrough {
     pub max_projectiles: usize,
 }
 
-fn row(
-    rel: &geometry_msgs::Vector3,
-    vel: &geometry_msgs::Vector3,
-    dist: f64,
-    extra: [f64; 2],
-) -> [f32; ROW_FEATURES] {
-    [
-        rel.x, rel.y, rel.z, vel.x, vel.y, vel.z, dist, extra[0], extra[1],
-    ]
-    .map(|v| v as f32)
-}
-
 impl DynamicsModel for PrivilegedPassthrough {
     fn id(&self) -> &'static str {
         "passthrough"
@@ -111,38 +99,11 @@ impl DynamicsModel for PrivilegedPassthrough {
         let (projectiles, gate) = input.truth.ok_or(DynamicsError::MissingTruth {
             model: "passthrough",
         })?;
-        let p_max = self.max_projectiles;
-        let mut tokens = Vec::with_capacity((p_max + 1) * ROW_FEATURES);
-        let mut presence = Vec::with_capacity(p_max + 1);
-        for i in 0..p_max {
-            match projectiles.projectiles.get(i) {
-                Some(p) => {
-                    tokens.extend(row(
-                        &p.relative_position,
-                        &p.relative_velocity,
-                        p.distance,
-                        [0.0, 0.0],
-                    ));
-                    presence.push(1.0);
-                }
-                None => {
-                    tokens.extend([0.0f32; ROW_FEATURES]);
-                    presence.push(0.0);
-                }
-            }
-        }
-        let q = &gate.pose.orientation;
-        let yaw = (2.0 * (q.w * q.z + q.x * q.y)).atan2(1.0 - 2.0 * (q.y * q.y + q.z * q.z));
-        tokens.extend(row(
-            &gate.relative_position,
-            &gate.relative_velocity,
-            gate.distance,
-            [yaw.cos(), yaw.sin()],
-        ));
-        presence.push(1.0);
+        let rows =
+            visdyn_msgs::privileged::privileged_rows(projectiles, gate, self.max_projectiles);
         Ok(Estimate {
-            tokens,
-            presence,
+            tokens: rows.rows,
+            presence: rows.mask,
             dim: ROW_FEATURES,
         })
     }
