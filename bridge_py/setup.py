@@ -30,6 +30,7 @@ setup(
             "bridge_node = visdyn_bridge.bridge_node:main",
             "visdyn_launch = visdyn_bridge.launch:main",
             "wire_check = visdyn_bridge.wire_check:main",
+            "teleop = visdyn_bridge.teleop:main",
         ]
     },
 )

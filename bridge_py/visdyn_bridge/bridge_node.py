@@ -13,8 +13,9 @@ Modes:
   for the next `/cmd_vel` (or `lockstep_timeout_s`, then hovers for that
   step) and advances one step with it, so a run is deterministic and as fast
   as the nodes allow;
-- `realtime`: the world advances at wall-clock speed, applying the latest
-  command (none yet: hover).
+- `realtime`: the world advances at wall-clock speed times
+  `realtime_factor` (1.0; 0.5 is half speed, for a human pilot), applying
+  the latest command (none yet: hover).
 
 The bridge is the clock of the graph in both modes: it publishes `/clock`
 (sim time, monotonic across episodes) and stamps everything with it, so the
@@ -62,6 +63,7 @@ EVENT_CODES = {
 #: The node's parameters and their defaults (types are checked).
 DEFAULTS: dict[str, Any] = {
     "mode": "lockstep",
+    "realtime_factor": 1.0,
     "seed": 0,
     "episodes": 1,
     "condition": "nominal",
@@ -238,6 +240,8 @@ class EpisodeRecord:
     mean_time_between_gates_s: float | None = None
     steps: int = 0
     lockstep_timeouts: int = 0
+    mode: str = "lockstep"
+    realtime_factor: float = 1.0
     trajectory: list[tuple[float, float, float]] = field(default_factory=list)
     commands: list[tuple[float, float, float]] = field(default_factory=list)
 
@@ -352,15 +356,20 @@ class BridgeNode:
     def run_episode(self, index: int, seed: int) -> EpisodeRecord:
         condition = self.params["condition"]
         obs = self.world.reset(seed, condition)
+        lockstep = self.params["mode"] == "lockstep"
+        factor = float(self.params["realtime_factor"])
         record = EpisodeRecord(
-            seed=seed, condition=condition, gate_count=self.world.truth().gate_count
+            seed=seed,
+            condition=condition,
+            gate_count=self.world.truth().gate_count,
+            mode=self.params["mode"],
+            realtime_factor=1.0 if lockstep else factor,
         )
         self.last_cmd = (0.0, 0.0, 0.0)
         self._take_commands()  # drop commands made for the previous episode
         self.last_cmd = (0.0, 0.0, 0.0)
         self.publish_event(visdyn_msgs.EpisodeEvent.RESET, record, index, 0, 0)
         self.publish_step(obs, record)
-        lockstep = self.params["mode"] == "lockstep"
         timeout = float(self.params["lockstep_timeout_s"])
         next_wall = time.monotonic()
         dt = float(self.world.dt_s)
@@ -370,7 +379,7 @@ class BridgeNode:
                     record.lockstep_timeouts += 1
                     self.last_cmd = (0.0, 0.0, 0.0)  # no command for this step: hover
             else:
-                next_wall += dt
+                next_wall += dt / factor
                 delay = next_wall - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
@@ -470,6 +479,12 @@ def main(argv: list[str] | None = None) -> int:
         if params["mode"] not in ("lockstep", "realtime"):
             raise RosArgsError(
                 f"parameter mode: expected lockstep or realtime, got {params['mode']!r}"
+            )
+        factor = float(params["realtime_factor"])
+        if not (math.isfinite(factor) and 0.05 <= factor <= 10.0):
+            raise RosArgsError(
+                "parameter realtime_factor: must be in [0.05, 10],"
+                f" got {params['realtime_factor']!r}"
             )
     except RosArgsError as e:
         print(f"visdyn_bridge: {e}", file=sys.stderr)
