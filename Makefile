@@ -3,7 +3,7 @@
 SHELL := /bin/bash
 ENV := source scripts/env.sh &&
 
-.PHONY: demo test setup build gen-msgs golden fmt lint help bench-sim bench-inference bench-latency expert-eval pictures
+.PHONY: evaluate demo test setup build gen-msgs golden fmt lint help bench-sim bench-inference bench-latency expert-eval pictures
 
 help:
 	@echo "make demo      headless demo of what exists (see README)"
@@ -16,6 +16,7 @@ help:
 	@echo "make bench-inference  policy + dynamics and DINOv2 in Rust vs PyTorch (bench/results/inference.json)"
 	@echo "make bench-latency  camera publish -> /cmd_vel through the graph, 60 s real time (bench/results/latency.json)"
 	@echo "make expert-eval  the scripted expert on 100 seeds x presets (docs/sim.md)"
+	@echo "make evaluate  variants x condition presets -> results/eval (table, CSV, plots); EPISODES=100"
 	@echo "make pictures  course overviews and onboard strips per preset (docs/img)"
 
 demo:
@@ -57,3 +58,7 @@ bench-inference: setup
 
 bench-latency: setup
 	@$(ENV) scripts/isolated.sh python bench/bench_latency.py
+
+EPISODES ?= 100
+evaluate: setup
+	@$(ENV) python -m visdyn_bridge.evaluation --episodes $(EPISODES) --out results/eval

@@ -1,0 +1,102 @@
+"""The evaluation harness end to end on a few episodes: its numbers are
+recomputed here from the episodes it flew, and a variant without weights or
+a pilot who has not flown never gets a number."""
+
+import csv
+import json
+
+import pytest
+
+from visdyn_bridge.evaluation import (
+    EvaluationError,
+    evaluate,
+    gate_rate_interval,
+    main,
+    read_human_runs,
+    wilson_interval,
+)
+
+
+def test_wilson_interval_matches_the_textbook_values():
+    lo, hi = wilson_interval(8, 10)
+    assert (round(lo, 4), round(hi, 4)) == (0.4902, 0.9433)
+    assert wilson_interval(0, 20)[0] == 0.0 and wilson_interval(20, 20)[1] == 1.0
+
+
+def test_the_gate_rate_interval_resamples_episodes_and_is_deterministic():
+    passed, total = [5, 5, 0, 3, 5, 4], [5] * 6
+    lo, hi = gate_rate_interval(passed, total)
+    assert lo < sum(passed) / sum(total) < hi
+    assert (lo, hi) == gate_rate_interval(passed, total)
+    assert gate_rate_interval([5] * 4, [5] * 4) == (1.0, 1.0)
+
+
+def test_the_harness_reports_what_the_episodes_show(tmp_path):
+    human = tmp_path / "human"
+    human.mkdir()
+    # a run log as the teleop node writes it (its own test flies one for real)
+    runs = [
+        {"pilot": "p1", "seed": 1000, "condition": "nominal", "outcome": "success",
+         "gates_passed": 5, "hits": 0, "time_s": 14.0, "mean_time_between_gates_s": 2.8,
+         "realtime_factor": 0.5, "input": "keyboard"},
+        {"pilot": "p1", "seed": 1001, "condition": "nominal", "outcome": "crash",
+         "gates_passed": 2, "hits": 1, "time_s": 6.0, "mean_time_between_gates_s": 3.0,
+         "realtime_factor": 0.5, "input": "keyboard"},
+    ]  # fmt: skip
+    (human / "p1.jsonl").write_text("".join(json.dumps(r) + "\n" for r in runs))
+    seeds = [1000, 1001, 1002]
+    eps, rows, text = evaluate(
+        ["expert", "privileged", "human"],
+        ["nominal", "wind"],
+        seeds,
+        tmp_path / "out",
+        workers=1,
+        human_dir=human,
+        weights_dir=tmp_path / "no_weights",
+        overrides={"course.num_gates": 2, "time_limit_s": 8.0},
+    )
+    expert = [e for e in eps if e.variant == "expert"]
+    assert sorted((e.condition, e.seed) for e in expert) == sorted(
+        (c, s) for c in ("nominal", "wind") for s in seeds
+    )
+    for c in ("nominal", "wind"):
+        mine = [e for e in expert if e.condition == c]
+        s = rows[("expert", c)]
+        assert s.episodes == 3
+        assert s.gate_success_rate == sum(e.gates_passed for e in mine) / sum(
+            e.gate_count for e in mine
+        )
+        assert s.crash_rate == sum(e.outcome == "crash" for e in mine) / 3
+        assert s.gate_success_ci[0] <= s.gate_success_rate <= s.gate_success_ci[1]
+    assert rows[("privileged", "nominal")] == "not trained"
+    assert rows[("human", "wind")] == "not measured"
+    h = rows[("human", "nominal")]
+    assert (h.episodes, h.gate_success_rate, h.hit_rate, h.crash_rate) == (2, 0.7, 0.5, 0.5)
+    assert "x0.5 speed" in h.source
+    # the files hold the same numbers
+    with open(tmp_path / "out" / "episodes.csv") as f:
+        assert len(list(csv.DictReader(f))) == len(eps) == 6 + 2
+    with open(tmp_path / "out" / "summary.csv") as f:
+        summary = {(r["variant"], r["condition"]): r for r in csv.DictReader(f)}
+    assert float(summary[("expert", "wind")]["gate_success_rate"]) == pytest.approx(
+        rows[("expert", "wind")].gate_success_rate, abs=1e-4
+    )
+    assert "not trained" in text and "not measured" in text
+    assert (tmp_path / "out" / "bars.png").stat().st_size > 1000
+    assert (tmp_path / "out" / "trajectories.png").stat().st_size > 1000
+    small = {"course.num_gates": 2, "time_limit_s": 8.0}
+    again = evaluate(["expert"], ["wind"], seeds, tmp_path / "b", workers=1, overrides=small)
+    assert [e.gates_passed for e in again[0]] == [
+        e.gates_passed for e in expert if e.condition == "wind"
+    ], "seeded episodes repeat"
+
+
+def test_bad_inputs_are_named(tmp_path):
+    with pytest.raises(EvaluationError, match="unknown variants"):
+        evaluate(["nope"], ["nominal"], [0], tmp_path)
+    with pytest.raises(EvaluationError, match="unknown conditions"):
+        evaluate(["expert"], ["fog"], [0], tmp_path)
+    (tmp_path / "bad.jsonl").write_text('{"pilot": "x"}\n')
+    with pytest.raises(EvaluationError, match=r"bad.jsonl:1: missing keys"):
+        read_human_runs(tmp_path, 5)
+    assert main(["--episodes", "0"]) == 2

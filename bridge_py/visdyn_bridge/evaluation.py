@@ -1,0 +1,587 @@
+"""The evaluation harness: variants x condition presets -> results table.
+
+For every variant and preset it flies the same seeded episodes (seeds
+``seed0 .. seed0 + episodes - 1``, so rows are paired: the same courses and
+throws, only the pilot and the conditions differ) and reports
+
+* gate success rate: gates passed / gates on the course, over all episodes,
+  with a 95% confidence interval (percentile bootstrap over episodes, since
+  the gates of one episode are not independent; fixed bootstrap seed);
+* episode success rate (every gate passed, no crash), with a Wilson 95% CI;
+* mean time between gates (s; the first interval counts from the start);
+* projectile hit rate: the share of episodes with at least one hit;
+* crash rate: the share of episodes that ended in a crash.
+
+Where each variant's episodes come from (the table says it too):
+
+* ``expert``: the scripted expert (``visdyn_bridge.sim.expert``) flown
+  directly on ``World`` in lockstep (no ROS graph; the graph's Rust port of the
+  expert is checked against it in the graph tests);
+* ``human``: every episode a person flew with ``visdyn_bridge.teleop``, read
+  from its run logs (``*.jsonl`` under ``--human``), one line per episode as the
+  teleop node wrote it from the bridge's episode events; until a person has
+  flown, the row says "not measured";
+* the learned variants (``privileged``, ``vision``, ``b1``, ``b2``, ``b3``) need
+  their shipped weights; a variant without weights is reported as
+  "not trained", never with a number.
+
+Outputs under ``--out``: ``episodes.csv`` (one row per episode), ``summary.csv``,
+``results.md`` (the README table), ``eval.json`` (config, seeds, summary) and
+PNG plots: ``bars.png`` (gate success per variant x condition, with CIs) and
+``trajectories.png`` (example flights over the course, top-down).
+
+    python -m visdyn_bridge.evaluation --variants expert,human --episodes 100 --out results/eval
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CONDITIONS = ("nominal", "wind", "lighting", "scenery")
+LEARNED = ("privileged", "vision", "b1", "b2", "b3")
+VARIANTS = ("expert", *LEARNED, "human")
+LABELS = {
+    "expert": "scripted expert",
+    "privileged": "privileged policy (phase 1)",
+    "vision": "vision-only (policy + dynamics module)",
+    "b1": "B1: current RGB only",
+    "b2": "B2: last N RGB frames",
+    "b3": "B3: predicted privileged, no RGB",
+    "human": "human pilot",
+}
+BOOTSTRAP_SEED = 20261213
+BOOTSTRAP_SAMPLES = 2000
+
+
+@dataclass
+class Episode:
+    """One flown episode, whatever flew it."""
+
+    variant: str
+    condition: str
+    seed: int
+    outcome: str
+    gates_passed: int
+    gate_count: int
+    hits: int
+    time_s: float
+    time_between_gates_s: list[float] = field(default_factory=list)
+    source: str = ""
+    #: Top-down path (x, y) every few steps, for the plots; not in the CSV.
+    path_xy: list[tuple[float, float]] = field(default_factory=list)
+    #: The course (x, y, yaw) of each gate, for the plots.
+    gates_xyyaw: list[tuple[float, float, float]] = field(default_factory=list)
+
+    @classmethod
+    def from_stats(cls, variant: str, stats: dict[str, Any], source: str) -> Episode:
+        """From the simulator's episode statistics (``info["episode"]``)."""
+        return cls(
+            variant=variant,
+            condition=str(stats["condition"]),
+            seed=int(stats["seed"]),
+            outcome=str(stats["outcome"]),
+            gates_passed=int(stats["gates_passed"]),
+            gate_count=int(stats["gate_count"]),
+            hits=int(stats["hits"]),
+            time_s=float(stats["time_s"]),
+            time_between_gates_s=[float(t) for t in stats.get("time_between_gates_s") or []],
+            source=source,
+        )
+
+
+class EvaluationError(ValueError):
+    """Bad arguments or unreadable inputs (the message names them)."""
+
+
+# -- statistics
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score 95% interval of a binomial proportion."""
+    if n <= 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def gate_rate_interval(
+    passed: Sequence[int], total: Sequence[int], samples: int = BOOTSTRAP_SAMPLES
+) -> tuple[float, float]:
+    """95% percentile-bootstrap interval of sum(passed) / sum(total),
+    resampling whole episodes (deterministic: fixed seed)."""
+    n = len(passed)
+    if n == 0:
+        return (math.nan, math.nan)
+    p = np.asarray(passed, dtype=np.float64)
+    t = np.asarray(total, dtype=np.float64)
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    idx = rng.integers(0, n, size=(samples, n))
+    rates = p[idx].sum(axis=1) / np.maximum(t[idx].sum(axis=1), 1.0)
+    lo, hi = np.percentile(rates, [2.5, 97.5])
+    return (float(lo), float(hi))
+
+
+@dataclass
+class Summary:
+    variant: str
+    condition: str
+    episodes: int
+    gate_success_rate: float
+    gate_success_ci: tuple[float, float]
+    episode_success_rate: float
+    episode_success_ci: tuple[float, float]
+    mean_time_between_gates_s: float | None
+    hit_rate: float
+    crash_rate: float
+    source: str
+
+
+def summarize(variant: str, condition: str, eps: Sequence[Episode]) -> Summary:
+    if not eps:
+        raise EvaluationError(f"no episodes for {variant} / {condition}")
+    n = len(eps)
+    passed = [e.gates_passed for e in eps]
+    total = [e.gate_count for e in eps]
+    ok = sum(e.outcome == "success" for e in eps)
+    gaps = [g for e in eps for g in e.time_between_gates_s]
+    return Summary(
+        variant=variant,
+        condition=condition,
+        episodes=n,
+        gate_success_rate=sum(passed) / max(sum(total), 1),
+        gate_success_ci=gate_rate_interval(passed, total),
+        episode_success_rate=ok / n,
+        episode_success_ci=wilson_interval(ok, n),
+        mean_time_between_gates_s=statistics.fmean(gaps) if gaps else None,
+        hit_rate=sum(e.hits > 0 for e in eps) / n,
+        crash_rate=sum(e.outcome == "crash" for e in eps) / n,
+        source=sorted({e.source for e in eps})[0] if len({e.source for e in eps}) == 1 else "mixed",
+    )
+
+
+# -- runners
+
+
+def _expert_chunk(job: tuple[str, list[int], dict[str, Any]]) -> list[dict[str, Any]]:
+    condition, seeds, overrides = job
+    from visdyn_bridge.sim import Expert, SimConfig, World, with_overrides
+
+    cfg = with_overrides(SimConfig(), {"camera.enabled": False, **overrides})
+    world = World(cfg)
+    expert = Expert(cfg)
+    out = []
+    try:
+        for seed in seeds:
+            world.reset(seed, condition=condition)
+            truth = world.truth()
+            gates = [(g.centre[0], g.centre[1], g.yaw) for g in truth.gates]
+            path = [tuple(truth.drone_position[:2])]
+            while True:
+                r = world.step(expert.act(world.truth()))
+                if r.info["step"] % 5 == 0:
+                    path.append(tuple(world.truth().drone_position[:2]))
+                if r.terminated or r.truncated:
+                    break
+            path.append(tuple(world.truth().drone_position[:2]))
+            out.append({"stats": r.info["episode"], "path": path, "gates": gates})
+    finally:
+        world.close()
+    return out
+
+
+def run_expert(
+    conditions: Sequence[str], seeds: Sequence[int], workers: int, overrides: dict[str, Any]
+) -> list[Episode]:
+    """The scripted expert, flown directly on World (camera off: it flies from
+    truth, so lighting cannot change its flight)."""
+    per = max(1, len(seeds) // (2 * max(workers, 1)))
+    jobs = [
+        (c, list(seeds[i : i + per]), overrides)
+        for c in conditions
+        for i in range(0, len(seeds), per)
+    ]
+    if workers > 1:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            parts = pool.map(_expert_chunk, jobs)
+    else:
+        parts = [_expert_chunk(j) for j in jobs]
+    eps = []
+    for part in parts:
+        for rec in part:
+            e = Episode.from_stats("expert", rec["stats"], "direct: Python expert on World")
+            e.path_xy, e.gates_xyyaw = rec["path"], rec["gates"]
+            eps.append(e)
+    return eps
+
+
+HUMAN_KEYS = {"pilot", "seed", "condition", "outcome", "gates_passed", "hits", "time_s"}
+
+
+def read_human_runs(root: Path, gate_count: int) -> list[Episode]:
+    """Every episode in the teleop run logs under ``root`` (``*.jsonl``)."""
+    eps: list[Episode] = []
+    if not root.exists():
+        return eps
+    for path in sorted(root.rglob("*.jsonl")):
+        for lineno, line in enumerate(path.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise EvaluationError(f"{path}:{lineno}: not JSON: {e}") from e
+            missing = HUMAN_KEYS - set(rec)
+            if missing:
+                raise EvaluationError(f"{path}:{lineno}: missing keys {sorted(missing)}")
+            mean_tbg = rec.get("mean_time_between_gates_s")
+            gaps = [float(mean_tbg)] * int(rec["gates_passed"]) if mean_tbg else []
+            factor = float(rec.get("realtime_factor", 1.0))
+            eps.append(
+                Episode(
+                    variant="human",
+                    condition=str(rec["condition"]),
+                    seed=int(rec["seed"]),
+                    outcome=str(rec["outcome"]),
+                    gates_passed=int(rec["gates_passed"]),
+                    gate_count=int(rec.get("gate_count", gate_count)),
+                    hits=int(rec["hits"]),
+                    time_s=float(rec["time_s"] or 0.0),
+                    time_between_gates_s=gaps,
+                    source=f"teleop run log, pilot {rec['pilot']}, x{factor:g} speed",
+                )
+            )
+    return eps
+
+
+# -- outputs
+
+
+def _pct(x: float) -> str:
+    return "-" if x is None or math.isnan(x) else f"{100 * x:.0f}%"
+
+
+def markdown_table(
+    rows: dict[tuple[str, str], Summary | str], variants: Sequence[str], conditions: Sequence[str]
+) -> str:
+    """One row per variant, one column group per condition: gate success [CI], hits."""
+    head = "| variant | " + " | ".join(conditions) + " |"
+    sep = "|---|" + "---|" * len(conditions)
+    lines = [
+        head,
+        sep,
+    ]
+    for v in variants:
+        cells = []
+        for c in conditions:
+            s = rows.get((v, c))
+            if isinstance(s, Summary):
+                lo, hi = s.gate_success_ci
+                tbg = s.mean_time_between_gates_s
+                cells.append(
+                    f"{_pct(s.gate_success_rate)} [{_pct(lo)}-{_pct(hi)}], hits {_pct(s.hit_rate)},"
+                    f" crash {_pct(s.crash_rate)}, {'-' if tbg is None else f'{tbg:.2f}'} s/gate"
+                    f" (n={s.episodes})"
+                )
+            else:
+                cells.append(s or "not run")
+        lines.append(f"| {LABELS.get(v, v)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_outputs(
+    out: Path,
+    episodes: list[Episode],
+    rows: dict[tuple[str, str], Summary | str],
+    variants: Sequence[str],
+    conditions: Sequence[str],
+    config: dict[str, Any],
+    plots: bool = True,
+) -> str:
+    out.mkdir(parents=True, exist_ok=True)
+    ep_fields = [
+        "variant",
+        "condition",
+        "seed",
+        "outcome",
+        "gates_passed",
+        "gate_count",
+        "hits",
+        "time_s",
+        "mean_time_between_gates_s",
+        "source",
+    ]
+    with open(out / "episodes.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(ep_fields)
+        for e in episodes:
+            gaps = e.time_between_gates_s
+            w.writerow(
+                [
+                    e.variant,
+                    e.condition,
+                    e.seed,
+                    e.outcome,
+                    e.gates_passed,
+                    e.gate_count,
+                    e.hits,
+                    f"{e.time_s:.4f}",
+                    f"{statistics.fmean(gaps):.4f}" if gaps else "",
+                    e.source,
+                ]
+            )
+    summaries = [s for s in rows.values() if isinstance(s, Summary)]
+    with open(out / "summary.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            [
+                "variant",
+                "condition",
+                "episodes",
+                "gate_success_rate",
+                "gate_success_ci_low",
+                "gate_success_ci_high",
+                "episode_success_rate",
+                "episode_success_ci_low",
+                "episode_success_ci_high",
+                "mean_time_between_gates_s",
+                "hit_rate",
+                "crash_rate",
+                "source",
+            ]
+        )
+        for s in summaries:
+            w.writerow(
+                [
+                    s.variant,
+                    s.condition,
+                    s.episodes,
+                    f"{s.gate_success_rate:.4f}",
+                    f"{s.gate_success_ci[0]:.4f}",
+                    f"{s.gate_success_ci[1]:.4f}",
+                    f"{s.episode_success_rate:.4f}",
+                    f"{s.episode_success_ci[0]:.4f}",
+                    f"{s.episode_success_ci[1]:.4f}",
+                    ""
+                    if s.mean_time_between_gates_s is None
+                    else f"{s.mean_time_between_gates_s:.4f}",
+                    f"{s.hit_rate:.4f}",
+                    f"{s.crash_rate:.4f}",
+                    s.source,
+                ]
+            )
+    md = markdown_table(rows, variants, conditions)
+    sources = sorted({f"{LABELS.get(s.variant, s.variant)}: {s.source}" for s in summaries})
+    note = (
+        "\n\nCells: gate success rate [95% CI], share of episodes with a hit, crash rate,"
+        " mean time between gates, episodes. Seeds "
+        f"{config['seeds'][0]}..{config['seeds'][-1]} per condition. Sources: "
+        + "; ".join(sources)
+        + "."
+    )
+    (out / "results.md").write_text(md + note + "\n")
+    (out / "eval.json").write_text(
+        json.dumps(
+            {
+                "config": config,
+                "summary": [asdict(s) for s in summaries],
+                "not_available": {
+                    f"{v}/{c}": r for (v, c), r in rows.items() if isinstance(r, str)
+                },
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    if plots and summaries:
+        plot_bars(out / "bars.png", summaries, variants, conditions)
+        plot_trajectories(out / "trajectories.png", episodes, conditions)
+    return md + note
+
+
+def plot_bars(
+    path: Path, summaries: list[Summary], variants: Sequence[str], conditions: Sequence[str]
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by = {(s.variant, s.condition): s for s in summaries}
+    shown = [v for v in variants if any((v, c) in by for c in conditions)]
+    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(conditions) * max(1, len(shown)) / 2), 4))
+    width = 0.8 / max(1, len(shown))
+    for i, v in enumerate(shown):
+        xs, ys, err = [], [], [[], []]
+        for j, c in enumerate(conditions):
+            s = by.get((v, c))
+            if s is None:
+                continue
+            xs.append(j + i * width)
+            ys.append(100 * s.gate_success_rate)
+            err[0].append(100 * (s.gate_success_rate - s.gate_success_ci[0]))
+            err[1].append(100 * (s.gate_success_ci[1] - s.gate_success_rate))
+        ax.bar(xs, ys, width, yerr=err, capsize=3, label=LABELS.get(v, v))
+    ax.set_xticks([j + width * (len(shown) - 1) / 2 for j in range(len(conditions))])
+    ax.set_xticklabels(conditions)
+    ax.set_ylabel("gates passed (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8, loc="lower left")
+    ax.set_title("gate success rate per variant and condition (95% CI)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_trajectories(path: Path, episodes: list[Episode], conditions: Sequence[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with_path = [e for e in episodes if e.path_xy and e.gates_xyyaw]
+    if not with_path:
+        return
+    seed = min(e.seed for e in with_path)
+    fig, axes = plt.subplots(1, len(conditions), figsize=(4 * len(conditions), 4), squeeze=False)
+    for ax, c in zip(axes[0], conditions, strict=True):
+        eps = [e for e in with_path if e.seed == seed and e.condition == c]
+        for e in eps:
+            xs, ys = zip(*e.path_xy, strict=True)
+            ax.plot(xs, ys, label=f"{LABELS.get(e.variant, e.variant)}: {e.outcome}")
+        if eps:
+            for gx, gy, yaw in eps[0].gates_xyyaw:
+                dx, dy = -math.sin(yaw) * 0.4, math.cos(yaw) * 0.4
+                ax.plot([gx - dx, gx + dx], [gy - dy, gy + dy], "k-", lw=3)
+        ax.set_title(f"{c}, seed {seed}")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x (m)")
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("y (m)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# -- the command
+
+
+def evaluate(
+    variants: Sequence[str],
+    conditions: Sequence[str],
+    seeds: Sequence[int],
+    out: Path,
+    workers: int = 2,
+    human_dir: Path | None = None,
+    weights_dir: Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    plots: bool = True,
+) -> tuple[list[Episode], dict[tuple[str, str], Summary | str], str]:
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise EvaluationError(f"unknown variants {unknown}; known: {list(VARIANTS)}")
+    from visdyn_bridge.sim import PRESET_NAMES, SimConfig
+
+    bad = [c for c in conditions if c not in PRESET_NAMES]
+    if bad:
+        raise EvaluationError(f"unknown conditions {bad}; known: {list(PRESET_NAMES)}")
+    overrides = dict(overrides or {})
+    episodes: list[Episode] = []
+    rows: dict[tuple[str, str], Summary | str] = {}
+    for v in variants:
+        if v == "expert":
+            eps = run_expert(conditions, seeds, workers, overrides)
+        elif v == "human":
+            eps = read_human_runs(human_dir or Path("runs/human"), SimConfig().course.num_gates)
+        else:
+            ckpt = (weights_dir or Path("models/shipped")) / v
+            for c in conditions:
+                rows[(v, c)] = (
+                    "not trained" if not ckpt.exists() else "weights present; no evaluator yet"
+                )
+            continue
+        episodes.extend(eps)
+        for c in conditions:
+            mine = [e for e in eps if e.condition == c]
+            if mine:
+                rows[(v, c)] = summarize(v, c, mine)
+            else:
+                rows[(v, c)] = "not measured" if v == "human" else "no episodes"
+    config = {
+        "variants": list(variants),
+        "conditions": list(conditions),
+        "seeds": [int(seeds[0]), int(seeds[-1])],
+        "episodes_per_condition": len(seeds),
+        "overrides": overrides,
+        "human_dir": str(human_dir) if human_dir else None,
+        "unix_s": int(time.time()),
+    }
+    text = write_outputs(out, episodes, rows, variants, conditions, config, plots=plots)
+    return episodes, rows, text
+
+
+def _overrides(items: Iterable[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise EvaluationError(f"--set {item!r}: expected key=value (e.g. course.num_gates=3)")
+        out[key] = json.loads(value)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--conditions", default=",".join(CONDITIONS))
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed0", type=int, default=1000, help="first seed (training uses others)")
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--out", type=Path, default=Path("results/eval"))
+    ap.add_argument("--human", type=Path, default=Path("runs/human"), help="teleop run logs")
+    ap.add_argument("--weights", type=Path, default=Path("models/shipped"))
+    ap.add_argument("--set", action="append", default=[], help="SimConfig override key=json")
+    ap.add_argument("--no-plots", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        if args.episodes < 1:
+            raise EvaluationError(f"--episodes: must be >= 1, got {args.episodes}")
+        t0 = time.perf_counter()
+        seeds = list(range(args.seed0, args.seed0 + args.episodes))
+        _, _, text = evaluate(
+            [v for v in args.variants.split(",") if v],
+            [c for c in args.conditions.split(",") if c],
+            seeds,
+            args.out,
+            workers=args.workers,
+            human_dir=args.human,
+            weights_dir=args.weights,
+            overrides=_overrides(args.set),
+            plots=not args.no_plots,
+        )
+    except EvaluationError as e:
+        print(f"evaluation: {e}", file=sys.stderr)
+        return 2
+    print(text)
+    print(f"evaluation: wrote {args.out} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
