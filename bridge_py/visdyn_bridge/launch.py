@@ -42,8 +42,14 @@ PACKAGE_SHARE = {
     "visdyn_bringup": ROOT / "ros_ws" / "src" / "visdyn_bringup",
     "visdyn_msgs": ROOT / "msgs" / "visdyn_msgs",
 }
-RUST_PACKAGES = {"visdyn_nodes": {"cmd_vel_node", "policy_node", "dynamics_node"}}
-PYTHON_EXECUTABLES = {("visdyn_bridge", "bridge_node"): "visdyn_bridge.bridge_node"}
+RUST_PACKAGES = {
+    "visdyn_nodes": {"cmd_vel_node", "policy_node", "dynamics_node"},
+    "visdyn_bags": {"recorder_node", "player_node"},
+}
+PYTHON_EXECUTABLES = {
+    ("visdyn_bridge", "bridge_node"): "visdyn_bridge.bridge_node",
+    ("visdyn_bridge", "teleop"): "visdyn_bridge.teleop",
+}
 SUBST = re.compile(r"\$\(([a-z-]+)\s*([^)]*)\)")
 
 
