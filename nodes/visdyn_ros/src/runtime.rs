@@ -145,6 +145,12 @@ impl NodeRuntime {
         take_valid(sub, &mut self.dropped, topic)
     }
 
+    /// The ros2-client context (its DDS participant), for endpoints the
+    /// typed helpers do not cover (the bag recorder's raw CDR readers).
+    pub fn context(&self) -> &Context {
+        &self._context
+    }
+
     /// Messages dropped so far (malformed or invalid).
     pub fn dropped(&self) -> u64 {
         self.dropped.count

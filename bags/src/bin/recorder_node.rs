@@ -1,0 +1,245 @@
+//! `recorder_node`: records topics into a ROS 2 mcap bag (rosbag2's layout).
+//!
+//! Parameters:
+//! - `output` (bag directory; default `bag_<unix time>`; must not exist or be empty),
+//! - `topics` (comma-separated; default every topic of `visdyn_msgs::topics::ALL`),
+//! - `compression` (`zstd` default, `lz4`, `none`), `chunk_size_bytes` (default 1048576),
+//! - `max_bag_size` (bytes per file, 0 = no split), `max_bag_duration` (s per file, 0 = no split),
+//! - `queue_messages` (messages between the DDS thread and the writer, default 2000).
+//!
+//! Each topic is subscribed with the QoS of the topic table (remaps apply)
+//! and stored as the raw CDR bytes that arrived; log time = receive time,
+//! publish time = the sender's source timestamp. SIGINT/SIGTERM finish the
+//! bag (metadata.yaml) and exit 0; a write error (disk full...) is reported
+//! and exits 1. Dropped messages (writer queue full) are counted, logged and
+//! reported in the final line (JSON on stdout).
+
+use std::sync::mpsc::{sync_channel, TrySendError};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use anyhow::{bail, Context as _, Result};
+use rustdds::no_key::SimpleDataReader;
+use rustdds::{QosPolicies, TopicKind};
+use visdyn_bags::dds::{RawAdapter, RawSample};
+use visdyn_bags::writer::{BagWriter, Compression, TopicId, TopicInfo, WriterOptions};
+use visdyn_msgs::topics;
+use visdyn_ros::qos::qos_profile;
+use visdyn_ros::runtime::NodeRuntime;
+
+const PARAMS: &[&str] = &[
+    "output",
+    "topics",
+    "compression",
+    "chunk_size_bytes",
+    "max_bag_size",
+    "max_bag_duration",
+    "queue_messages",
+];
+
+struct Item {
+    topic: TopicId,
+    log_time: u64,
+    publish_time: u64,
+    data: Vec<u8>,
+}
+
+fn now_nanos() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+/// RTPS time (32.32 fixed point seconds since the epoch) in ns.
+fn ticks_to_nanos(ticks: u64) -> u64 {
+    (ticks >> 32) * 1_000_000_000 + (((ticks & 0xffff_ffff) * 1_000_000_000) >> 32)
+}
+
+fn main() -> Result<()> {
+    let rt = NodeRuntime::start("recorder_node", PARAMS)?;
+    let output: String = rt.args.param("output", String::new())?;
+    let output = if output.is_empty() {
+        format!("bag_{}", now_nanos() / 1_000_000_000)
+    } else {
+        output
+    };
+    let topic_list: String = rt.args.param("topics", String::new())?;
+    let compression: Compression = rt.args.param("compression", "zstd".to_string())?.parse()?;
+    let chunk_size: u64 = rt.args.param("chunk_size_bytes", 1u64 << 20)?;
+    let max_size: u64 = rt.args.param("max_bag_size", 0u64)?;
+    let max_secs: f64 = rt.args.param("max_bag_duration", 0.0)?;
+    let queue: u64 = rt.args.param("queue_messages", 2000u64)?;
+
+    let specs: Vec<_> = if topic_list.trim().is_empty() {
+        topics::ALL.to_vec()
+    } else {
+        let mut v = Vec::new();
+        for name in topic_list
+            .split(',')
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+        {
+            match topics::ALL.iter().find(|t| t.name == name) {
+                Some(t) => v.push(*t),
+                None => bail!(
+                    "parameter topics: {name:?} is not a topic of the system (known: {})",
+                    topics::ALL
+                        .iter()
+                        .map(|t| t.name)
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            }
+        }
+        v
+    };
+
+    let mut writer = BagWriter::create(
+        &output,
+        WriterOptions {
+            compression,
+            chunk_size_bytes: chunk_size,
+            max_file_bytes: (max_size > 0).then_some(max_size),
+            max_file_duration_nanos: (max_secs > 0.0).then_some((max_secs * 1e9) as u64),
+        },
+    )
+    .with_context(|| format!("creating bag {output}"))?;
+
+    // Raw readers on the node's participant, one per topic.
+    let participant = rt.context().domain_participant();
+    let subscriber = participant
+        .create_subscriber(&QosPolicies::qos_none())
+        .context("DDS subscriber")?;
+    let mut readers: Vec<(
+        TopicId,
+        &'static str,
+        SimpleDataReader<RawSample, RawAdapter>,
+    )> = Vec::new();
+    for spec in &specs {
+        let name = rt.args.remap(spec.name);
+        let mut info = TopicInfo::of(spec);
+        info.name = name.clone();
+        let id = writer.add_topic(info)?;
+        let qos: QosPolicies = (&qos_profile(spec.qos)).into();
+        let (pkg, ty) = spec
+            .type_name
+            .split_once("/msg/")
+            .context("type name without /msg/")?;
+        let topic = participant
+            .create_topic(
+                format!("rt{name}"),
+                format!("{pkg}::msg::dds_::{ty}_"),
+                &qos,
+                TopicKind::NoKey,
+            )
+            .with_context(|| format!("topic {name}"))?;
+        let reader = subscriber
+            .create_simple_datareader_no_key::<RawSample, RawAdapter>(&topic, Some(qos))
+            .with_context(|| format!("reader {name}"))?;
+        readers.push((id, spec.name, reader));
+    }
+
+    // The writer runs on its own thread behind a bounded queue: a slow disk
+    // shows as counted drops, never as unbounded memory.
+    let (tx, rx) = sync_channel::<Item>(queue.max(1) as usize);
+    let writer_thread = std::thread::Builder::new()
+        .name("bag-writer".into())
+        .spawn(move || -> Result<visdyn_bags::writer::BagSummary> {
+            for item in rx {
+                writer.write(item.topic, item.log_time, item.publish_time, &item.data)?;
+            }
+            Ok(writer.finish()?)
+        })
+        .context("writer thread")?;
+
+    tracing::info!(bag = %output, topics = specs.len(), "recording");
+    eprintln!(
+        "recorder_node: recording {} topics to {output}",
+        specs.len()
+    );
+    let mut dropped: u64 = 0;
+    let mut received: u64 = 0;
+    let mut writer_gone = false;
+    let mut last_drop_log = std::time::Instant::now() - Duration::from_secs(10);
+    'outer: while rt.running() {
+        let mut any = false;
+        for (id, name, reader) in &readers {
+            reader.drain_read_notifications();
+            loop {
+                match reader.try_take_one() {
+                    Ok(Some(change)) => {
+                        any = true;
+                        received += 1;
+                        let log_time = now_nanos();
+                        let publish_time = change
+                            .write_options
+                            .source_timestamp()
+                            .map(|t| ticks_to_nanos(t.to_ticks()))
+                            .unwrap_or(log_time);
+                        let item = Item {
+                            topic: *id,
+                            log_time,
+                            publish_time,
+                            data: change.sample.0,
+                        };
+                        match tx.try_send(item) {
+                            Ok(()) => {}
+                            Err(TrySendError::Full(_)) => {
+                                dropped += 1;
+                                if last_drop_log.elapsed() >= Duration::from_secs(1) {
+                                    last_drop_log = std::time::Instant::now();
+                                    tracing::warn!(
+                                        topic = name,
+                                        dropped,
+                                        "writer queue full: message dropped"
+                                    );
+                                }
+                            }
+                            Err(TrySendError::Disconnected(_)) => {
+                                writer_gone = true;
+                                break 'outer;
+                            }
+                        }
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        dropped += 1;
+                        tracing::warn!(topic = name, "undecodable sample dropped: {e:?}");
+                    }
+                }
+            }
+        }
+        if !any {
+            rt.idle();
+        }
+    }
+    drop(tx);
+    let result = writer_thread
+        .join()
+        .map_err(|_| anyhow::anyhow!("bag writer thread panicked"))?;
+    rt.stop();
+    match result {
+        Ok(summary) => {
+            println!(
+                "{}",
+                serde_json::json!({
+                    "bag": summary.dir,
+                    "messages": summary.info.message_count,
+                    "received": received,
+                    "dropped": dropped,
+                    "files": summary.info.relative_file_paths,
+                    "message_bytes": summary.message_bytes,
+                })
+            );
+            eprintln!(
+                "recorder_node: {} messages in {output}, {dropped} dropped",
+                summary.info.message_count
+            );
+            Ok(())
+        }
+        Err(e) => {
+            eprintln!("recorder_node: recording failed: {e:#} (received {received}, dropped {dropped}, writer stopped: {writer_gone})");
+            Err(e.context(format!("recording to {output}")))
+        }
+    }
+}
