@@ -21,6 +21,8 @@ forbid() { # crate, forbidden dependency...
 
 forbid visdyn-msgs tch torch-sys ros2-client rustdds
 forbid visdyn-ros tch torch-sys
+# bag I/O builds without libtorch (visdyn_nodes without its `learned` feature)
+forbid visdyn-bags tch torch-sys
 
 [ "$fail" = 0 ] && echo "check-deps: ok (no libtorch outside model/training crates; no DDS in visdyn-msgs)"
 exit "$fail"

@@ -61,6 +61,14 @@ pub enum DynamicsError {
         /// The model.
         model: &'static str,
     },
+    /// The model could not run on the window (wrong image size or encoding).
+    #[error("model {model}: {message}")]
+    Model {
+        /// The model.
+        model: &'static str,
+        /// What was wrong.
+        message: String,
+    },
     /// The model produced non-finite values (never published).
     #[error("model {model} produced a non-finite token")]
     NonFinite {
@@ -77,6 +85,20 @@ pub trait DynamicsModel {
     fn needs_truth(&self) -> bool;
     /// The estimate for the newest frame of the window.
     fn estimate(&mut self, input: &DynamicsInput<'_>) -> Result<Estimate, DynamicsError>;
+}
+
+impl DynamicsModel for Box<dyn DynamicsModel> {
+    fn id(&self) -> &'static str {
+        self.as_ref().id()
+    }
+
+    fn needs_truth(&self) -> bool {
+        self.as_ref().needs_truth()
+    }
+
+    fn estimate(&mut self, input: &DynamicsInput<'_>) -> Result<Estimate, DynamicsError> {
+        self.as_mut().estimate(input)
+    }
 }
 
 /// Copies the frame's privileged truth (see the module docs). For graph
@@ -117,6 +139,10 @@ pub struct DynamicsNode<M: DynamicsModel> {
     window: VecDeque<Pair>,
     pending: Option<(f64, f64)>, // (frame stamp, wall arrival)
     last_action: [f64; 3],
+    /// Stamp of the target `last_action` came with (targets carry their frame's stamp).
+    last_action_stamp: Option<f64>,
+    /// Stamp of the frame before the pending one (None at an episode's first frame).
+    prev_frame_stamp: Option<f64>,
     truth: LatestTruth,
     /// Estimates published.
     pub published: u64,
@@ -132,6 +158,8 @@ impl<M: DynamicsModel> DynamicsNode<M> {
             window: VecDeque::new(),
             pending: None,
             last_action: [0.0; 3],
+            last_action_stamp: None,
+            prev_frame_stamp: None,
             truth: LatestTruth::default(),
             published: 0,
         }
@@ -147,20 +175,34 @@ impl<M: DynamicsModel> DynamicsNode<M> {
         self.window.clear();
         self.pending = None;
         self.last_action = [0.0; 3];
+        self.last_action_stamp = None;
+        self.prev_frame_stamp = None;
         self.truth.clear();
     }
 
-    /// The policy's latest velocity target (the action of the next pair).
+    /// The policy's latest velocity target (the action of the next pair). A
+    /// target for the frame before the pending one that arrives after the
+    /// pending frame (the topics are not ordered with each other) is still
+    /// the pending pair's action.
     pub fn on_action(&mut self, t: &geometry_msgs::TwistStamped) {
         let a = [t.twist.linear.x, t.twist.linear.y, t.twist.linear.z];
-        if a.iter().all(|x| x.is_finite()) {
-            self.last_action = a;
+        if !a.iter().all(|x| x.is_finite()) {
+            return;
+        }
+        let stamp = header_secs(&t.header);
+        self.last_action = a;
+        self.last_action_stamp = Some(stamp);
+        if self.pending.is_some() && self.prev_frame_stamp == Some(stamp) {
+            if let Some(pair) = self.window.back_mut() {
+                pair.action = a;
+            }
         }
     }
 
     /// A camera frame: it joins the window with the latest action.
     pub fn on_image(&mut self, image: sensor_msgs::Image, arrived_wall_secs: f64) {
         let stamp = header_secs(&image.header);
+        self.prev_frame_stamp = self.window.back().map(|p| header_secs(&p.image.header));
         self.window.push_back(Pair {
             image,
             action: self.last_action,
@@ -188,10 +230,11 @@ impl<M: DynamicsModel> DynamicsNode<M> {
     ) -> Option<Result<msg::DynamicsEstimate, DynamicsError>> {
         let (frame, arrived) = self.pending?;
         let truth = self.truth.for_frame(frame);
-        if self.model.needs_truth()
-            && truth.is_none()
-            && now_wall_secs - arrived < self.match_timeout_secs
-        {
+        let truth_ready = !self.model.needs_truth() || truth.is_some();
+        // the pair's action: the target of the frame before (none at an episode's start)
+        let action_ready =
+            self.prev_frame_stamp.is_none() || self.last_action_stamp == self.prev_frame_stamp;
+        if !(truth_ready && action_ready) && now_wall_secs - arrived < self.match_timeout_secs {
             return None;
         }
         self.pending = None;
@@ -294,6 +337,40 @@ mod tests {
         assert_eq!(w, [(2, 1.0), (3, 1.5)]);
         n.reset();
         assert!(n.window().is_empty());
+    }
+
+    fn target(sec: i32, vx: f64) -> geometry_msgs::TwistStamped {
+        let mut t = geometry_msgs::TwistStamped {
+            header: header(sec),
+            ..Default::default()
+        };
+        t.twist.linear.x = vx;
+        t
+    }
+
+    #[test]
+    fn a_frame_waits_for_the_target_of_the_frame_before_even_when_it_comes_late() {
+        let mut n = DynamicsNode::new(PrivilegedPassthrough { max_projectiles: 3 }, 4, 0.5);
+        let (arr, gate) = truth(1);
+        n.on_projectiles(arr);
+        n.on_gate(gate);
+        n.on_image(image(1), 0.0);
+        assert!(
+            n.poll(0.0).is_some(),
+            "an episode's first frame needs no target"
+        );
+        let (arr, gate) = truth(2);
+        n.on_projectiles(arr);
+        n.on_gate(gate);
+        n.on_image(image(2), 0.1); // frame 2 overtook the target of frame 1
+        assert!(n.poll(0.1).is_none(), "waits for frame 1's target");
+        n.on_action(&target(1, 0.75));
+        assert!(n.poll(0.12).unwrap().is_ok());
+        assert_eq!(n.window().back().unwrap().action, [0.75, 0.0, 0.0]);
+        // a target that never comes: the frame goes on after the timeout
+        n.on_image(image(3), 1.0);
+        assert!(n.poll(1.1).is_none());
+        assert!(n.poll(1.6).is_some());
     }
 
     #[test]

@@ -6,5 +6,7 @@
 pub mod cmd_vel;
 pub mod dynamics;
 pub mod expert;
+#[cfg(feature = "learned")]
+pub mod learned;
 pub mod policy;
 pub mod truth;

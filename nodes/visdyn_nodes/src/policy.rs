@@ -40,6 +40,15 @@ pub enum PolicyError {
         /// The input.
         input: &'static str,
     },
+    /// The model could not run on this frame's inputs (wrong image size or
+    /// encoding, malformed estimate); nothing is published.
+    #[error("policy {policy}: {message}")]
+    Model {
+        /// The policy.
+        policy: &'static str,
+        /// What was wrong.
+        message: String,
+    },
     /// The policy produced a non-finite action (never published).
     #[error("policy {policy} produced a non-finite action {action:?}")]
     NonFinite {
@@ -57,6 +66,16 @@ pub trait Policy {
     fn name(&self) -> &'static str;
     /// The velocity target (world frame, m/s).
     fn act(&mut self, input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError>;
+    /// Whether a frame waits for its privileged truth (same stamp) before acting.
+    fn needs_truth(&self) -> bool {
+        true
+    }
+    /// Whether a frame waits for its dynamics estimate (same stamp) before acting.
+    fn needs_dynamics(&self) -> bool {
+        false
+    }
+    /// A new episode starts (a policy with memory forgets it).
+    fn reset(&mut self) {}
 }
 
 impl Policy for Box<dyn Policy> {
@@ -66,6 +85,18 @@ impl Policy for Box<dyn Policy> {
 
     fn act(&mut self, input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError> {
         self.as_mut().act(input)
+    }
+
+    fn needs_truth(&self) -> bool {
+        self.as_ref().needs_truth()
+    }
+
+    fn needs_dynamics(&self) -> bool {
+        self.as_ref().needs_dynamics()
+    }
+
+    fn reset(&mut self) {
+        self.as_mut().reset()
     }
 }
 
@@ -80,6 +111,10 @@ impl Policy for HoverPolicy {
 
     fn act(&mut self, _input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError> {
         Ok([0.0; 3])
+    }
+
+    fn needs_truth(&self) -> bool {
+        false
     }
 }
 
@@ -191,6 +226,11 @@ impl<P: Policy> PolicyNode<P> {
         self.policy.name()
     }
 
+    /// Whether the policy acts on `/visdyn/dynamics` (the node subscribes then).
+    pub fn needs_dynamics(&self) -> bool {
+        self.policy.needs_dynamics()
+    }
+
     /// A new camera frame (replaces one not yet acted on); `arrived_secs`
     /// is wall time, as is `poll`'s (waiting is about messages in transit).
     pub fn on_image(&mut self, img: sensor_msgs::Image, arrived_secs: f64) {
@@ -218,10 +258,18 @@ impl<P: Policy> PolicyNode<P> {
         self.image = None;
         self.truth.clear();
         self.dynamics = None;
+        self.policy.reset();
     }
 
-    fn truth_matches(&self, frame_secs: f64) -> bool {
-        self.truth.for_frame(frame_secs).is_some()
+    /// Whether everything the policy waits for has come in for this frame.
+    fn inputs_match(&self, frame_secs: f64) -> bool {
+        let truth = !self.policy.needs_truth() || self.truth.for_frame(frame_secs).is_some();
+        let dynamics = !self.policy.needs_dynamics()
+            || self
+                .dynamics
+                .as_ref()
+                .is_some_and(|d| header_secs(&d.header) == frame_secs);
+        truth && dynamics
     }
 
     /// The velocity target for the pending frame, when it is time to act.
@@ -231,14 +279,14 @@ impl<P: Policy> PolicyNode<P> {
     ) -> Option<Result<geometry_msgs::TwistStamped, PolicyError>> {
         let (img, arrived) = self.image.as_ref()?;
         let frame = header_secs(&img.header);
-        if !self.truth_matches(frame) && now_secs - arrived < self.match_timeout_secs {
-            return None; // wait for this frame's truth
+        if !self.inputs_match(frame) && now_secs - arrived < self.match_timeout_secs {
+            return None; // wait for this frame's truth / estimate
         }
-        if !self.truth_matches(frame) {
+        if !self.inputs_match(frame) {
             self.truth_timeouts += 1;
             tracing::warn!(
                 frame_secs = frame,
-                "acting without this frame's privileged truth"
+                "acting without this frame's privileged truth or dynamics estimate"
             );
         }
         let (img, _) = self.image.take()?;

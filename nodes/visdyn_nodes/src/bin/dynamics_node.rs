@@ -2,14 +2,19 @@
 //! `/visdyn/dynamics` for every frame through a dynamics model.
 //!
 //! Parameters: `model` (`passthrough`: copies the frame's privileged truth,
-//! for graph tests; the learned module comes with training), `window_length`
-//! (N, default 4), `max_projectiles` (P_max, default 3),
+//! for graph tests; `learned`: the trained module of the checkpoint folder
+//! `checkpoint`, with `dinov2_weights` when it was trained on DINOv2
+//! features), `window_length` (N, default 4; a learned module uses its own N
+//! and P_max), `max_projectiles` (P_max, default 3),
 //! `match_timeout_secs` (wall time a frame waits for its truth, default
 //! 0.25 s), `use_sim_time`.
 
-use anyhow::{bail, Result};
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
 use visdyn_msgs::{geometry_msgs, msg, sensor_msgs, topics};
-use visdyn_nodes::dynamics::{DynamicsNode, PrivilegedPassthrough};
+use visdyn_nodes::dynamics::{DynamicsModel, DynamicsNode, PrivilegedPassthrough};
+use visdyn_nodes::learned::LearnedDynamics;
 use visdyn_ros::runtime::NodeRuntime;
 
 const PARAMS: &[&str] = &[
@@ -17,24 +22,37 @@ const PARAMS: &[&str] = &[
     "window_length",
     "max_projectiles",
     "match_timeout_secs",
+    "checkpoint",
+    "dinov2_weights",
 ];
 
 fn main() -> Result<()> {
     let mut rt = NodeRuntime::start("dynamics_node", PARAMS)?;
     let model: String = rt.args.param("model", "passthrough".to_string())?;
-    if model != "passthrough" {
-        bail!("parameter model: {model:?} is not available (available: passthrough)");
-    }
-    let window = rt.args.param("window_length", 4u64)? as usize;
+    let mut window = rt.args.param("window_length", 4u64)? as usize;
     let p_max = rt.args.param("max_projectiles", 3u64)? as usize;
     let timeout: f64 = rt.args.param("match_timeout_secs", 0.25)?;
-    let mut node = DynamicsNode::new(
-        PrivilegedPassthrough {
+    let model: Box<dyn DynamicsModel> = match model.as_str() {
+        "passthrough" => Box::new(PrivilegedPassthrough {
             max_projectiles: p_max,
-        },
-        window,
-        timeout,
-    );
+        }),
+        "learned" => {
+            let dir: String = rt.args.param("checkpoint", String::new())?;
+            if dir.is_empty() {
+                bail!("parameter checkpoint: required with model:=learned (a checkpoint folder)");
+            }
+            let dinov2: String = rt.args.param("dinov2_weights", String::new())?;
+            let dinov2 = (!dinov2.is_empty()).then(|| PathBuf::from(dinov2));
+            let m = LearnedDynamics::load(dir.as_ref(), dinov2.as_deref())
+                .with_context(|| format!("dynamics_node: loading the module from {dir}"))?;
+            window = m.history_frames();
+            Box::new(m)
+        }
+        other => {
+            bail!("parameter model: {other:?} is not available (available: passthrough, learned)")
+        }
+    };
+    let mut node = DynamicsNode::new(model, window, timeout);
     let images = rt.subscription::<sensor_msgs::Image>(&topics::CAMERA_IMAGE)?;
     let targets = rt.subscription::<geometry_msgs::TwistStamped>(&topics::VELOCITY_TARGET)?;
     let projectiles = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;

@@ -2,17 +2,33 @@
 //! `/visdyn/velocity_target`, from the image, the privileged truth (or the
 //! dynamics estimate) and the previous action, through a policy.
 //!
-//! Parameters: `policy` (`scripted_expert`, or `hover`, the null policy;
-//! the learned policies come with training), `match_timeout_secs` (how long a frame waits for its truth,
+//! Parameters: `policy` (`scripted_expert`; `hover`, the null policy; or
+//! `learned`, a trained policy from the checkpoint folder `checkpoint`),
+//! `objects` (learned policies with object tokens: `privileged`, the phase-1
+//! policy on the privileged truth, or `predicted`, the vision-only policy on
+//! the dynamics module's `/visdyn/dynamics`), `dinov2_weights` (a DINOv2
+//! safetensors file when the policy was trained on DINOv2 features),
+//! `speed_cap_mps` (the learned policy's output clamp, 3.0, as in training),
+//! `match_timeout_secs` (how long a frame waits for its truth or estimate,
 //! wall time, default 0.25 s), `use_sim_time`.
 
-use anyhow::{bail, Result};
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
 use visdyn_msgs::{geometry_msgs, msg, sensor_msgs, topics};
 use visdyn_nodes::expert::ExpertConfig;
+use visdyn_nodes::learned::{LearnedPolicy, ObjectSource};
 use visdyn_nodes::policy::{ExpertPolicy, HoverPolicy, Policy, PolicyNode};
 use visdyn_ros::runtime::NodeRuntime;
 
-const PARAMS: &[&str] = &["policy", "match_timeout_secs"];
+const PARAMS: &[&str] = &[
+    "policy",
+    "match_timeout_secs",
+    "checkpoint",
+    "objects",
+    "dinov2_weights",
+    "speed_cap_mps",
+];
 
 fn main() -> Result<()> {
     let mut rt = NodeRuntime::start("policy_node", PARAMS)?;
@@ -21,8 +37,29 @@ fn main() -> Result<()> {
     let policy: Box<dyn Policy> = match policy_name.as_str() {
         "scripted_expert" => Box::new(ExpertPolicy::new(ExpertConfig::default())),
         "hover" => Box::new(HoverPolicy),
+        "learned" => {
+            let dir: String = rt.args.param("checkpoint", String::new())?;
+            if dir.is_empty() {
+                bail!("parameter checkpoint: required with policy:=learned (a checkpoint folder)");
+            }
+            let objects: String = rt.args.param("objects", "privileged".to_string())?;
+            let source = match objects.as_str() {
+                "privileged" => ObjectSource::Privileged,
+                "predicted" => ObjectSource::Predicted,
+                other => bail!("parameter objects: {other:?} (expected privileged or predicted)"),
+            };
+            let dinov2: String = rt.args.param("dinov2_weights", String::new())?;
+            let dinov2 = (!dinov2.is_empty()).then(|| PathBuf::from(dinov2));
+            let cap: f64 = rt.args.param("speed_cap_mps", 3.0)?;
+            if !(cap.is_finite() && cap > 0.0) {
+                bail!("parameter speed_cap_mps: must be finite and > 0, got {cap}");
+            }
+            let p = LearnedPolicy::load(dir.as_ref(), source, dinov2.as_deref(), cap as f32)
+                .with_context(|| format!("policy_node: loading the policy from {dir}"))?;
+            Box::new(p)
+        }
         other => bail!(
-            "parameter policy: {other:?} is not available (available: scripted_expert, hover)"
+            "parameter policy: {other:?} is not available (available: scripted_expert, hover, learned)"
         ),
     };
     let mut node = PolicyNode::new(policy, match_timeout);
@@ -30,6 +67,10 @@ fn main() -> Result<()> {
     let projectiles = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;
     let gates = rt.subscription::<msg::Gate>(&topics::TARGET_GATE)?;
     let episodes = rt.subscription::<msg::EpisodeEvent>(&topics::EPISODE)?;
+    let dynamics = node
+        .needs_dynamics()
+        .then(|| rt.subscription::<msg::DynamicsEstimate>(&topics::DYNAMICS))
+        .transpose()?;
     let target_pub = rt.publisher::<geometry_msgs::TwistStamped>(&topics::VELOCITY_TARGET)?;
     tracing::info!(policy = node.policy_name(), "policy node ready");
 
@@ -51,6 +92,11 @@ fn main() -> Result<()> {
         }
         while let Some(g) = rt.take(&gates, topics::TARGET_GATE.name) {
             node.on_gate(g);
+        }
+        if let Some(sub) = &dynamics {
+            while let Some(d) = rt.take(sub, topics::DYNAMICS.name) {
+                node.on_dynamics(d);
+            }
         }
         while let Some(img) = rt.take(&images, topics::CAMERA_IMAGE.name) {
             node.on_image(img, now);

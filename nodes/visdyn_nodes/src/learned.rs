@@ -1,0 +1,550 @@
+//! The learned models behind the node traits: [`LearnedPolicy`] (a
+//! [`Policy`]) and [`LearnedDynamics`] (a [`DynamicsModel`]), loaded from the
+//! checkpoint folders the trainer writes (docs/training.md):
+//!
+//! | file in the folder | what | written by |
+//! |---|---|---|
+//! | `policy.{json,safetensors}` | the transformer policy (+ its privileged MLP) | phase 1 |
+//! | `encoder.{json,safetensors}` | the policy's patch encoder (variants with images) | phase 1 |
+//! | `dynamics.{json,safetensors}` | the dynamics module | phase 2 |
+//! | `dynamics_encoder.{json,safetensors}` | the image encoder of the dynamics module | phase 2 |
+//!
+//! A DINOv2 encoder is not copied into checkpoints: pass its weights file
+//! (`dinov2_weights`) instead of the patch encoder.
+//!
+//! The per-frame computation is [`LearnedPolicy::act_frame`] /
+//! [`LearnedDynamics::estimate_window`] on plain arrays (rgb8 bytes, the
+//! privileged rows of `visdyn_msgs::privileged`, the previous action): the
+//! trainer's evaluator calls the same functions on the simulator's arrays,
+//! the node calls them on the rows it builds from the messages, so a policy
+//! evaluated directly and one flying in the graph run the same code.
+//!
+//! Tensors are made exactly as the trainer makes them (rgb8 `(1, h, w, 3)` ->
+//! `(1, 3, h, w)` float / 255; the frame history of variant B2 starts an
+//! episode with its first frame repeated), so the node acts as the policy did
+//! in training.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+
+use tch::{nn, Device, Kind, Tensor};
+use visdyn_models::checkpoint::paths;
+use visdyn_models::{
+    images_from_rgb8, Checkpoint, Dinov2, Dinov2Config, Dynamics, ObjectTokens, PatchEncoder,
+    Policy as PolicyModel, PolicyInput as ModelInput, PolicyVariant,
+};
+use visdyn_msgs::privileged::privileged_rows;
+
+use crate::dynamics::{DynamicsError, DynamicsInput, DynamicsModel, Estimate};
+use crate::policy::{Policy, PolicyError, PolicyInput};
+
+/// Why a checkpoint folder could not be loaded (the message names the file).
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// A file the model needs is not in the folder.
+    #[error("{dir}: no {file} (expected {what})")]
+    Missing {
+        dir: PathBuf,
+        file: String,
+        what: &'static str,
+    },
+    /// The model files are there but wrong (shapes, names, values, config).
+    #[error("{0}")]
+    Model(String),
+    /// The parts do not fit together.
+    #[error("{dir}: {message}")]
+    Mismatch { dir: PathBuf, message: String },
+}
+
+fn require(dir: &Path, name: &str, what: &'static str) -> Result<PathBuf, LoadError> {
+    let base = dir.join(name);
+    let (weights, json) = paths(&base);
+    for f in [&weights, &json] {
+        if !f.exists() {
+            return Err(LoadError::Missing {
+                dir: dir.to_path_buf(),
+                file: f.file_name().unwrap_or_default().to_string_lossy().into(),
+                what,
+            });
+        }
+    }
+    Ok(base)
+}
+
+fn model_err(e: impl std::fmt::Display) -> LoadError {
+    LoadError::Model(e.to_string())
+}
+
+/// An image encoder as the trainer uses it: rgb8 -> `(1, tokens, dim)`.
+pub enum FrameEncoder {
+    /// The trainable patch encoder (trained in phase 1, or phase 2 for B3).
+    Patch(Checkpoint<PatchEncoder>),
+    /// Frozen DINOv2.
+    Dinov2 { _vs: nn::VarStore, model: Dinov2 },
+}
+
+impl FrameEncoder {
+    /// `dir/name.{json,safetensors}`, or DINOv2 from `dinov2_weights`.
+    pub fn load(dir: &Path, name: &str, dinov2_weights: Option<&Path>) -> Result<Self, LoadError> {
+        match dinov2_weights {
+            Some(w) => {
+                let (vs, model) = Dinov2::load(w, &Dinov2Config::vit_small_14(), Device::Cpu)
+                    .map_err(model_err)?;
+                Ok(Self::Dinov2 { _vs: vs, model })
+            }
+            None => {
+                let base = require(dir, name, "the patch encoder checkpoint")?;
+                Ok(Self::Patch(
+                    Checkpoint::<PatchEncoder>::load(&base, Device::Cpu).map_err(model_err)?,
+                ))
+            }
+        }
+    }
+
+    /// Token width.
+    pub fn dim(&self) -> i64 {
+        match self {
+            Self::Patch(e) => e.model.config().dim,
+            Self::Dinov2 { model, .. } => model.config().hidden_size,
+        }
+    }
+
+    /// The image size the encoder takes (`None`: any, DINOv2 resizes).
+    pub fn image_size(&self) -> Option<(usize, usize)> {
+        match self {
+            Self::Patch(e) => {
+                let c = e.model.config();
+                Some((c.image_height as usize, c.image_width as usize))
+            }
+            Self::Dinov2 { .. } => None,
+        }
+    }
+
+    /// One rgb8 frame -> `(1, tokens, dim)`, without gradients.
+    pub fn encode(&self, rgb8: &[u8], height: usize, width: usize) -> Result<Tensor, String> {
+        if let Some((h, w)) = self.image_size() {
+            if (h, w) != (height, width) {
+                return Err(format!(
+                    "image is {height}x{width}, the encoder takes {h}x{w}"
+                ));
+            }
+        }
+        let x = images_from_rgb8(rgb8, height as i64, width as i64).map_err(|e| e.to_string())?;
+        tch::no_grad(|| match self {
+            Self::Patch(e) => Ok(e.model.forward_unchecked(&x)),
+            Self::Dinov2 { model, .. } => model.patch_tokens(&x).map_err(|e| e.to_string()),
+        })
+    }
+}
+
+/// Where the policy's object tokens come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObjectSource {
+    /// Phase 1 / the privileged policy: the privileged truth, encoded by the
+    /// policy's own MLP.
+    Privileged,
+    /// The vision-only policy: the dynamics module's estimate (`/visdyn/dynamics`).
+    Predicted,
+}
+
+/// One frame's inputs on plain arrays.
+#[derive(Debug, Clone, Copy)]
+pub struct Frame<'a> {
+    /// rgb8, `height * width * 3` bytes.
+    pub image: &'a [u8],
+    pub height: usize,
+    pub width: usize,
+    /// `(P_max + 1) * 9` privileged rows and `P_max + 1` mask (ObjectSource::Privileged).
+    pub privileged: Option<(&'a [f32], &'a [f32])>,
+    /// `(P_max + 1) * d_model` predicted tokens and `P_max + 1` presence (ObjectSource::Predicted).
+    pub predicted: Option<(&'a [f32], &'a [f32])>,
+    /// The previous (clamped) velocity target, m/s.
+    pub prev_action: [f32; 3],
+}
+
+/// The transformer policy of a checkpoint folder, acting deterministically
+/// (the Gaussian's mean, clamped to the speed cap as in training).
+pub struct LearnedPolicy {
+    name: &'static str,
+    policy: Checkpoint<PolicyModel>,
+    encoder: Option<FrameEncoder>,
+    source: ObjectSource,
+    /// Image tokens of the last frames (B2), oldest first.
+    history: VecDeque<Tensor>,
+    frames: usize,
+    p_max: usize,
+    speed_cap_mps: f32,
+}
+
+impl LearnedPolicy {
+    /// Loads `dir/policy.*` (+ `dir/encoder.*`, or DINOv2 from `dinov2_weights`, for
+    /// the variants with images).
+    pub fn load(
+        dir: &Path,
+        source: ObjectSource,
+        dinov2_weights: Option<&Path>,
+        speed_cap_mps: f32,
+    ) -> Result<Self, LoadError> {
+        let base = require(dir, "policy", "the policy checkpoint (phase 1)")?;
+        let policy = Checkpoint::<PolicyModel>::load(&base, Device::Cpu).map_err(model_err)?;
+        let cfg = policy.model.config().clone();
+        let mismatch = |message: String| LoadError::Mismatch {
+            dir: dir.to_path_buf(),
+            message,
+        };
+        let frames = cfg.image_frames() as usize;
+        let encoder = if frames > 0 {
+            let e = FrameEncoder::load(dir, "encoder", dinov2_weights)?;
+            if e.dim() != cfg.image_dim {
+                return Err(mismatch(format!(
+                    "the encoder makes {}-wide tokens, the policy takes image_dim {}",
+                    e.dim(),
+                    cfg.image_dim
+                )));
+            }
+            Some(e)
+        } else {
+            None
+        };
+        if !cfg.uses_objects() && source == ObjectSource::Predicted {
+            return Err(mismatch(format!(
+                "variant {} takes no object tokens, so it cannot fly on predictions",
+                cfg.variant.name()
+            )));
+        }
+        let name = match (cfg.variant, source) {
+            (PolicyVariant::Full, ObjectSource::Privileged) => "learned_privileged",
+            (PolicyVariant::Full, ObjectSource::Predicted) => "learned_vision",
+            (PolicyVariant::B3NoImage, ObjectSource::Privileged) => "learned_b3_privileged",
+            (PolicyVariant::B3NoImage, ObjectSource::Predicted) => "learned_b3",
+            (PolicyVariant::B1CurrentImage, _) => "learned_b1",
+            (PolicyVariant::B2ImageHistory, _) => "learned_b2",
+        };
+        Ok(Self {
+            name,
+            p_max: cfg.privileged.p_max as usize,
+            frames,
+            policy,
+            encoder,
+            source,
+            history: VecDeque::new(),
+            speed_cap_mps,
+        })
+    }
+
+    /// Where it takes its object tokens from.
+    pub fn source(&self) -> ObjectSource {
+        self.source
+    }
+
+    /// Whether the variant takes object tokens at all (B1, B2 do not).
+    pub fn uses_objects(&self) -> bool {
+        self.policy.model.config().uses_objects()
+    }
+
+    /// P_max of the policy.
+    pub fn p_max(&self) -> usize {
+        self.p_max
+    }
+
+    /// A new episode: the frame history starts again.
+    pub fn reset_history(&mut self) {
+        self.history.clear();
+    }
+
+    /// The velocity target for one frame (world ENU, m/s, clamped to the cap).
+    pub fn act_frame(&mut self, frame: &Frame<'_>) -> Result<[f32; 3], String> {
+        let rows = self.p_max as i64 + 1;
+        let image_tokens = match &self.encoder {
+            Some(enc) => {
+                let t = enc.encode(frame.image, frame.height, frame.width)?; // (1, tokens, dim)
+                if self.history.is_empty() {
+                    // an episode's first frame fills the whole history (as in training)
+                    self.history = std::iter::repeat_with(|| t.shallow_clone())
+                        .take(self.frames)
+                        .collect();
+                } else {
+                    self.history.pop_front();
+                    self.history.push_back(t);
+                }
+                let frames: Vec<Tensor> = self.history.iter().map(|t| t.unsqueeze(1)).collect();
+                Some(Tensor::cat(&frames, 1)) // (1, frames, tokens, dim)
+            }
+            None => None,
+        };
+        let prev = Tensor::from_slice(&frame.prev_action).view([1, 3]);
+        let (features, mask) = if !self.uses_objects() {
+            (None, None)
+        } else {
+            let (values, mask, width, what) = match self.source {
+                ObjectSource::Privileged => {
+                    let (r, m) = frame
+                        .privileged
+                        .ok_or("no privileged truth for this frame")?;
+                    (r, m, 9, "privileged rows")
+                }
+                ObjectSource::Predicted => {
+                    let (t, m) = frame
+                        .predicted
+                        .ok_or("no dynamics estimate for this frame")?;
+                    let d = self.policy.model.config().d_model;
+                    (t, m, d, "predicted tokens")
+                }
+            };
+            if values.len() as i64 != rows * width || mask.len() as i64 != rows {
+                return Err(format!(
+                    "{what}: {} values and {} mask entries, expected {} and {rows}",
+                    values.len(),
+                    mask.len(),
+                    rows * width
+                ));
+            }
+            if !values.iter().chain(mask).all(|v| v.is_finite()) {
+                return Err(format!("{what}: not finite"));
+            }
+            let binary: Vec<f32> = mask
+                .iter()
+                .map(|&p| if p > 0.5 { 1.0 } else { 0.0 })
+                .collect();
+            (
+                Some(Tensor::from_slice(values).view([1, rows, width])),
+                Some(Tensor::from_slice(&binary).view([1, rows])),
+            )
+        };
+        let objects = match (&features, &mask, self.source) {
+            (Some(f), Some(m), ObjectSource::Privileged) => Some(ObjectTokens::Privileged {
+                features: f,
+                mask: m,
+            }),
+            (Some(t), Some(m), ObjectSource::Predicted) => {
+                Some(ObjectTokens::Predicted { tokens: t, mask: m })
+            }
+            _ => None,
+        };
+        let input = ModelInput {
+            prev_action: &prev,
+            image_tokens: image_tokens.as_ref(),
+            objects,
+        };
+        let out = tch::no_grad(|| self.policy.model.forward(&input)).map_err(|e| e.to_string())?;
+        let cap = f64::from(self.speed_cap_mps);
+        let mean = out.mean.clamp(-cap, cap).to_kind(Kind::Float).view([-1]);
+        let v = Vec::<f32>::try_from(&mean).map_err(|e| e.to_string())?;
+        Ok([v[0], v[1], v[2]])
+    }
+}
+
+impl Policy for LearnedPolicy {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn needs_truth(&self) -> bool {
+        self.uses_objects() && self.source == ObjectSource::Privileged
+    }
+
+    fn needs_dynamics(&self) -> bool {
+        self.uses_objects() && self.source == ObjectSource::Predicted
+    }
+
+    fn reset(&mut self) {
+        self.reset_history();
+    }
+
+    fn act(&mut self, input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError> {
+        let name = self.name;
+        let model = |message: String| PolicyError::Model {
+            policy: name,
+            message,
+        };
+        let img = input.image;
+        if img.encoding != "rgb8" {
+            return Err(model(format!(
+                "image encoding {:?}, expected rgb8",
+                img.encoding
+            )));
+        }
+        let rows = match (self.needs_truth(), input.projectiles, input.gate) {
+            (true, Some(p), Some(g)) => Some(privileged_rows(p, g, self.p_max)),
+            (true, _, _) => {
+                return Err(PolicyError::MissingInput {
+                    policy: name,
+                    input: "/visdyn/projectiles + /visdyn/target_gate",
+                })
+            }
+            (false, _, _) => None,
+        };
+        let predicted = match (self.needs_dynamics(), input.dynamics) {
+            (true, Some(d)) => Some((d.tokens.as_slice(), d.token_presence.as_slice())),
+            (true, None) => {
+                return Err(PolicyError::MissingInput {
+                    policy: name,
+                    input: "/visdyn/dynamics",
+                })
+            }
+            (false, _) => None,
+        };
+        let frame = Frame {
+            image: &img.data,
+            height: img.height as usize,
+            width: img.width as usize,
+            privileged: rows
+                .as_ref()
+                .map(|r| (r.rows.as_slice(), r.mask.as_slice())),
+            predicted,
+            prev_action: input.prev_action.map(|v| v as f32),
+        };
+        let a = self.act_frame(&frame).map_err(model)?;
+        Ok(a.map(f64::from))
+    }
+}
+
+/// The dynamics module of a checkpoint folder (`dynamics.*` + `dynamics_encoder.*`).
+pub struct LearnedDynamics {
+    dynamics: Checkpoint<Dynamics>,
+    encoder: FrameEncoder,
+    /// Image tokens of the frames of the window, by header stamp (ns), oldest first.
+    cache: VecDeque<(i64, Tensor)>,
+}
+
+impl LearnedDynamics {
+    /// Loads the dynamics module and its encoder from `dir`.
+    pub fn load(dir: &Path, dinov2_weights: Option<&Path>) -> Result<Self, LoadError> {
+        let base = require(dir, "dynamics", "the dynamics module checkpoint (phase 2)")?;
+        let dynamics = Checkpoint::<Dynamics>::load(&base, Device::Cpu).map_err(model_err)?;
+        let encoder = FrameEncoder::load(dir, "dynamics_encoder", dinov2_weights)?;
+        if encoder.dim() != dynamics.model.config().image_dim {
+            return Err(LoadError::Mismatch {
+                dir: dir.to_path_buf(),
+                message: format!(
+                    "the dynamics encoder makes {}-wide tokens, the module takes image_dim {}",
+                    encoder.dim(),
+                    dynamics.model.config().image_dim
+                ),
+            });
+        }
+        Ok(Self {
+            dynamics,
+            encoder,
+            cache: VecDeque::new(),
+        })
+    }
+
+    /// N: the pairs the module looks at.
+    pub fn history_frames(&self) -> usize {
+        self.dynamics.model.config().history_frames as usize
+    }
+
+    /// Width of the predicted tokens (the policy's d_model).
+    pub fn token_dim(&self) -> usize {
+        self.dynamics.model.config().token_dim as usize
+    }
+
+    /// The estimate from the last pairs (oldest first; at most N used, fewer at an
+    /// episode's start: the missing older frames are masked out, as in training).
+    /// `frames` are (rgb8, height, width, the action before the frame);
+    /// returns `(P_max + 1) * token_dim` tokens and `P_max + 1` presence
+    /// probabilities (the gate's is 1).
+    pub fn estimate_window(
+        &self,
+        frames: &[(Tensor, [f32; 3])],
+    ) -> Result<(Vec<f32>, Vec<f32>), String> {
+        let n = self.history_frames();
+        let used = &frames[frames.len().saturating_sub(n)..];
+        if used.is_empty() {
+            return Err("no frames".into());
+        }
+        let pad = n - used.len();
+        let first = &used[0].0; // (1, tokens, dim)
+        let mut tokens: Vec<Tensor> = (0..pad).map(|_| first.zeros_like()).collect();
+        tokens.extend(used.iter().map(|(t, _)| t.shallow_clone()));
+        let mut actions: Vec<f32> = vec![0.0; 3 * pad];
+        for (_, a) in used {
+            actions.extend_from_slice(a);
+        }
+        let valid: Vec<f32> = (0..n).map(|i| if i < pad { 0.0 } else { 1.0 }).collect();
+        let image_tokens = Tensor::stack(&tokens, 1); // (1, n, tokens, dim)
+        let actions = Tensor::from_slice(&actions).view([1, n as i64, 3]);
+        let mask = Tensor::from_slice(&valid).view([1, n as i64]);
+        let out = tch::no_grad(|| {
+            self.dynamics
+                .model
+                .forward(&image_tokens, &actions, Some(&mask))
+        })
+        .map_err(|e| e.to_string())?;
+        let presence = Tensor::cat(
+            &[
+                out.presence_logits.sigmoid(),
+                Tensor::ones([1, 1], (Kind::Float, Device::Cpu)),
+            ],
+            1,
+        );
+        let to_vec =
+            |t: &Tensor| Vec::<f32>::try_from(&t.to_kind(Kind::Float).contiguous().view([-1]));
+        Ok((
+            to_vec(&out.tokens).map_err(|e| e.to_string())?,
+            to_vec(&presence).map_err(|e| e.to_string())?,
+        ))
+    }
+
+    /// One frame's image tokens (for [`Self::estimate_window`]).
+    pub fn encode(&self, rgb8: &[u8], height: usize, width: usize) -> Result<Tensor, String> {
+        self.encoder.encode(rgb8, height, width)
+    }
+}
+
+fn stamp_nanos(h: &visdyn_msgs::std_msgs::Header) -> i64 {
+    i64::from(h.stamp.sec) * 1_000_000_000 + i64::from(h.stamp.nanosec)
+}
+
+impl DynamicsModel for LearnedDynamics {
+    fn id(&self) -> &'static str {
+        "learned"
+    }
+
+    fn needs_truth(&self) -> bool {
+        false
+    }
+
+    fn estimate(&mut self, input: &DynamicsInput<'_>) -> Result<Estimate, DynamicsError> {
+        let failed = |message: String| DynamicsError::Model {
+            model: "learned",
+            message,
+        };
+        let n = self.history_frames();
+        let window: Vec<_> = input.window.iter().collect();
+        let used = &window[window.len().saturating_sub(n)..];
+        // Keep the tokens of the frames still in the window; encode the new ones.
+        let keep: Vec<i64> = used.iter().map(|p| stamp_nanos(&p.image.header)).collect();
+        self.cache.retain(|(s, _)| keep.contains(s));
+        let mut frames = Vec::with_capacity(used.len());
+        for p in used {
+            let s = stamp_nanos(&p.image.header);
+            let tokens = match self.cache.iter().find(|(k, _)| *k == s) {
+                Some((_, t)) => t.shallow_clone(),
+                None => {
+                    let img = &p.image;
+                    if img.encoding != "rgb8" {
+                        return Err(failed(format!(
+                            "image encoding {:?}, expected rgb8",
+                            img.encoding
+                        )));
+                    }
+                    let t = self
+                        .encoder
+                        .encode(&img.data, img.height as usize, img.width as usize)
+                        .map_err(failed)?;
+                    self.cache.push_back((s, t.shallow_clone()));
+                    t
+                }
+            };
+            frames.push((tokens, p.action.map(|v| v as f32)));
+        }
+        let (tokens, presence) = self.estimate_window(&frames).map_err(failed)?;
+        Ok(Estimate {
+            tokens,
+            presence,
+            dim: self.token_dim(),
+        })
+    }
+}

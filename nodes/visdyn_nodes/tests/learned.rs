@@ -1,0 +1,313 @@
+//! The learned policy and dynamics module behind the node traits, on
+//! checkpoint folders written here from freshly initialized models (the
+//! trained ones are loaded the same way).
+#![cfg(feature = "learned")]
+
+use std::path::{Path, PathBuf};
+
+use tch::Device;
+use visdyn_models::{
+    Checkpoint, Dynamics, DynamicsConfig, PatchEncoder, PatchEncoderConfig, Policy, PolicyConfig,
+    PolicyVariant,
+};
+use visdyn_msgs::{
+    builtin_interfaces::Time, geometry_msgs, msg, sensor_msgs, std_msgs, RosMessage,
+};
+use visdyn_nodes::dynamics::DynamicsNode;
+use visdyn_nodes::learned::{Frame, LearnedDynamics, LearnedPolicy, LoadError, ObjectSource};
+use visdyn_nodes::policy::{Policy as _, PolicyError, PolicyNode};
+
+fn folder(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("visdyn-learned-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn write_agent(dir: &Path, variant: PolicyVariant, with_dynamics: bool) {
+    tch::manual_seed(7);
+    let pc = PolicyConfig::for_variant(variant);
+    Checkpoint::<Policy>::new(&pc, Device::Cpu)
+        .unwrap()
+        .save(&dir.join("policy"))
+        .unwrap();
+    let enc = Checkpoint::<PatchEncoder>::new(&PatchEncoderConfig::default(), Device::Cpu).unwrap();
+    if pc.image_frames() > 0 {
+        enc.save(&dir.join("encoder")).unwrap();
+    }
+    if with_dynamics {
+        enc.save(&dir.join("dynamics_encoder")).unwrap();
+        Checkpoint::<Dynamics>::new(&DynamicsConfig::default(), Device::Cpu)
+            .unwrap()
+            .save(&dir.join("dynamics"))
+            .unwrap();
+    }
+}
+
+fn header(sec: i32) -> std_msgs::Header {
+    std_msgs::Header {
+        stamp: Time { sec, nanosec: 0 },
+        frame_id: "camera_link".into(),
+    }
+}
+
+fn image(sec: i32, size: u32) -> sensor_msgs::Image {
+    sensor_msgs::Image {
+        header: header(sec),
+        height: size,
+        width: size,
+        encoding: "rgb8".into(),
+        step: 3 * size,
+        data: (0..size * size * 3)
+            .map(|i| ((i * 7 + sec as u32) % 251) as u8)
+            .collect(),
+        ..Default::default()
+    }
+}
+
+fn target(sec: i32, vx: f64) -> geometry_msgs::TwistStamped {
+    let mut t = geometry_msgs::TwistStamped {
+        header: header(sec),
+        ..Default::default()
+    };
+    t.twist.linear.x = vx;
+    t
+}
+
+fn truth(sec: i32) -> (msg::ProjectileArray, msg::Gate) {
+    let mut g = msg::Gate {
+        header: header(sec),
+        distance: 3.0,
+        gate_count: 5,
+        ..Default::default()
+    };
+    g.relative_position = geometry_msgs::Vector3 {
+        x: 3.0,
+        y: 0.5,
+        z: 0.0,
+    };
+    g.pose.orientation.w = 1.0;
+    let p = msg::Projectile {
+        relative_position: geometry_msgs::Vector3 {
+            x: 2.0,
+            y: -1.0,
+            z: 0.3,
+        },
+        relative_velocity: geometry_msgs::Vector3 {
+            x: -5.0,
+            y: 1.0,
+            z: 0.0,
+        },
+        distance: 2.26,
+        ..Default::default()
+    };
+    let arr = msg::ProjectileArray {
+        header: header(sec),
+        max_projectiles: 3,
+        projectiles: vec![p],
+    };
+    (arr, g)
+}
+
+#[test]
+fn the_privileged_policy_acts_within_the_cap_and_the_same_through_messages_and_arrays() {
+    let dir = folder("privileged");
+    write_agent(&dir, PolicyVariant::Full, false);
+    let mut a = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 0.05).unwrap();
+    assert!(a.needs_truth() && !a.needs_dynamics());
+    let (arr, gate) = truth(1);
+    let img = image(1, 64);
+    let rows = visdyn_msgs::privileged::privileged_rows(&arr, &gate, 3);
+    let direct = a
+        .act_frame(&Frame {
+            image: &img.data,
+            height: 64,
+            width: 64,
+            privileged: Some((&rows.rows, &rows.mask)),
+            predicted: None,
+            prev_action: [0.1, 0.0, 0.0],
+        })
+        .unwrap();
+    assert!(
+        direct.iter().all(|v| v.abs() <= 0.05),
+        "{direct:?} clamped to the cap"
+    );
+    let mut node = PolicyNode::new(a, 0.5);
+    node.on_projectiles(arr);
+    node.on_gate(gate);
+    node.on_image(img, 0.0);
+    // the node's previous action starts at 0, so act once more on arrays with 0
+    let t = node.poll(0.0).unwrap().unwrap();
+    let mut b = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 0.05).unwrap();
+    let (arr, gate) = truth(1);
+    let rows = visdyn_msgs::privileged::privileged_rows(&arr, &gate, 3);
+    let again = b
+        .act_frame(&Frame {
+            image: &image(1, 64).data,
+            height: 64,
+            width: 64,
+            privileged: Some((&rows.rows, &rows.mask)),
+            predicted: None,
+            prev_action: [0.0; 3],
+        })
+        .unwrap();
+    assert_eq!(
+        [t.twist.linear.x, t.twist.linear.y, t.twist.linear.z],
+        again.map(f64::from),
+        "the node runs exactly the array path"
+    );
+}
+
+#[test]
+fn a_wrong_image_size_or_encoding_is_a_clear_error_not_a_panic() {
+    let dir = folder("badimage");
+    write_agent(&dir, PolicyVariant::Full, false);
+    let a = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0).unwrap();
+    let mut node = PolicyNode::new(a, 0.5);
+    let (arr, gate) = truth(2);
+    node.on_projectiles(arr);
+    node.on_gate(gate);
+    node.on_image(image(2, 32), 0.0);
+    let err = node.poll(0.0).unwrap().unwrap_err();
+    assert!(
+        matches!(&err, PolicyError::Model { message, .. } if message.contains("32x32") && message.contains("64x64")),
+        "{err}"
+    );
+    let mut bgr = image(3, 64);
+    bgr.encoding = "bgr8".into();
+    let (arr, gate) = truth(3);
+    node.on_projectiles(arr);
+    node.on_gate(gate);
+    node.on_image(bgr, 0.0);
+    let err = node.poll(0.0).unwrap().unwrap_err();
+    assert!(err.to_string().contains("bgr8"), "{err}");
+}
+
+#[test]
+fn a_missing_or_mismatched_file_names_itself() {
+    let dir = folder("missing");
+    write_agent(&dir, PolicyVariant::Full, false);
+    std::fs::remove_file(dir.join("encoder.safetensors")).unwrap();
+    let err = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0)
+        .err()
+        .unwrap();
+    assert!(
+        matches!(&err, LoadError::Missing { file, .. } if file == "encoder.safetensors"),
+        "{err}"
+    );
+    let err = LearnedDynamics::load(&dir, None).err().unwrap();
+    assert!(err.to_string().contains("dynamics.safetensors"), "{err}");
+    let b1 = folder("b1");
+    write_agent(&b1, PolicyVariant::B1CurrentImage, false);
+    let err = LearnedPolicy::load(&b1, ObjectSource::Predicted, None, 3.0)
+        .err()
+        .unwrap();
+    assert!(
+        err.to_string().contains("cannot fly on predictions"),
+        "{err}"
+    );
+    // a corrupt weights file is an error naming it
+    let bad = folder("corrupt");
+    write_agent(&bad, PolicyVariant::Full, false);
+    std::fs::write(bad.join("policy.safetensors"), b"not a safetensors file").unwrap();
+    let err = LearnedPolicy::load(&bad, ObjectSource::Privileged, None, 3.0)
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("policy.safetensors"), "{err}");
+}
+
+#[test]
+fn the_b2_history_starts_with_the_first_frame_and_a_reset_forgets_it() {
+    let dir = folder("b2");
+    write_agent(&dir, PolicyVariant::B2ImageHistory, false);
+    let mut a = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0).unwrap();
+    assert!(!a.needs_truth(), "B2 takes no privileged input");
+    let act = |a: &mut LearnedPolicy, sec: i32| {
+        a.act_frame(&Frame {
+            image: &image(sec, 64).data,
+            height: 64,
+            width: 64,
+            privileged: None,
+            predicted: None,
+            prev_action: [0.0; 3],
+        })
+        .unwrap()
+    };
+    let first = act(&mut a, 1);
+    let second = act(&mut a, 2);
+    a.reset_history();
+    assert_eq!(
+        act(&mut a, 1),
+        first,
+        "after a reset the history starts over"
+    );
+    assert_ne!(
+        act(&mut a, 2),
+        act(&mut a, 2),
+        "the history moves with every frame"
+    );
+    let _ = second;
+}
+
+#[test]
+fn the_vision_only_policy_flies_on_the_dynamics_modules_estimate_of_the_same_frame() {
+    let dir = folder("vision");
+    write_agent(&dir, PolicyVariant::Full, true);
+    let dynamics = LearnedDynamics::load(&dir, None).unwrap();
+    assert_eq!(dynamics.history_frames(), 4);
+    let mut dnode = DynamicsNode::new(dynamics, 4, 0.5);
+    let policy = LearnedPolicy::load(&dir, ObjectSource::Predicted, None, 3.0).unwrap();
+    assert!(!policy.needs_truth() && policy.needs_dynamics());
+    let mut pnode = PolicyNode::new(policy, 0.5);
+    for sec in 1..=6 {
+        dnode.on_image(image(sec, 64), 0.0);
+        pnode.on_image(image(sec, 64), 0.0);
+        assert!(
+            pnode.poll(0.0).is_none(),
+            "waits for the estimate of frame {sec}"
+        );
+        let est = dnode.poll(0.0).unwrap().unwrap();
+        est.validate().unwrap();
+        assert_eq!((est.token_count, est.token_dim), (4, 64));
+        assert_eq!(est.window_length as i32, sec.min(4));
+        assert_eq!(
+            *est.token_presence.last().unwrap(),
+            1.0,
+            "the gate is always there"
+        );
+        assert!(est.token_presence.iter().all(|p| (0.0..=1.0).contains(p)));
+        pnode.on_dynamics(est);
+        let t = pnode.poll(0.0).unwrap().unwrap();
+        assert_eq!(t.header.stamp.sec, sec);
+        dnode.on_action(&t);
+    }
+}
+
+#[test]
+fn the_dynamics_module_gives_the_same_estimate_with_cached_and_fresh_tokens() {
+    let dir = folder("cache");
+    write_agent(&dir, PolicyVariant::Full, true);
+    let mut cached = DynamicsNode::new(LearnedDynamics::load(&dir, None).unwrap(), 4, 0.5);
+    let mut last = None;
+    for sec in 1..=6 {
+        cached.on_image(image(sec, 64), 0.0);
+        last = Some(cached.poll(0.0).unwrap().unwrap());
+        cached.on_action(&target(sec, 0.1 * f64::from(sec)));
+    }
+    // a fresh module that sees only the last 4 frames
+    let mut fresh = DynamicsNode::new(LearnedDynamics::load(&dir, None).unwrap(), 4, 0.5);
+    let mut f = None;
+    for sec in 3..=6 {
+        if sec > 3 {
+            fresh.on_action(&target(sec - 1, 0.1 * f64::from(sec - 1)));
+        } else {
+            fresh.on_action(&target(2, 0.2));
+        }
+        fresh.on_image(image(sec, 64), 0.0);
+        f = fresh.poll(0.0).map(|r| r.unwrap());
+    }
+    let f = f.unwrap();
+    let c = last.unwrap();
+    assert_eq!(c.tokens, f.tokens);
+    assert_eq!(c.token_presence, f.token_presence);
+}
