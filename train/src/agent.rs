@@ -1,0 +1,205 @@
+//! The agent: vision encoder + policy, the frame representation stored in the
+//! rollout buffer, and the per-env frame history (B2).
+//!
+//! Frames are stored as the encoder needs them: raw rgb8 `(h, w, 3)` for the
+//! trainable patch encoder (it is trained, so it must see the images in every
+//! minibatch), DINOv2 patch tokens `(tokens, dim)` when DINOv2 is used (frozen: its
+//! features are computed once per frame, never again in the update).
+
+use tch::{nn, Device, Kind, Tensor};
+use visdyn_models::{
+    images_from_hwc_u8, Checkpoint, Dinov2, ObjectTokens, PatchEncoder, Policy, PolicyConfig,
+    PolicyInput, PolicyOutput,
+};
+
+use crate::config::TrainConfig;
+
+pub enum Encoder {
+    /// Trainable patch encoder (its own var store).
+    Patch(Checkpoint<PatchEncoder>),
+    /// Frozen DINOv2.
+    Dinov2 { _vs: nn::VarStore, model: Dinov2 },
+    /// B3: no image.
+    None,
+}
+
+pub struct Agent {
+    pub policy: Checkpoint<Policy>,
+    pub encoder: Encoder,
+    pub frames: i64,
+}
+
+/// The frames an input holds: `(batch, frames, ...frame rep)`.
+impl Agent {
+    pub fn new(cfg: &TrainConfig, device: Device) -> anyhow::Result<Self> {
+        let pc: PolicyConfig = cfg.policy_config();
+        let frames = pc.image_frames();
+        let encoder = if frames == 0 {
+            Encoder::None
+        } else if let Some(w) = &cfg.model.dinov2_weights {
+            let (vs, model) = Dinov2::load(w, &cfg.dinov2_config(), device)?;
+            Encoder::Dinov2 { _vs: vs, model }
+        } else {
+            Encoder::Patch(Checkpoint::<PatchEncoder>::new(
+                &cfg.patch_config(),
+                device,
+            )?)
+        };
+        let policy = Checkpoint::<Policy>::new(&pc, device)?;
+        // CleanRL's layer_init(std=0.01) for the actor head: a near-zero initial mean,
+        // so the first (full-size) Adam steps do not swing the policy.
+        tch::no_grad(|| {
+            let vars = policy.vs.variables();
+            for name in ["actor_mean.weight", "actor_mean.bias"] {
+                if let Some(t) = vars.get(name) {
+                    let mut t = t.shallow_clone();
+                    let _ = t.g_mul_scalar_(0.01);
+                }
+            }
+        });
+        Ok(Self {
+            policy,
+            encoder,
+            frames,
+        })
+    }
+
+    /// Named trainable parameters, sorted by name (`policy/...`, `encoder/...`).
+    pub fn named_parameters(&self) -> Vec<(String, Tensor)> {
+        let mut out: Vec<(String, Tensor)> = self
+            .policy
+            .vs
+            .variables()
+            .into_iter()
+            .map(|(k, v)| (format!("policy/{k}"), v))
+            .collect();
+        if let Encoder::Patch(e) = &self.encoder {
+            out.extend(
+                e.vs.variables()
+                    .into_iter()
+                    .map(|(k, v)| (format!("encoder/{k}"), v)),
+            );
+        }
+        out.sort_by(|a, b| a.0.cmp(&b.0));
+        out
+    }
+
+    /// rgb8 `(n, h, w, 3)` -> the stored frame: the same bytes (patch encoder) or
+    /// DINOv2 tokens; `None` for B3.
+    pub fn frame_rep(&self, images: &Tensor) -> Option<Tensor> {
+        match &self.encoder {
+            Encoder::None => None,
+            Encoder::Patch(_) => Some(images.shallow_clone()),
+            Encoder::Dinov2 { model, .. } => Some(tch::no_grad(|| {
+                let x = images_from_hwc_u8(images).expect("rgb8 images");
+                model.patch_tokens(&x).expect("dinov2 tokens")
+            })),
+        }
+    }
+
+    /// `(batch, frames, ...rep)` -> image tokens `(batch, frames, tokens, dim)`.
+    fn image_tokens(&self, hist: &Tensor) -> Tensor {
+        match &self.encoder {
+            Encoder::Patch(e) => {
+                let s = hist.size(); // (b, f, h, w, 3)
+                let flat = hist.reshape([s[0] * s[1], s[2], s[3], s[4]]);
+                let x = flat.permute([0, 3, 1, 2]).to_kind(Kind::Float) / 255.0;
+                let t = e.model.forward_unchecked(&x); // (b*f, tokens, dim)
+                let ts = t.size();
+                t.reshape([s[0], s[1], ts[1], ts[2]])
+            }
+            _ => hist.shallow_clone(),
+        }
+    }
+
+    /// One forward pass (gradients on unless the caller uses `tch::no_grad`).
+    pub fn forward(
+        &self,
+        hist: Option<&Tensor>,
+        privileged: &Tensor,
+        mask: &Tensor,
+        prev_action: &Tensor,
+    ) -> PolicyOutput {
+        let img = hist.map(|h| self.image_tokens(h));
+        let rows = mask.size()[1];
+        let features = privileged.reshape([-1, rows, 9]);
+        let uses_objects = self.policy.model.config().uses_objects();
+        let input = PolicyInput {
+            prev_action,
+            image_tokens: img.as_ref(),
+            objects: uses_objects.then_some(ObjectTokens::Privileged {
+                features: &features,
+                mask,
+            }),
+        };
+        self.policy.model.forward_unchecked(&input)
+    }
+}
+
+/// Per-env history of the last `frames` frame reps, oldest first; an episode's
+/// first frame fills the whole history.
+pub struct FrameHistory {
+    pub frames: i64,
+    /// `(n, frames, ...rep)`
+    pub hist: Option<Tensor>,
+}
+
+impl FrameHistory {
+    pub fn new(frames: i64) -> Self {
+        Self { frames, hist: None }
+    }
+
+    /// Starts every env's history at `rep` `(n, ...)`.
+    pub fn reset_all(&mut self, rep: Option<&Tensor>) {
+        self.hist = rep.map(|r| {
+            let mut shape = r.size();
+            shape.insert(1, self.frames);
+            r.unsqueeze(1).expand(&shape, false).contiguous()
+        });
+    }
+
+    /// The history with `rep` appended (not stored).
+    pub fn peek_push(&self, rep: Option<&Tensor>) -> Option<Tensor> {
+        match (&self.hist, rep) {
+            (Some(h), Some(r)) => {
+                let n = self.frames;
+                Some(Tensor::cat(&[h.narrow(1, 1, n - 1), r.unsqueeze(1)], 1))
+            }
+            _ => None,
+        }
+    }
+
+    /// Appends `rep`; envs with `fresh[i]` (a new episode) restart at it.
+    pub fn push(&mut self, rep: Option<&Tensor>, fresh: &[bool]) {
+        let Some(pushed) = self.peek_push(rep) else {
+            return;
+        };
+        let r = rep.unwrap();
+        if fresh.iter().any(|&f| f) {
+            let mut shape = r.size();
+            shape.insert(1, self.frames);
+            let filled = r.unsqueeze(1).expand(&shape, false);
+            let m: Vec<bool> = fresh.to_vec();
+            let mut mshape = vec![1i64; shape.len()];
+            mshape[0] = m.len() as i64;
+            let mask = Tensor::from_slice(&m).reshape(&mshape);
+            self.hist = Some(filled.where_self(&mask, &pushed).contiguous());
+        } else {
+            self.hist = Some(pushed);
+        }
+    }
+
+    /// Env i's history restarted from a sequence of reps (restore after a replay).
+    pub fn set_row(&mut self, i: i64, reps: &[Tensor]) {
+        let Some(h) = &self.hist else { return };
+        let first = &reps[0];
+        let mut row: Vec<Tensor> = (0..self.frames).map(|_| first.shallow_clone()).collect();
+        for r in &reps[1..] {
+            row.remove(0);
+            row.push(r.shallow_clone());
+        }
+        let row = Tensor::cat(&row, 0); // (frames, ...)
+        let mut h = h.shallow_clone();
+        h.get(i).copy_(&row);
+    }
+}

@@ -1,0 +1,164 @@
+//! `train phase1 --config train/configs/X.toml [--name N] [--resume runs/N] [--total-steps S]`
+//! and `train plot runs/N` (docs/training.md).
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use visdyn_train::phase1::{self, RunOptions};
+use visdyn_train::TrainConfig;
+
+#[derive(Parser)]
+#[command(
+    name = "train",
+    about = "visdyn trainer (phase 1 PPO; phase 2 dynamics from bags)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Phase 1: PPO with image tokens + privileged tokens + previous action.
+    Phase1 {
+        /// The TOML config (train/configs/*.toml); with --resume the run's own config.toml is used.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Run folder name under runs/ (default: <run.name>__<seed>__<unix time>).
+        #[arg(long)]
+        name: Option<String>,
+        /// Continue the run in this folder from its last checkpoint.
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Override run.total_steps (with --resume: extend the run; the LR schedule follows).
+        #[arg(long)]
+        total_steps: Option<u64>,
+        /// Override run.seed (new runs only).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Folder that holds the run folders.
+        #[arg(long, default_value = "runs")]
+        runs_dir: PathBuf,
+        /// Print a line every this many iterations.
+        #[arg(long, default_value_t = 1)]
+        log_every: u64,
+        /// Skip the curves PNG at the end.
+        #[arg(long)]
+        no_plot: bool,
+    },
+    /// Learning curves of a run to <run>/curves.png (train/plot_curves.py).
+    Plot { run: PathBuf },
+}
+
+fn plot(run: &std::path::Path) -> anyhow::Result<()> {
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("plot_curves.py");
+    let python = visdyn_train::env_pool::default_python();
+    let st = std::process::Command::new(python)
+        .arg(&script)
+        .arg(run)
+        .status()
+        .context("running plot_curves.py")?;
+    anyhow::ensure!(st.success(), "plot_curves.py failed ({st})");
+    Ok(())
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Plot { run } => plot(&run),
+        Cmd::Phase1 {
+            config,
+            name,
+            resume,
+            total_steps,
+            seed,
+            runs_dir,
+            log_every,
+            no_plot,
+        } => {
+            let (mut cfg, run_dir) = match (&resume, &config) {
+                (Some(dir), _) => {
+                    let cfg = TrainConfig::load(&dir.join("config.toml"))?;
+                    anyhow::ensure!(seed.is_none(), "--seed cannot change a resumed run");
+                    (cfg, dir.clone())
+                }
+                (None, Some(path)) => {
+                    let mut cfg = TrainConfig::load(path)?;
+                    if let Some(s) = seed {
+                        cfg.run.seed = s;
+                    }
+                    let name = name.unwrap_or_else(|| {
+                        let unix = std::time::SystemTime::now()
+                            .duration_since(std::time::UNIX_EPOCH)
+                            .map(|d| d.as_secs())
+                            .unwrap_or(0);
+                        format!("{}__{}__{unix}", cfg.run.name, cfg.run.seed)
+                    });
+                    (cfg, runs_dir.join(name))
+                }
+                (None, None) => anyhow::bail!("phase1: give --config FILE or --resume runs/NAME"),
+            };
+            if let Some(s) = total_steps {
+                cfg.run.total_steps = s;
+            }
+            let stop = Arc::new(AtomicBool::new(false));
+            {
+                let stop = stop.clone();
+                ctrlc::set_handler(move || {
+                    if stop.swap(true, Ordering::SeqCst) {
+                        eprintln!("second interrupt: exiting now");
+                        std::process::exit(130);
+                    }
+                    eprintln!("interrupt: checkpointing at the end of this iteration");
+                })?;
+            }
+            let opts = RunOptions {
+                run_dir: run_dir.clone(),
+                resume: resume.is_some(),
+                progress: true,
+                stop,
+                log_every,
+            };
+            if resume.is_some() && total_steps.is_some() {
+                // the extended budget is part of the run's config from now on
+                visdyn_train::run::write_atomic(
+                    &run_dir.join("config.toml"),
+                    cfg.to_toml().as_bytes(),
+                )?;
+            }
+            eprintln!("run folder: {}", run_dir.display());
+            let s = phase1::train(&cfg, &opts)?;
+            eprintln!(
+                "done: {} iterations, {} env steps, {:.1} s, {:.1} steps/s, last eval success {}",
+                s.iterations,
+                s.global_step,
+                s.wall_s,
+                s.steps_per_s,
+                s.last_eval_success
+                    .map(|x| format!("{x:.2}"))
+                    .unwrap_or("-".into())
+            );
+            println!(
+                "{}",
+                serde_json::json!({
+                    "run_dir": run_dir.display().to_string(),
+                    "iterations": s.iterations,
+                    "global_step": s.global_step,
+                    "wall_s": s.wall_s,
+                    "steps_per_s": s.steps_per_s,
+                    "last_eval_success": s.last_eval_success,
+                    "stopped_early": s.stopped_early,
+                })
+            );
+            if !no_plot && !s.stopped_early {
+                if let Err(e) = plot(&run_dir) {
+                    eprintln!("plot: {e:#}");
+                }
+            }
+            Ok(())
+        }
+    }
+}

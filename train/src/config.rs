@@ -1,0 +1,432 @@
+//! The one typed training config (TOML): `train/configs/*.toml`.
+//!
+//! Every table rejects unknown keys (`deny_unknown_fields`) and [`TrainConfig::validate`]
+//! checks the values; both errors name the key (`ppo.clip_coef: must be > 0, got -1`).
+//! The `sim` table is the simulator's `SimConfig` as plain data; the workers' own
+//! `SimConfig.from_dict` validates it before any work starts
+//! ([`crate::env_pool::check_sim_config`]). The full config is written into the
+//! run folder (`config.toml`) and beside every checkpoint.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use visdyn_models::{Dinov2Config, PatchEncoderConfig, PolicyConfig, PolicyVariant};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub run: RunConfig,
+    pub env: EnvConfig,
+    pub ppo: PpoConfig,
+    pub model: ModelConfig,
+    #[serde(default)]
+    pub eval: EvalConfig,
+    #[serde(default)]
+    pub debug: DebugConfig,
+    /// The simulator's SimConfig (bridge_py/visdyn_bridge/sim/config.py) as a table.
+    #[serde(default = "empty_table")]
+    pub sim: toml::Table,
+}
+
+fn empty_table() -> toml::Table {
+    toml::Table::new()
+}
+
+/// The run: name, seed, budget, threads, checkpoint cadence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Experiment name; the run folder is `runs/<name>` unless `--name` says otherwise.
+    pub name: String,
+    /// Seed of everything: torch (per iteration: seed, iteration), env i gets seed + i.
+    pub seed: u64,
+    /// Total env steps (all envs together); the run has total_steps / (num_envs * num_steps) iterations.
+    pub total_steps: u64,
+    /// libtorch intra-op threads (`tch::set_num_threads`); results are exact for a fixed value.
+    #[serde(default = "one")]
+    pub torch_threads: i32,
+    /// Write a checkpoint every this many iterations (and at the end).
+    #[serde(default = "ten")]
+    pub checkpoint_every: u64,
+}
+
+/// The simulator workers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvConfig {
+    /// Parallel envs (worker processes).
+    pub num_envs: usize,
+    /// Python interpreter for the workers; empty: `$VIRTUAL_ENV/bin/python`.
+    #[serde(default)]
+    pub python: String,
+    /// Longest wait for one worker step, seconds (a stuck worker is an error, not a hang).
+    #[serde(default = "step_timeout")]
+    pub step_timeout_s: f64,
+    /// Pin worker i to CPU i when there are enough CPUs.
+    #[serde(default)]
+    pub pin_workers: bool,
+    /// Per-episode condition presets (domain randomization): names of
+    /// `visdyn_bridge.sim.conditions` presets; empty: the sim config's own conditions.
+    #[serde(default)]
+    pub conditions: Vec<String>,
+    /// Weights of `conditions` (same length; empty: equal weights).
+    #[serde(default)]
+    pub condition_weights: Vec<f64>,
+    /// Multiply rewards by this before PPO (the logged returns are unscaled).
+    #[serde(default = "one_f")]
+    pub reward_scale: f64,
+}
+
+/// PPO hyperparameters (CleanRL ppo_continuous_action.py names and meanings).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Anneal the learning rate linearly to 0 over the run.
+    pub anneal_lr: bool,
+    /// Steps per env per rollout.
+    pub num_steps: usize,
+    /// Discount.
+    pub gamma: f64,
+    /// GAE lambda.
+    pub gae_lambda: f64,
+    /// Minibatches per epoch.
+    pub num_minibatches: usize,
+    /// Epochs over each rollout.
+    pub update_epochs: usize,
+    /// Normalize advantages per minibatch.
+    pub norm_adv: bool,
+    /// Surrogate clipping coefficient.
+    pub clip_coef: f64,
+    /// Clip the value loss (CleanRL's clip_vloss).
+    pub clip_vloss: bool,
+    /// Entropy bonus coefficient.
+    pub ent_coef: f64,
+    /// Value loss coefficient.
+    pub vf_coef: f64,
+    /// Gradient norm clip.
+    pub max_grad_norm: f64,
+    /// Stop the epochs early when approx_kl exceeds this (none: never).
+    #[serde(default)]
+    pub target_kl: Option<f64>,
+    /// Adam epsilon (CleanRL: 1e-5).
+    #[serde(default = "adam_eps")]
+    pub adam_eps: f64,
+}
+
+/// The models: policy variant and sizes, vision encoder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// `full` (phase 1 method), `b1_current_image`, `b2_image_history`, `b3_no_image`.
+    pub variant: PolicyVariant,
+    /// Policy sizes (default: visdyn_models' defaults for the variant); `variant` wins.
+    #[serde(default)]
+    pub policy: Option<PolicyConfig>,
+    /// The trainable patch encoder (the default image encoder).
+    #[serde(default)]
+    pub patch_encoder: Option<PatchEncoderConfig>,
+    /// Frozen DINOv2 weights (safetensors); set: DINOv2 instead of the patch encoder,
+    /// tokens computed once per frame and stored in the rollout buffer.
+    #[serde(default)]
+    pub dinov2_weights: Option<PathBuf>,
+    /// DINOv2 architecture (default ViT-S/14, token_pool 2).
+    #[serde(default)]
+    pub dinov2: Option<Dinov2Config>,
+}
+
+/// Periodic evaluation on fixed seeds, deterministic (mean action).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Evaluate every this many iterations (0: never; the last iteration always when > 0).
+    pub every: u64,
+    /// Episodes per evaluation (seeds seed, seed + 1, ...).
+    pub episodes: u64,
+    /// First evaluation seed (keep it away from the training seeds).
+    pub seed: u64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            every: 10,
+            episodes: 10,
+            seed: 1_000_000,
+        }
+    }
+}
+
+/// Debug knobs (documented in docs/training.md).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DebugConfig {
+    /// Make the loss NaN at this iteration (tests the NaN stop).
+    #[serde(default)]
+    pub inject_nan_at_iteration: Option<u64>,
+}
+
+fn one() -> i32 {
+    1
+}
+fn one_f() -> f64 {
+    1.0
+}
+fn ten() -> u64 {
+    10
+}
+fn step_timeout() -> f64 {
+    60.0
+}
+fn adam_eps() -> f64 {
+    1e-5
+}
+
+/// A config error naming the key.
+#[derive(Debug, thiserror::Error)]
+#[error("config `{key}`: {message}")]
+pub struct ConfigError {
+    pub key: String,
+    pub message: String,
+}
+
+fn err(key: &str, message: impl Into<String>) -> ConfigError {
+    ConfigError {
+        key: key.into(),
+        message: message.into(),
+    }
+}
+
+impl TrainConfig {
+    /// Parses TOML text (unknown keys are errors naming the key) and validates.
+    pub fn from_toml(text: &str, origin: &str) -> anyhow::Result<Self> {
+        let cfg: TrainConfig = toml::from_str(text)
+            .map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim()))?;
+        cfg.validate()
+            .map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        Ok(cfg)
+    }
+
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a TrainConfig serializes")
+    }
+
+    pub fn batch_size(&self) -> usize {
+        self.env.num_envs * self.ppo.num_steps
+    }
+
+    pub fn minibatch_size(&self) -> usize {
+        self.batch_size() / self.ppo.num_minibatches
+    }
+
+    pub fn num_iterations(&self) -> u64 {
+        self.run.total_steps / self.batch_size() as u64
+    }
+
+    /// The policy config: the given sizes (or the defaults) for `model.variant`, with
+    /// `image_dim` from the encoder and P_max from the sim config.
+    pub fn policy_config(&self) -> PolicyConfig {
+        let mut p = self
+            .model
+            .policy
+            .clone()
+            .unwrap_or_else(|| PolicyConfig::for_variant(self.model.variant));
+        p.variant = self.model.variant;
+        p.image_dim = match &self.model.dinov2_weights {
+            Some(_) => self.dinov2_config().hidden_size,
+            None => self.patch_config().dim,
+        };
+        p.privileged.p_max = self.p_max() as i64;
+        p
+    }
+
+    pub fn patch_config(&self) -> PatchEncoderConfig {
+        let mut c = self.model.patch_encoder.clone().unwrap_or_default();
+        let (h, w) = self.image_size();
+        c.image_height = h as i64;
+        c.image_width = w as i64;
+        c
+    }
+
+    pub fn dinov2_config(&self) -> Dinov2Config {
+        self.model.dinov2.clone().unwrap_or(Dinov2Config {
+            token_pool: 2,
+            ..Dinov2Config::vit_small_14()
+        })
+    }
+
+    fn sim_get(&self, path: &[&str]) -> Option<&toml::Value> {
+        let mut t = &self.sim;
+        for (k, key) in path.iter().enumerate() {
+            let v = t.get(*key)?;
+            if k + 1 == path.len() {
+                return Some(v);
+            }
+            t = v.as_table()?;
+        }
+        None
+    }
+
+    /// (height, width) of the camera (the sim config's, default 64 x 64).
+    pub fn image_size(&self) -> (usize, usize) {
+        let get = |k| {
+            self.sim_get(&["camera", k])
+                .and_then(|v| v.as_integer())
+                .unwrap_or(64) as usize
+        };
+        (get("height"), get("width"))
+    }
+
+    /// P_max = the sim config's `projectiles.max_in_flight` (default 3).
+    pub fn p_max(&self) -> usize {
+        self.sim_get(&["projectiles", "max_in_flight"])
+            .and_then(|v| v.as_integer())
+            .unwrap_or(3) as usize
+    }
+
+    /// The sim table as JSON (what the workers get).
+    pub fn sim_json(&self) -> serde_json::Value {
+        serde_json::to_value(&self.sim).expect("a TOML table is JSON")
+    }
+
+    /// Checks every value that has a wrong range; the error names the key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let r = &self.run;
+        if r.name.is_empty() || r.name.contains('/') {
+            return Err(err("run.name", "must be a non-empty name without '/'"));
+        }
+        if r.torch_threads < 1 {
+            return Err(err(
+                "run.torch_threads",
+                format!("must be >= 1, got {}", r.torch_threads),
+            ));
+        }
+        if r.checkpoint_every < 1 {
+            return Err(err("run.checkpoint_every", "must be >= 1"));
+        }
+        let e = &self.env;
+        if e.num_envs < 1 {
+            return Err(err(
+                "env.num_envs",
+                format!("must be >= 1, got {}", e.num_envs),
+            ));
+        }
+        if !(e.step_timeout_s > 0.0) {
+            return Err(err("env.step_timeout_s", "must be > 0"));
+        }
+        if !e.condition_weights.is_empty() && e.condition_weights.len() != e.conditions.len() {
+            return Err(err(
+                "env.condition_weights",
+                format!(
+                    "has {} weights for {} conditions",
+                    e.condition_weights.len(),
+                    e.conditions.len()
+                ),
+            ));
+        }
+        if e.condition_weights
+            .iter()
+            .any(|w| !(w.is_finite() && *w >= 0.0))
+            || (!e.condition_weights.is_empty() && e.condition_weights.iter().sum::<f64>() <= 0.0)
+        {
+            return Err(err(
+                "env.condition_weights",
+                "must be finite, >= 0, not all 0",
+            ));
+        }
+        for c in &e.conditions {
+            if !["nominal", "wind", "lighting", "scenery"].contains(&c.as_str()) {
+                return Err(err(
+                    "env.conditions",
+                    format!("unknown preset {c:?} (nominal, wind, lighting, scenery)"),
+                ));
+            }
+        }
+        if !(e.reward_scale.is_finite() && e.reward_scale > 0.0) {
+            return Err(err("env.reward_scale", "must be finite and > 0"));
+        }
+        let p = &self.ppo;
+        let pos = |k: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(err(k, format!("must be finite and > 0, got {v}")))
+            }
+        };
+        pos("ppo.learning_rate", p.learning_rate)?;
+        pos("ppo.clip_coef", p.clip_coef)?;
+        pos("ppo.max_grad_norm", p.max_grad_norm)?;
+        pos("ppo.adam_eps", p.adam_eps)?;
+        for (k, v) in [("ppo.gamma", p.gamma), ("ppo.gae_lambda", p.gae_lambda)] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(err(k, format!("must be in [0, 1], got {v}")));
+            }
+        }
+        for (k, v) in [("ppo.ent_coef", p.ent_coef), ("ppo.vf_coef", p.vf_coef)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(err(k, format!("must be finite and >= 0, got {v}")));
+            }
+        }
+        if p.num_steps < 1 {
+            return Err(err("ppo.num_steps", "must be >= 1"));
+        }
+        if p.update_epochs < 1 {
+            return Err(err("ppo.update_epochs", "must be >= 1"));
+        }
+        if p.num_minibatches < 1 || self.batch_size() % p.num_minibatches != 0 {
+            return Err(err(
+                "ppo.num_minibatches",
+                format!(
+                    "must be >= 1 and divide the batch (num_envs * num_steps = {}), got {}",
+                    self.batch_size(),
+                    p.num_minibatches
+                ),
+            ));
+        }
+        if let Some(k) = p.target_kl {
+            pos("ppo.target_kl", k)?;
+        }
+        if self.num_iterations() < 1 {
+            return Err(err(
+                "run.total_steps",
+                format!(
+                    "must be at least one batch (num_envs * num_steps = {}), got {}",
+                    self.batch_size(),
+                    r.total_steps
+                ),
+            ));
+        }
+        let m = &self.model;
+        if let Some(w) = &m.dinov2_weights {
+            if !w.exists() {
+                return Err(err(
+                    "model.dinov2_weights",
+                    format!("{} does not exist", w.display()),
+                ));
+            }
+        }
+        let pc = self.policy_config();
+        pc.validate()
+            .map_err(|e| err(&format!("model.{}", e.field), e.message))?;
+        if m.dinov2_weights.is_none() {
+            self.patch_config()
+                .validate()
+                .map_err(|e| err(&format!("model.{}", e.field), e.message))?;
+        } else {
+            self.dinov2_config()
+                .validate()
+                .map_err(|e| err(&format!("model.{}", e.field), e.message))?;
+        }
+        if self.eval.every > 0 && self.eval.episodes < 1 {
+            return Err(err("eval.episodes", "must be >= 1 when eval.every > 0"));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,21 @@
+//! visdyn's trainer (docs/training.md).
+//!
+//! - [`env_pool`]: `EnvPool`, simulator workers behind one shared-memory file
+//!   (futex handshake, observations read straight into tensors);
+//! - [`config`]: the one typed TOML config (`deny_unknown_fields`, validation naming
+//!   the key; the sim table checked by the simulator itself);
+//! - [`ppo`]: GAE, the PPO loss, the Gaussian, Adam with exportable state, gradient
+//!   clipping (pure functions, parity-tested against PyTorch);
+//! - [`agent`]: encoder + policy, frame representation and history;
+//! - [`run`]: run folders, CSVs, atomic checkpoints;
+//! - [`phase1`]: the phase-1 PPO loop with exact resume.
+
+pub mod agent;
+pub mod config;
+pub mod env_pool;
+pub mod phase1;
+pub mod ppo;
+pub mod run;
+
+pub use config::TrainConfig;
+pub use env_pool::{EnvError, EnvPool, PoolSpec};

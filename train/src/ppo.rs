@@ -1,0 +1,254 @@
+//! The PPO pieces as small pure functions (CleanRL ppo_continuous_action.py
+//! semantics), each unit-tested against a PyTorch reference on a fixed batch
+//! (`train/parity/gen_ppo_fixture.py`, `train/tests/parity.rs`).
+
+use tch::{Kind, Tensor};
+
+/// GAE over a rollout of `t_steps` x `n_envs` (row-major: index `t * n_envs + e`).
+///
+/// - `rewards[t]`, `values[t]`: the reward of step t and V(obs_t);
+/// - `ends[t]`: step t ended the episode (terminated or truncated);
+/// - `truncated[t]` with `final_values[t]` = V(final obs of step t): a truncated
+///   episode is bootstrapped from its final observation (`r + gamma * V(final)`),
+///   a terminated one is not;
+/// - `last_values`: V(obs after the last step), `n_envs` long.
+///
+/// This is CleanRL's loop with `nextnonterminal = 1 - ends[t]` (CleanRL stores the
+/// flag on the next row) and the truncation bootstrap folded into the reward.
+/// Returns (advantages, returns = advantages + values).
+#[allow(clippy::too_many_arguments)]
+pub fn gae(
+    rewards: &[f32],
+    values: &[f32],
+    ends: &[bool],
+    truncated: &[bool],
+    final_values: &[f32],
+    last_values: &[f32],
+    n_envs: usize,
+    gamma: f32,
+    gae_lambda: f32,
+) -> (Vec<f32>, Vec<f32>) {
+    let len = rewards.len();
+    assert!(n_envs > 0 && len % n_envs == 0, "gae: ragged rollout");
+    for (name, l) in [
+        ("values", values.len()),
+        ("ends", ends.len()),
+        ("truncated", truncated.len()),
+        ("final_values", final_values.len()),
+    ] {
+        assert_eq!(l, len, "gae: {name} has {l} entries, rewards {len}");
+    }
+    assert_eq!(last_values.len(), n_envs, "gae: last_values");
+    let t_steps = len / n_envs;
+    let mut adv = vec![0.0f32; len];
+    let mut last = vec![0.0f32; n_envs];
+    for t in (0..t_steps).rev() {
+        for e in 0..n_envs {
+            let i = t * n_envs + e;
+            let next_value = if t + 1 == t_steps {
+                last_values[e]
+            } else {
+                values[i + n_envs]
+            };
+            let nonterminal = if ends[i] { 0.0 } else { 1.0 };
+            let reward = if truncated[i] {
+                rewards[i] + gamma * final_values[i]
+            } else {
+                rewards[i]
+            };
+            let delta = reward + gamma * next_value * nonterminal - values[i];
+            last[e] = delta + gamma * gae_lambda * nonterminal * last[e];
+            adv[i] = last[e];
+        }
+    }
+    let returns = adv.iter().zip(values).map(|(a, v)| a + v).collect();
+    (adv, returns)
+}
+
+/// The parts of the PPO loss of one minibatch (scalars) and its diagnostics.
+#[derive(Debug)]
+pub struct LossParts {
+    /// `pg_loss - ent_coef * entropy + vf_coef * v_loss` (what is minimized).
+    pub loss: Tensor,
+    pub pg_loss: Tensor,
+    pub v_loss: Tensor,
+    pub entropy: Tensor,
+    /// `((ratio - 1) - log ratio).mean()` (Schulman's k3 estimator, as CleanRL).
+    pub approx_kl: Tensor,
+    pub old_approx_kl: Tensor,
+    /// Fraction of samples whose ratio was clipped.
+    pub clipfrac: Tensor,
+}
+
+/// Coefficients of [`ppo_loss`].
+#[derive(Debug, Clone, Copy)]
+pub struct LossCoefs {
+    pub clip_coef: f64,
+    pub clip_vloss: bool,
+    pub ent_coef: f64,
+    pub vf_coef: f64,
+    pub norm_adv: bool,
+}
+
+/// CleanRL's PPO loss for one minibatch (all `(batch,)`; `entropy` per sample).
+pub fn ppo_loss(
+    new_logprob: &Tensor,
+    old_logprob: &Tensor,
+    advantages: &Tensor,
+    new_value: &Tensor,
+    old_value: &Tensor,
+    returns: &Tensor,
+    entropy: &Tensor,
+    c: LossCoefs,
+) -> LossParts {
+    let logratio = new_logprob - old_logprob;
+    let ratio = logratio.exp();
+    let (old_approx_kl, approx_kl, clipfrac) = tch::no_grad(|| {
+        let old = (-&logratio).mean(Kind::Float);
+        let kl = ((&ratio - 1.0) - &logratio).mean(Kind::Float);
+        let cf = (&ratio - 1.0)
+            .abs()
+            .gt(c.clip_coef)
+            .to_kind(Kind::Float)
+            .mean(Kind::Float);
+        (old, kl, cf)
+    });
+    let adv = if c.norm_adv {
+        (advantages - advantages.mean(Kind::Float)) / (advantages.std(true) + 1e-8)
+    } else {
+        advantages.shallow_clone()
+    };
+    let pg1 = -&adv * &ratio;
+    let pg2 = -&adv * ratio.clamp(1.0 - c.clip_coef, 1.0 + c.clip_coef);
+    let pg_loss = pg1.maximum(&pg2).mean(Kind::Float);
+    let v_loss = if c.clip_vloss {
+        let unclipped = (new_value - returns).square();
+        let clipped = old_value + (new_value - old_value).clamp(-c.clip_coef, c.clip_coef);
+        let clipped = (clipped - returns).square();
+        unclipped.maximum(&clipped).mean(Kind::Float) * 0.5
+    } else {
+        (new_value - returns).square().mean(Kind::Float) * 0.5
+    };
+    let entropy = entropy.mean(Kind::Float);
+    let loss = &pg_loss - &entropy * c.ent_coef + &v_loss * c.vf_coef;
+    LossParts {
+        loss,
+        pg_loss,
+        v_loss,
+        entropy,
+        approx_kl,
+        old_approx_kl,
+        clipfrac,
+    }
+}
+
+const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_8;
+
+/// log N(action; mean, exp(log_std)) summed over the action dims: `(batch,)`.
+pub fn gaussian_log_prob(action: &Tensor, mean: &Tensor, log_std: &Tensor) -> Tensor {
+    let var = (log_std * 2.0).exp();
+    let lp = -(action - mean).square() / (var * 2.0) - log_std - HALF_LOG_2PI;
+    lp.sum_dim_intlist(-1, false, Kind::Float)
+}
+
+/// Entropy of the diagonal Gaussian summed over the action dims: `(batch,)`.
+pub fn gaussian_entropy(log_std: &Tensor) -> Tensor {
+    (log_std + 0.5 + HALF_LOG_2PI).sum_dim_intlist(-1, false, Kind::Float)
+}
+
+/// 1 - Var[y - y_pred] / Var[y] (NaN when Var[y] = 0, as CleanRL).
+pub fn explained_variance(y_pred: &[f32], y_true: &[f32]) -> f64 {
+    let n = y_true.len() as f64;
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / n;
+    let var = |v: &[f64]| {
+        let m = mean(v);
+        v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n
+    };
+    let yt: Vec<f64> = y_true.iter().map(|&x| x as f64).collect();
+    let diff: Vec<f64> = y_true
+        .iter()
+        .zip(y_pred)
+        .map(|(a, b)| (*a - *b) as f64)
+        .collect();
+    let vy = var(&yt);
+    if vy == 0.0 {
+        f64::NAN
+    } else {
+        1.0 - var(&diff) / vy
+    }
+}
+
+/// Adam over a fixed list of parameters, with its state in plain tensors so a
+/// checkpoint can hold it (tch's optimizer state is not exportable). Same update as
+/// `torch.optim.Adam` (not AdamW; no weight decay; no amsgrad).
+#[derive(Debug)]
+pub struct Adam {
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub step: i64,
+    pub exp_avg: Vec<Tensor>,
+    pub exp_avg_sq: Vec<Tensor>,
+}
+
+impl Adam {
+    pub fn new(params: &[Tensor], eps: f64) -> Self {
+        Self {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps,
+            step: 0,
+            exp_avg: params.iter().map(|p| p.zeros_like()).collect(),
+            exp_avg_sq: params.iter().map(|p| p.zeros_like()).collect(),
+        }
+    }
+
+    /// One update with learning rate `lr` from the parameters' `.grad()`.
+    pub fn step(&mut self, params: &[Tensor], lr: f64) {
+        self.step += 1;
+        let bc1 = 1.0 - self.beta1.powi(self.step as i32);
+        let bc2 = 1.0 - self.beta2.powi(self.step as i32);
+        tch::no_grad(|| {
+            for (k, p) in params.iter().enumerate() {
+                let g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                let m = &mut self.exp_avg[k];
+                let v = &mut self.exp_avg_sq[k];
+                let _ = m.g_mul_scalar_(self.beta1);
+                let _ = m.g_add_(&(&g * (1.0 - self.beta1)));
+                let _ = v.g_mul_scalar_(self.beta2);
+                let _ = v.g_add_(&(&g * &g * (1.0 - self.beta2)));
+                let denom = v.sqrt() / bc2.sqrt() + self.eps;
+                let mut p = p.shallow_clone();
+                let _ = p.g_sub_(&(&*m / &denom * (lr / bc1)));
+            }
+        });
+    }
+}
+
+/// Scales the gradients so their global L2 norm is at most `max_norm` (as
+/// `torch.nn.utils.clip_grad_norm_`); returns the norm before clipping.
+pub fn clip_grad_norm(params: &[Tensor], max_norm: f64) -> f64 {
+    tch::no_grad(|| {
+        let grads: Vec<Tensor> = params
+            .iter()
+            .map(|p| p.grad())
+            .filter(|g| g.defined())
+            .collect();
+        if grads.is_empty() {
+            return 0.0;
+        }
+        let norms: Vec<Tensor> = grads.iter().map(|g| g.norm()).collect();
+        let total = Tensor::stack(&norms, 0).norm();
+        let coef = (max_norm / (total.double_value(&[]) + 1e-6)).min(1.0);
+        if coef < 1.0 {
+            for g in &grads {
+                let mut g = g.shallow_clone();
+                let _ = g.g_mul_scalar_(coef);
+            }
+        }
+        total.double_value(&[])
+    })
+}

@@ -1,0 +1,173 @@
+//! Run folders and checkpoints (reusable by phase 2).
+//!
+//! ```text
+//! runs/<name>/
+//!   config.toml            the full TrainConfig of the run
+//!   metrics.csv            one row per iteration (CleanRL metric names)
+//!   episodes.csv           one row per finished training episode
+//!   eval.csv               one row per evaluation (fixed seeds, mean action)
+//!   curves.png             learning curves (train/plot_curves.py)
+//!   checkpoints/
+//!     latest               name of the newest complete checkpoint (atomic rename)
+//!     iter-000010/         policy.{safetensors,json}, encoder.{safetensors,json},
+//!                          optimizer.safetensors, state.json, config.toml
+//! ```
+//!
+//! A checkpoint is written into `checkpoints/.tmp-iter-N/`, every file fsynced, the
+//! folder renamed to `iter-N`, then `latest` replaced (temp file + fsync + rename):
+//! a crash at any point leaves the previous checkpoint complete and `latest` on it.
+
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+pub fn fsync_path(path: &Path) -> std::io::Result<()> {
+    File::open(path)?.sync_all()
+}
+
+/// Writes `data` to `path` atomically (temp file + fsync + rename + dir fsync).
+pub fn write_atomic(path: &Path, data: &[u8]) -> std::io::Result<()> {
+    let tmp = path.with_extension("tmp-write");
+    {
+        let mut f = File::create(&tmp)?;
+        f.write_all(data)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    if let Some(dir) = path.parent() {
+        let _ = fsync_path(dir);
+    }
+    Ok(())
+}
+
+/// An append-only CSV with a fixed header; its byte length goes into each checkpoint
+/// so a resumed run truncates rows written after the checkpoint.
+pub struct Csv {
+    pub path: PathBuf,
+    file: File,
+    columns: usize,
+}
+
+impl Csv {
+    /// Opens (creating with `header` when new or empty).
+    pub fn open(path: &Path, header: &[&str]) -> std::io::Result<Self> {
+        let mut file = OpenOptions::new().create(true).append(true).open(path)?;
+        if file.metadata()?.len() == 0 {
+            writeln!(file, "{}", header.join(","))?;
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            file,
+            columns: header.len(),
+        })
+    }
+
+    pub fn row(&mut self, values: &[String]) -> std::io::Result<()> {
+        assert_eq!(
+            values.len(),
+            self.columns,
+            "{}: row width",
+            self.path.display()
+        );
+        writeln!(self.file, "{}", values.join(","))
+    }
+
+    pub fn flush(&mut self) -> std::io::Result<u64> {
+        self.file.flush()?;
+        self.file.sync_data()?;
+        Ok(self.file.metadata()?.len())
+    }
+
+    /// Cuts the file back to `len` bytes (resume).
+    pub fn truncate(path: &Path, len: u64) -> std::io::Result<()> {
+        let f = OpenOptions::new().write(true).open(path)?;
+        f.set_len(len)?;
+        f.sync_all()
+    }
+}
+
+/// Formats a float for the CSVs: shortest exact round-trip text, empty for None.
+pub fn fmt_f(v: Option<f64>) -> String {
+    match v {
+        Some(x) => format!("{x:?}"),
+        None => String::new(),
+    }
+}
+
+/// Counters of a checkpoint (`state.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointState {
+    pub format: String,
+    pub version: u32,
+    /// Completed iterations.
+    pub iteration: u64,
+    pub global_step: u64,
+    pub adam_step: i64,
+    /// Byte length of each CSV at the checkpoint (file name -> bytes).
+    pub csv_bytes: std::collections::BTreeMap<String, u64>,
+    /// Each training env's episode stream position + actions since its reset.
+    pub env_cursors: Vec<crate::env_pool::EnvCursor>,
+    /// Wall-clock seconds of training so far (informational, not part of the result).
+    pub wall_s: f64,
+}
+
+pub const STATE_FORMAT: &str = "visdyn-train/checkpoint";
+pub const STATE_VERSION: u32 = 1;
+
+pub fn checkpoint_dir(run: &Path, iteration: u64) -> PathBuf {
+    run.join("checkpoints").join(format!("iter-{iteration:06}"))
+}
+
+/// The newest complete checkpoint of a run (from `checkpoints/latest`).
+pub fn latest_checkpoint(run: &Path) -> anyhow::Result<Option<PathBuf>> {
+    let latest = run.join("checkpoints").join("latest");
+    match std::fs::read_to_string(&latest) {
+        Ok(name) => {
+            let dir = run.join("checkpoints").join(name.trim());
+            anyhow::ensure!(
+                dir.join("state.json").exists(),
+                "{}: names {} which is incomplete",
+                latest.display(),
+                dir.display()
+            );
+            Ok(Some(dir))
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(anyhow::anyhow!("{}: {e}", latest.display())),
+    }
+}
+
+/// Publishes a checkpoint written into `tmp` as `final_dir` and points `latest` at it;
+/// keeps the newest `keep` checkpoints.
+pub fn publish_checkpoint(tmp: &Path, final_dir: &Path, keep: usize) -> std::io::Result<()> {
+    for entry in std::fs::read_dir(tmp)? {
+        fsync_path(&entry?.path())?;
+    }
+    fsync_path(tmp)?;
+    if final_dir.exists() {
+        std::fs::remove_dir_all(final_dir)?;
+    }
+    std::fs::rename(tmp, final_dir)?;
+    let parent = final_dir.parent().expect("checkpoints dir");
+    fsync_path(parent)?;
+    let name = final_dir.file_name().unwrap().to_string_lossy().to_string();
+    write_atomic(&parent.join("latest"), name.as_bytes())?;
+    let mut all: Vec<PathBuf> = std::fs::read_dir(parent)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.is_dir()
+                && p.file_name()
+                    .map(|n| n.to_string_lossy().starts_with("iter-"))
+                    .unwrap_or(false)
+        })
+        .collect();
+    all.sort();
+    while all.len() > keep {
+        let old = all.remove(0);
+        let _ = std::fs::remove_dir_all(old);
+    }
+    Ok(())
+}
