@@ -161,7 +161,46 @@ fn main() -> Result<()> {
     let mut received: u64 = 0;
     let mut writer_gone = false;
     let mut last_drop_log = std::time::Instant::now() - Duration::from_secs(10);
-    'outer: while rt.running() {
+    // Samples of one poll go through a small reorder buffer ordered by
+    // DDS receive time: a step's truth and image arrive on different readers
+    // and must be stored in the order they arrived (truth first). A sample
+    // received before a poll starts is taken by that poll, so everything
+    // received before the start of the current poll can be flushed in order.
+    let mut reorder: std::collections::BinaryHeap<std::cmp::Reverse<(u64, u64, usize)>> =
+        Default::default();
+    let mut held: std::collections::HashMap<u64, Item> = Default::default();
+    let mut order: u64 = 0;
+    let mut flush = |upto: u64,
+                     reorder: &mut std::collections::BinaryHeap<
+        std::cmp::Reverse<(u64, u64, usize)>,
+    >,
+                     held: &mut std::collections::HashMap<u64, Item>,
+                     dropped: &mut u64|
+     -> bool {
+        while let Some(std::cmp::Reverse((t, k, _))) = reorder.peek().copied() {
+            if t >= upto {
+                break;
+            }
+            reorder.pop();
+            let Some(item) = held.remove(&k) else {
+                continue;
+            };
+            match tx.try_send(item) {
+                Ok(()) => {}
+                Err(TrySendError::Full(_)) => {
+                    *dropped += 1;
+                    if last_drop_log.elapsed() >= Duration::from_secs(1) {
+                        last_drop_log = std::time::Instant::now();
+                        tracing::warn!(dropped = *dropped, "writer queue full: message dropped");
+                    }
+                }
+                Err(TrySendError::Disconnected(_)) => return false,
+            }
+        }
+        true
+    };
+    while rt.running() {
+        let poll_start = now_nanos();
         let mut any = false;
         for (id, name, reader) in &readers {
             reader.drain_read_notifications();
@@ -170,36 +209,26 @@ fn main() -> Result<()> {
                     Ok(Some(change)) => {
                         any = true;
                         received += 1;
-                        let log_time = now_nanos();
+                        let log_time = match ticks_to_nanos(change.receive_instant.to_ticks()) {
+                            0 => now_nanos(),
+                            t => t,
+                        };
                         let publish_time = change
                             .write_options
                             .source_timestamp()
                             .map(|t| ticks_to_nanos(t.to_ticks()))
                             .unwrap_or(log_time);
-                        let item = Item {
-                            topic: *id,
-                            log_time,
-                            publish_time,
-                            data: change.sample.0,
-                        };
-                        match tx.try_send(item) {
-                            Ok(()) => {}
-                            Err(TrySendError::Full(_)) => {
-                                dropped += 1;
-                                if last_drop_log.elapsed() >= Duration::from_secs(1) {
-                                    last_drop_log = std::time::Instant::now();
-                                    tracing::warn!(
-                                        topic = name,
-                                        dropped,
-                                        "writer queue full: message dropped"
-                                    );
-                                }
-                            }
-                            Err(TrySendError::Disconnected(_)) => {
-                                writer_gone = true;
-                                break 'outer;
-                            }
-                        }
+                        order += 1;
+                        reorder.push(std::cmp::Reverse((log_time, order, id.0)));
+                        held.insert(
+                            order,
+                            Item {
+                                topic: *id,
+                                log_time,
+                                publish_time,
+                                data: change.sample.0,
+                            },
+                        );
                     }
                     Ok(None) => break,
                     Err(e) => {
@@ -209,9 +238,16 @@ fn main() -> Result<()> {
                 }
             }
         }
+        if !flush(poll_start, &mut reorder, &mut held, &mut dropped) {
+            writer_gone = true;
+            break;
+        }
         if !any {
             rt.idle();
         }
+    }
+    if !writer_gone && !flush(u64::MAX, &mut reorder, &mut held, &mut dropped) {
+        writer_gone = true;
     }
     drop(tx);
     let result = writer_thread
