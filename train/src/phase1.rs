@@ -524,13 +524,6 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                     parts.loss = &parts.loss * f64::NAN;
                 }
                 let loss_value = parts.loss.double_value(&[]);
-                if std::env::var("DBG_KL").is_ok() {
-                    eprintln!(
-                        "it {iteration} ep {epoch} mb {mb} old_kl {} kl {} loss {loss_value}",
-                        parts.old_approx_kl.double_value(&[]),
-                        parts.approx_kl.double_value(&[])
-                    );
-                }
                 if !loss_value.is_finite() {
                     let kept = latest_checkpoint(run_dir)?
                         .map(|p| p.display().to_string())

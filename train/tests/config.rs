@@ -1,0 +1,76 @@
+//! Config errors fail before any work starts and name the key.
+
+mod common;
+
+use visdyn_train::phase1::check_config;
+use visdyn_train::TrainConfig;
+
+fn base() -> String {
+    std::fs::read_to_string(common::repo_root().join("train/configs/smoke.toml")).unwrap()
+}
+
+fn error_of(text: &str) -> String {
+    match TrainConfig::from_toml(text, "test.toml") {
+        Ok(cfg) => {
+            common::python();
+            check_config(&cfg).expect_err("must fail").to_string()
+        }
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn every_committed_config_is_valid() {
+    common::python();
+    let dir = common::repo_root().join("train/configs");
+    let mut n = 0;
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().is_some_and(|e| e == "toml") {
+            let cfg = TrainConfig::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            check_config(&cfg).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            n += 1;
+        }
+    }
+    assert!(n >= 6, "{n} configs");
+}
+
+#[test]
+fn unknown_keys_name_the_key() {
+    let e = error_of(&base().replace("learning_rate =", "lerning_rate ="));
+    assert!(e.contains("lerning_rate"), "{e}");
+    let e = error_of(&format!("{}\n[extra]\nx = 1\n", base()));
+    assert!(e.contains("extra"), "{e}");
+    let e = error_of(&base().replace("[sim.course]\nnum_gates", "[sim.course]\nnum_gatez"));
+    assert!(e.contains("SimConfig.course.num_gatez"), "{e}");
+}
+
+#[test]
+fn impossible_values_name_the_key() {
+    for (from, to, key) in [
+        ("clip_coef = 0.2", "clip_coef = -1.0", "ppo.clip_coef"),
+        ("gamma = 0.99", "gamma = 1.5", "ppo.gamma"),
+        (
+            "num_minibatches = 2",
+            "num_minibatches = 5",
+            "ppo.num_minibatches",
+        ),
+        ("num_envs = 2", "num_envs = 0", "env.num_envs"),
+        ("total_steps = 64", "total_steps = 3", "run.total_steps"),
+        ("variant = \"full\"", "variant = \"b9\"", "variant"),
+        (
+            "[sim.course]\nnum_gates = 1",
+            "[sim.course]\nnum_gates = 0",
+            "SimConfig.course.num_gates",
+        ),
+    ] {
+        let text = base().replace(from, to);
+        assert_ne!(text, base(), "{from}");
+        let e = error_of(&text);
+        assert!(e.contains(key), "{key}: {e}");
+    }
+    let e = error_of(&base().replace("[model]\n", "[model]\npolicy = { variant = \"full\", history_frames = 4, image_dim = 64, d_model = 64, num_layers = 2, num_heads = 5, mlp_ratio = 4, action_dim = 3, log_std_init = -0.5, privileged = { p_max = 3, row_features = 9, hidden = 64, token_dim = 64 } }\n"));
+    assert!(e.contains("model.policy.num_heads"), "{e}");
+    let e = error_of(&base().replace("[env]\n", "[env]\nconditions = [\"windy\"]\n"));
+    assert!(e.contains("env.conditions"), "{e}");
+}

@@ -1,0 +1,174 @@
+//! `--resume` after kill -9 gives exactly the unbroken run (weights, optimizer,
+//! metrics/episodes/eval rows bit for bit; wall-clock columns excluded); a NaN
+//! loss stops the run with a clear error and the last good checkpoint kept; the
+//! smoke config trains end to end.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use visdyn_train::phase1::{self, RunOptions, WALL_CLOCK_COLUMNS};
+use visdyn_train::run::latest_checkpoint;
+use visdyn_train::TrainConfig;
+
+fn smoke(iterations: u64) -> TrainConfig {
+    let path = common::repo_root().join("train/configs/smoke.toml");
+    let mut cfg = TrainConfig::load(&path).unwrap();
+    cfg.run.total_steps = iterations * cfg.batch_size() as u64;
+    cfg
+}
+
+fn csv_without_wall_clock(path: &Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&k| !WALL_CLOCK_COLUMNS.contains(&header[k]))
+        .collect();
+    lines
+        .map(|l| {
+            let cells: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&k| cells[k].to_string()).collect()
+        })
+        .collect()
+}
+
+fn train_bin() -> Command {
+    common::python(); // sets VIRTUAL_ENV / PYTHONPATH for the workers
+    Command::new(env!("CARGO_BIN_EXE_train"))
+}
+
+#[test]
+fn resume_after_kill_9_is_bit_exact() {
+    let iterations = 8;
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg_path = tmp.path().join("cfg.toml");
+    std::fs::write(&cfg_path, smoke(iterations).to_toml()).unwrap();
+    let runs = tmp.path().join("runs");
+    let run = |name: &str| -> Command {
+        let mut c = train_bin();
+        c.args(["phase1", "--no-plot", "--config"])
+            .arg(&cfg_path)
+            .arg("--runs-dir")
+            .arg(&runs)
+            .args(["--name", name]);
+        c
+    };
+    let st = run("unbroken").output().unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+
+    let mut child = run("broken")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let broken = runs.join("broken");
+    let t0 = Instant::now();
+    let killed_at = loop {
+        if let Ok(Some(ck)) = latest_checkpoint(&broken) {
+            let name = ck.file_name().unwrap().to_string_lossy().to_string();
+            let it: u64 = name.trim_start_matches("iter-").parse().unwrap();
+            if it >= 2 {
+                child.kill().unwrap(); // SIGKILL
+                child.wait().unwrap();
+                break it;
+            }
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "no checkpoint");
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    let after_kill = latest_checkpoint(&broken).unwrap().unwrap();
+    assert!(killed_at < iterations, "the run finished before the kill");
+    eprintln!("killed after checkpoint {}", after_kill.display());
+    let st = train_bin()
+        .args(["phase1", "--no-plot", "--resume"])
+        .arg(&broken)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+
+    for f in ["metrics.csv", "episodes.csv", "eval.csv"] {
+        let a = csv_without_wall_clock(&runs.join("unbroken").join(f));
+        let b = csv_without_wall_clock(&broken.join(f));
+        assert!(!a.is_empty(), "{f} empty");
+        assert_eq!(a, b, "{f} differs between the unbroken and the resumed run");
+    }
+    let last = format!("iter-{iterations:06}");
+    for f in [
+        "policy.safetensors",
+        "encoder.safetensors",
+        "optimizer.safetensors",
+    ] {
+        let a = std::fs::read(runs.join("unbroken/checkpoints").join(&last).join(f)).unwrap();
+        let b = std::fs::read(broken.join("checkpoints").join(&last).join(f)).unwrap();
+        assert!(
+            a == b,
+            "{f} differs between the unbroken and the resumed run"
+        );
+    }
+}
+
+#[test]
+fn nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint() {
+    common::python();
+    let mut cfg = smoke(4);
+    cfg.debug.inject_nan_at_iteration = Some(3);
+    cfg.eval.every = 0;
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir: PathBuf = tmp.path().join("nan");
+    let opts = RunOptions {
+        run_dir: run_dir.clone(),
+        resume: false,
+        progress: false,
+        stop: Arc::new(AtomicBool::new(false)),
+        log_every: 0,
+    };
+    let err = phase1::train(&cfg, &opts).unwrap_err().to_string();
+    assert!(
+        err.contains("non-finite loss") && err.contains("iteration 3"),
+        "{err}"
+    );
+    assert!(err.contains("iter-000002"), "{err}");
+    let latest = latest_checkpoint(&run_dir).unwrap().unwrap();
+    assert!(latest.ends_with("iter-000002"));
+    // the kept checkpoint is whole and loads
+    let agent = visdyn_train::agent::Agent::new(&cfg, tch::Device::Cpu).unwrap();
+    phase1::load_weights(&agent, &latest).unwrap();
+    // metrics stop at iteration 2
+    let rows = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
+    assert_eq!(rows.lines().count(), 1 + 2);
+}
+
+#[test]
+fn smoke_variants_train_end_to_end() {
+    common::python();
+    for variant in ["b3_no_image", "b2_image_history"] {
+        let mut cfg = smoke(1);
+        cfg.model.variant = serde_json::from_value(serde_json::json!(variant)).unwrap();
+        cfg.eval.every = 1;
+        cfg.eval.episodes = 1;
+        let tmp = tempfile::tempdir().unwrap();
+        let opts = RunOptions {
+            run_dir: tmp.path().join(variant),
+            resume: false,
+            progress: false,
+            stop: Arc::new(AtomicBool::new(false)),
+            log_every: 0,
+        };
+        let s = phase1::train(&cfg, &opts).unwrap();
+        assert_eq!(s.iterations, 1, "{variant}");
+        assert!(latest_checkpoint(&opts.run_dir).unwrap().is_some());
+    }
+}
