@@ -3,7 +3,7 @@
 SHELL := /bin/bash
 ENV := source scripts/env.sh &&
 
-.PHONY: evaluate demo test setup build gen-msgs golden fmt lint help bench-sim bench-inference bench-latency expert-eval pictures
+.PHONY: evaluate demo test setup build gen-msgs golden fmt lint help bench-sim bench-inference bench-latency expert-eval pictures bags bench-bags
 
 help:
 	@echo "make demo      headless demo of what exists (see README)"
@@ -18,6 +18,8 @@ help:
 	@echo "make expert-eval  the scripted expert on 100 seeds x presets (docs/sim.md)"
 	@echo "make evaluate  variants x condition presets -> results/eval (table, CSV, plots); EPISODES=100"
 	@echo "make pictures  course overviews and onboard strips per preset (docs/img)"
+	@echo "make bags      re-record the small test/demo bags in bags/ (lockstep graph + recorder_node)"
+	@echo "make bench-bags  recorder drops at 224x224/30 Hz, writer and reader MB/s vs rosbags, player jitter (bench/results/bags.json)"
 
 demo:
 	@scripts/demo.sh
@@ -62,3 +64,11 @@ bench-latency: setup
 EPISODES ?= 100
 evaluate: setup
 	@$(ENV) python -m visdyn_bridge.evaluation --episodes $(EPISODES) --out results/eval
+
+bags: setup
+	@$(ENV) cargo build --locked -p visdyn-bags -p visdyn_nodes --bins && \
+	  scripts/isolated.sh python scripts/record_bags.py
+
+bench-bags: setup
+	@$(ENV) cargo build --locked --release -p visdyn-bags --bins && \
+	  scripts/isolated.sh python bench/bench_bags.py
