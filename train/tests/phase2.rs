@@ -1,0 +1,199 @@
+//! Phase 2 end to end on a small budget: the dynamics module trains from a
+//! recorded bag plus on-policy episodes flown on its own predictions, reports
+//! the held-out nMSE, writes a checkpoint folder the nodes load as a
+//! vision-only agent, resumes bit for bit, and stops on a NaN loss with the
+//! last good checkpoint kept.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use tch::Device;
+use visdyn_train::agent::{Agent, Encoder};
+use visdyn_train::phase1::RunOptions;
+use visdyn_train::phase2::{self, Phase2Config};
+use visdyn_train::run::latest_checkpoint;
+use visdyn_train::TrainConfig;
+
+/// libtorch's RNG is one per process: the tests of this file take turns, so a
+/// run's initialization is its own.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A phase-1 checkpoint folder of the smoke config's (untrained) agent.
+fn phase1_folder(dir: &Path) -> PathBuf {
+    let cfg = TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml")).unwrap();
+    tch::manual_seed(3);
+    let agent = Agent::new(&cfg, Device::Cpu).unwrap();
+    let ck = dir.join("phase1");
+    std::fs::create_dir_all(&ck).unwrap();
+    agent.policy.save(&ck.join("policy")).unwrap();
+    if let Encoder::Patch(e) = &agent.encoder {
+        e.save(&ck.join("encoder")).unwrap();
+    }
+    std::fs::write(ck.join("config.toml"), cfg.to_toml()).unwrap();
+    ck
+}
+
+fn config(ck: &Path, rounds: u64) -> Phase2Config {
+    let root = common::repo_root();
+    let text = format!(
+        r#"
+[run]
+name = "phase2_test"
+seed = 5
+rounds = {rounds}
+checkpoint_every = 1
+
+[policy]
+checkpoint = "{ck}"
+
+[data]
+bags = ["{bag}"]
+heldout_every = 4          # the bag's seed-4 episode is held out, seed 3 trains
+onpolicy_steps = 16
+
+[env]
+num_envs = 2
+
+[optim]
+learning_rate = 1e-3
+batch_size = 16
+updates_per_round = 3
+
+[eval]
+every = 1
+episodes = 2
+seed = 2_000_000
+"#,
+        ck = ck.display(),
+        bag = root.join("bags/fake_seed3").display(),
+    );
+    Phase2Config::from_toml(&text, "test").unwrap()
+}
+
+fn opts(run_dir: &Path, resume: bool) -> RunOptions {
+    common::python();
+    RunOptions {
+        run_dir: run_dir.to_path_buf(),
+        resume,
+        progress: false,
+        stop: Arc::new(AtomicBool::new(false)),
+        log_every: 0,
+    }
+}
+
+fn rows_without_wall_clock(path: &Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&k| !["charts/sps", "time/wall_s", "time/eval_s"].contains(&header[k]))
+        .collect();
+    lines
+        .map(|l| {
+            let cells: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&k| cells[k].to_string()).collect()
+        })
+        .collect()
+}
+
+#[test]
+fn phase2_trains_reports_held_out_nmse_writes_an_agent_and_resumes_exactly() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let ck1 = phase1_folder(tmp.path());
+    // unbroken: 2 rounds
+    let a = tmp.path().join("a");
+    let summary = phase2::train(&config(&ck1, 2), &opts(&a, false)).unwrap();
+    assert_eq!(summary.rounds, 2);
+    let metrics = rows_without_wall_clock(&a.join("metrics.csv"));
+    assert_eq!(metrics.len(), 2);
+    let eval = std::fs::read_to_string(a.join("eval.csv")).unwrap();
+    let header: Vec<&str> = eval.lines().next().unwrap().split(',').collect();
+    let last: Vec<&str> = eval.lines().last().unwrap().split(',').collect();
+    let col = |name: &str| last[header.iter().position(|h| *h == name).unwrap()];
+    let nmse: f64 = col("nmse_heldout_bags").parse().unwrap();
+    assert!(nmse.is_finite() && nmse > 0.0, "held-out nMSE {nmse}");
+    let nmse_eps: f64 = col("nmse_heldout_episodes").parse().unwrap();
+    assert!(nmse_eps.is_finite() && nmse_eps > 0.0);
+    let (bags, eps, flight) = summary.last_eval.clone().unwrap();
+    assert!(bags.is_some() && eps.is_some());
+    assert_eq!(flight.episodes, 2, "the evaluation episodes were flown");
+
+    // the checkpoint folder is a vision-only agent the nodes load
+    let ck = latest_checkpoint(&a).unwrap().unwrap();
+    for f in ["policy", "encoder", "dynamics", "dynamics_encoder"] {
+        assert!(ck.join(format!("{f}.safetensors")).exists(), "{f}");
+    }
+    let dynamics = visdyn_nodes::learned::LearnedDynamics::load(&ck, None).unwrap();
+    assert_eq!(dynamics.history_frames(), 4);
+    visdyn_nodes::learned::LearnedPolicy::load(
+        &ck,
+        visdyn_nodes::learned::ObjectSource::Predicted,
+        None,
+        3.0,
+    )
+    .unwrap();
+
+    // broken: 1 round, then --resume to 2: the same rows and weights
+    let b = tmp.path().join("b");
+    phase2::train(&config(&ck1, 1), &opts(&b, false)).unwrap();
+    phase2::train(&config(&ck1, 2), &opts(&b, true)).unwrap();
+    assert_eq!(rows_without_wall_clock(&b.join("metrics.csv")), metrics);
+    assert_eq!(
+        rows_without_wall_clock(&b.join("eval.csv")),
+        rows_without_wall_clock(&a.join("eval.csv"))
+    );
+    let kb = latest_checkpoint(&b).unwrap().unwrap();
+    for f in ["trainable.safetensors", "optimizer.safetensors"] {
+        assert_eq!(
+            std::fs::read(ck.join(f)).unwrap(),
+            std::fs::read(kb.join(f)).unwrap(),
+            "{f} differs after resume"
+        );
+    }
+}
+
+#[test]
+fn a_nan_loss_stops_phase2_with_the_last_good_checkpoint_kept() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let ck1 = phase1_folder(tmp.path());
+    let mut cfg = config(&ck1, 3);
+    cfg.data.bags.clear(); // on-policy windows only
+    cfg.eval.episodes = 0;
+    cfg.debug.inject_nan_at_iteration = Some(2);
+    let run = tmp.path().join("nan");
+    let err = phase2::train(&cfg, &opts(&run, false)).unwrap_err();
+    assert!(
+        err.to_string().contains("non-finite dynamics loss"),
+        "{err}"
+    );
+    assert!(err.to_string().contains("round 2"), "{err}");
+    let ck = latest_checkpoint(&run).unwrap().unwrap();
+    assert!(ck.ends_with("iter-000001"), "{}", ck.display());
+}
+
+#[test]
+fn phase2_refuses_a_policy_without_object_tokens_before_any_work() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml")).unwrap();
+    cfg.model.variant = visdyn_models::PolicyVariant::B1CurrentImage;
+    let agent = Agent::new(&cfg, Device::Cpu).unwrap();
+    let ck = tmp.path().join("b1");
+    std::fs::create_dir_all(&ck).unwrap();
+    agent.policy.save(&ck.join("policy")).unwrap();
+    if let Encoder::Patch(e) = &agent.encoder {
+        e.save(&ck.join("encoder")).unwrap();
+    }
+    std::fs::write(ck.join("config.toml"), cfg.to_toml()).unwrap();
+    let err = phase2::train(&config(&ck, 1), &opts(&tmp.path().join("r"), false)).unwrap_err();
+    assert!(err.to_string().contains("no object tokens"), "{err}");
+}
