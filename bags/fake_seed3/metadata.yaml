@@ -4,10 +4,10 @@ rosbag2_bagfile_information:
   relative_file_paths:
   - fake_seed3_0.mcap
   duration:
-    nanoseconds: 527132000
+    nanoseconds: 931536804
   starting_time:
-    nanoseconds_since_epoch: 1797193810666869258
-  message_count: 2110
+    nanoseconds_since_epoch: 1797194355715612531
+  message_count: 2154
   topics_with_message_count:
   - topic_metadata:
       name: /camera/image_raw
@@ -162,7 +162,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: ''
-    message_count: 170
+    message_count: 214
   - topic_metadata:
       name: /visdyn/velocity_target
       type: geometry_msgs/msg/TwistStamped
@@ -234,9 +234,9 @@ rosbag2_bagfile_information:
   files:
   - path: fake_seed3_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797193810666869258
+      nanoseconds_since_epoch: 1797194355715612531
     duration:
-      nanoseconds: 527132000
-    message_count: 2110
+      nanoseconds: 931536804
+    message_count: 2154
   custom_data: null
   ros_distro: jazzy

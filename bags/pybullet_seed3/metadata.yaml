@@ -4,10 +4,10 @@ rosbag2_bagfile_information:
   relative_file_paths:
   - pybullet_seed3_0.mcap
   duration:
-    nanoseconds: 365429427
+    nanoseconds: 831172296
   starting_time:
-    nanoseconds_since_epoch: 1797193815055369830
-  message_count: 791
+    nanoseconds_since_epoch: 1797194360842240363
+  message_count: 800
   topics_with_message_count:
   - topic_metadata:
       name: /camera/image_raw
@@ -162,7 +162,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: ''
-    message_count: 63
+    message_count: 72
   - topic_metadata:
       name: /visdyn/velocity_target
       type: geometry_msgs/msg/TwistStamped
@@ -234,9 +234,9 @@ rosbag2_bagfile_information:
   files:
   - path: pybullet_seed3_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797193815055369830
+      nanoseconds_since_epoch: 1797194360842240363
     duration:
-      nanoseconds: 365429427
-    message_count: 791
+      nanoseconds: 831172296
+    message_count: 800
   custom_data: null
   ros_distro: jazzy

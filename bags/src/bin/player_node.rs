@@ -186,7 +186,9 @@ fn main() -> Result<()> {
                 };
                 errors_ns.push(err);
             }
-            match writer.write(RawSample(m.data), None) {
+            // With a source timestamp, as ros2-client publishers send: recorders
+            // order topics by it.
+            match writer.write(RawSample(m.data), Some(rustdds::Timestamp::now())) {
                 Ok(()) => published += 1,
                 Err(e) => {
                     failed += 1;

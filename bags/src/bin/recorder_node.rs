@@ -8,11 +8,16 @@
 //! - `queue_messages` (messages between the DDS thread and the writer, default 2000).
 //!
 //! Each topic is subscribed with the QoS of the topic table (remaps apply)
-//! and stored as the raw CDR bytes that arrived; log time = receive time,
-//! publish time = the sender's source timestamp. SIGINT/SIGTERM finish the
+//! and stored as the raw CDR bytes that arrived; log time = the time the
+//! recorder took it (receive time, as rosbag2), publish time = the sender's
+//! source timestamp; across topics, messages are stored in send order
+//! (a 250 ms reorder buffer: a reliable sample repaired later than that
+//! can still land after a newer one of another topic). SIGINT/SIGTERM finish the
 //! bag (metadata.yaml) and exit 0; a write error (disk full...) is reported
 //! and exits 1. Dropped messages (writer queue full) are counted, logged and
-//! reported in the final line (JSON on stdout).
+//! reported in the final line (JSON on stdout), and so are the samples lost
+//! before they reached the recorder (`lost_in_transport`: gaps in the
+//! writers' sequence numbers, e.g. best-effort samples).
 
 use std::sync::mpsc::{sync_channel, TrySendError};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -35,6 +40,9 @@ const PARAMS: &[&str] = &[
     "max_bag_duration",
     "queue_messages",
 ];
+
+/// How long a sample waits in the reorder buffer, ns (see the main loop).
+const REORDER_NANOS: u64 = 250_000_000;
 
 struct Item {
     topic: TopicId,
@@ -161,15 +169,20 @@ fn main() -> Result<()> {
     let mut received: u64 = 0;
     let mut writer_gone = false;
     let mut last_drop_log = std::time::Instant::now() - Duration::from_secs(10);
-    // Samples of one poll go through a small reorder buffer ordered by
-    // DDS receive time: a step's truth and image arrive on different readers
-    // and must be stored in the order they arrived (truth first). A sample
-    // received before a poll starts is taken by that poll, so everything
-    // received before the start of the current poll can be flushed in order.
+    // A step's truth and image arrive on different readers and must be
+    // stored in the order they were sent (truth first). Samples go through a
+    // reorder buffer sorted by the sender's source timestamp (the receive
+    // time when a sender gives none) and leave it once they are REORDER_NANOS older than
+    // the current poll: a sample in transit longer than that on loopback
+    // could still come out of order. The log time is the time the recorder
+    // took the sample (rosbag2: receive time), kept non-decreasing.
     let mut reorder: std::collections::BinaryHeap<std::cmp::Reverse<(u64, u64, usize)>> =
         Default::default();
     let mut held: std::collections::HashMap<u64, Item> = Default::default();
     let mut order: u64 = 0;
+    let mut last_seq: std::collections::HashMap<rustdds::GUID, i64> = Default::default();
+    let mut lost_in_transport: u64 = 0;
+    let mut last_log_time: u64 = 0;
     let mut flush = |upto: u64,
                      reorder: &mut std::collections::BinaryHeap<
         std::cmp::Reverse<(u64, u64, usize)>,
@@ -182,9 +195,11 @@ fn main() -> Result<()> {
                 break;
             }
             reorder.pop();
-            let Some(item) = held.remove(&k) else {
+            let Some(mut item) = held.remove(&k) else {
                 continue;
             };
+            item.log_time = item.log_time.max(last_log_time);
+            last_log_time = item.log_time;
             match tx.try_send(item) {
                 Ok(()) => {}
                 Err(TrySendError::Full(_)) => {
@@ -209,17 +224,27 @@ fn main() -> Result<()> {
                     Ok(Some(change)) => {
                         any = true;
                         received += 1;
-                        let log_time = match ticks_to_nanos(change.receive_instant.to_ticks()) {
-                            0 => now_nanos(),
-                            t => t,
-                        };
-                        let publish_time = change
+                        // Gaps in a writer's sequence numbers: samples lost in
+                        // transport (best effort) or replaced in a full history.
+                        let seq = i64::from(change.sequence_number);
+                        let last = last_seq.entry(change.writer_guid).or_insert(seq - 1);
+                        if seq > *last + 1 {
+                            lost_in_transport += (seq - *last - 1) as u64;
+                        }
+                        *last = (*last).max(seq);
+                        let log_time = now_nanos();
+                        let source_time = change
                             .write_options
                             .source_timestamp()
-                            .map(|t| ticks_to_nanos(t.to_ticks()))
-                            .unwrap_or(log_time);
+                            .map(|t| ticks_to_nanos(t.to_ticks()));
+                        let receive_time = match ticks_to_nanos(change.receive_instant.to_ticks()) {
+                            0 => log_time,
+                            t => t,
+                        };
+                        let publish_time = source_time.unwrap_or(receive_time);
+                        let sort_key = publish_time;
                         order += 1;
-                        reorder.push(std::cmp::Reverse((log_time, order, id.0)));
+                        reorder.push(std::cmp::Reverse((sort_key, order, id.0)));
                         held.insert(
                             order,
                             Item {
@@ -238,7 +263,17 @@ fn main() -> Result<()> {
                 }
             }
         }
-        if !flush(poll_start, &mut reorder, &mut held, &mut dropped) {
+        if !flush(
+            poll_start.saturating_sub(REORDER_NANOS),
+            &mut reorder,
+            &mut held,
+            &mut dropped,
+        ) {
+            writer_gone = true;
+            break;
+        }
+        if writer_thread.is_finished() {
+            // The writer stopped on an error (disk full...): report it now.
             writer_gone = true;
             break;
         }
@@ -263,12 +298,13 @@ fn main() -> Result<()> {
                     "messages": summary.info.message_count,
                     "received": received,
                     "dropped": dropped,
+                    "lost_in_transport": lost_in_transport,
                     "files": summary.info.relative_file_paths,
                     "message_bytes": summary.message_bytes,
                 })
             );
             eprintln!(
-                "recorder_node: {} messages in {output}, {dropped} dropped",
+                "recorder_node: {} messages in {output}, {dropped} dropped, {lost_in_transport} lost in transport",
                 summary.info.message_count
             );
             Ok(())
