@@ -1,0 +1,176 @@
+"""A flight from a recorded bag as an animated GIF: the onboard camera view
+(what the policy saw, enlarged) beside a top-down plot of the trajectory
+over the course (gates from /visdyn/target_gate, path from /odom), with the
+projectiles in flight and the episode's score.
+
+    python scripts/flight_gif.py bags/pybullet_seed3 docs/img/flight.gif [--every 2] [--scale 4]
+
+Reads the bag with PyPI `mcap` + `mcap-ros2-support` and the schemas the bag
+carries (an outside reader, as any ROS 2 user would read it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+TOPICS = {
+    "/camera/image_raw",
+    "/odom",
+    "/visdyn/target_gate",
+    "/visdyn/episode",
+    "/visdyn/projectiles",
+}
+
+
+@dataclass
+class Flight:
+    """What the GIF shows, per camera frame."""
+
+    frames: list[np.ndarray] = field(default_factory=list)
+    frame_stamps: list[int] = field(default_factory=list)
+    path: list[tuple[int, float, float]] = field(default_factory=list)  # (stamp, x, y)
+    gates: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # idx -> x, y, yaw
+    #: (stamp, x, y) of every projectile in flight, per truth message
+    projectiles: list[tuple[int, float, float]] = field(default_factory=list)
+    events: list[tuple[int, str]] = field(default_factory=list)
+
+
+def _ns(t) -> int:
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
+def _yaw(q) -> float:
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def read_flight(bag: Path, episode: int = 0) -> Flight:
+    """The `episode`-th episode of a bag (folder with metadata.yaml, or one .mcap)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    files = sorted(bag.glob("*.mcap")) if bag.is_dir() else [bag]
+    if not files:
+        raise SystemExit(f"flight_gif: no .mcap files in {bag}")
+    fl = Flight()
+    current = -1
+    for path in files:
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _schema, channel, _message, msg in reader.iter_decoded_messages(topics=TOPICS):
+                topic = channel.topic
+                if topic == "/visdyn/episode":
+                    if msg.event == 0:  # RESET
+                        current += 1
+                    if current == episode:
+                        what = (
+                            msg.outcome
+                            or msg.detail
+                            or ["reset", "gate", "hit", "crash", "done"][min(msg.event, 4)]
+                        )
+                        fl.events.append((_ns(msg.header.stamp), what))
+                    continue
+                if current != episode:
+                    continue
+                if topic == "/camera/image_raw":
+                    if msg.encoding != "rgb8":
+                        continue
+                    img = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.width, 3)
+                    fl.frames.append(img)
+                    fl.frame_stamps.append(_ns(msg.header.stamp))
+                elif topic == "/odom":
+                    p = msg.pose.pose.position
+                    fl.path.append((_ns(msg.header.stamp), p.x, p.y))
+                elif topic == "/visdyn/target_gate":
+                    c = msg.pose.position
+                    fl.gates.setdefault(msg.gate_index, (c.x, c.y, _yaw(msg.pose.orientation)))
+                elif topic == "/visdyn/projectiles":
+                    for pr in msg.projectiles:
+                        fl.projectiles.append((_ns(msg.header.stamp), pr.position.x, pr.position.y))
+    if not fl.frames:
+        raise SystemExit(f"flight_gif: episode {episode} of {bag} has no rgb8 camera frames")
+    return fl
+
+
+def render(fl: Flight, every: int = 2, scale: int = 4) -> list[np.ndarray]:
+    """One RGB array per shown frame: onboard view | top-down plot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    side = fl.frames[0].shape[0] * scale
+    dpi = 100
+    fig, ax = plt.subplots(figsize=(side / dpi, side / dpi), dpi=dpi)
+    xs = [x for _, x, _ in fl.path] + [g[0] for g in fl.gates.values()]
+    ys = [y for _, _, y in fl.path] + [g[1] for g in fl.gates.values()]
+    pad = 1.5
+    span = max(max(xs) - min(xs), max(ys) - min(ys)) / 2 + pad
+    cx, cy = (max(xs) + min(xs)) / 2, (max(ys) + min(ys)) / 2
+    out = []
+    path = np.array([(s, x, y) for s, x, y in fl.path])
+    for k in range(0, len(fl.frames), every):
+        stamp = fl.frame_stamps[k]
+        ax.clear()
+        for gx, gy, yaw in fl.gates.values():
+            dx, dy = -math.sin(yaw) * 0.4, math.cos(yaw) * 0.4
+            ax.plot([gx - dx, gx + dx], [gy - dy, gy + dy], "k-", lw=3)
+        upto = path[path[:, 0] <= stamp]
+        if len(upto):
+            ax.plot(upto[:, 1], upto[:, 2], "b-", lw=1.5)
+            ax.plot(upto[-1, 1], upto[-1, 2], "bo", ms=5)
+        near = [(x, y) for s, x, y in fl.projectiles if stamp - 100_000_000 <= s <= stamp]
+        if near:
+            px, py = zip(*near, strict=True)
+            ax.plot(px, py, "r.", ms=4)  # the last 0.1 s of each projectile in flight
+        gates = sum(1 for s, w in fl.events if s <= stamp and w == "gate_passed")
+        hits = sum(1 for s, w in fl.events if s <= stamp and w == "hit")
+        t = (stamp - fl.frame_stamps[0]) * 1e-9
+        ax.set_title(f"t {t:4.1f} s  gates {gates}  hits {hits}", fontsize=8)
+        ax.set_xlim(cx - span, cx + span)
+        ax.set_ylim(cy - span, cy + span)
+        ax.set_aspect("equal")
+        ax.tick_params(labelsize=6)
+        fig.tight_layout(pad=0.3)
+        fig.canvas.draw()
+        plot = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+        view = np.repeat(np.repeat(fl.frames[k], scale, axis=0), scale, axis=1)
+        h = min(view.shape[0], plot.shape[0])
+        out.append(np.concatenate([view[:h], plot[:h]], axis=1))
+    plt.close(fig)
+    return out
+
+
+def write_gif(frames: list[np.ndarray], path: Path, fps: float) -> None:
+    import imageio.v2 as imageio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("bag", type=Path)
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--episode", type=int, default=0)
+    ap.add_argument("--every", type=int, default=2, help="show every n-th camera frame")
+    ap.add_argument("--scale", type=int, default=4, help="onboard view enlargement")
+    ap.add_argument("--control-hz", type=float, default=30.0)
+    args = ap.parse_args(argv)
+    if args.every < 1 or args.scale < 1:
+        print("flight_gif: --every and --scale must be >= 1", file=sys.stderr)
+        return 2
+    fl = read_flight(args.bag, args.episode)
+    frames = render(fl, args.every, args.scale)
+    write_gif(frames, args.out, fps=args.control_hz / args.every)
+    print(f"flight_gif: {len(frames)} frames -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,30 @@
+"""scripts/flight_gif.py on the committed bags: one GIF frame per shown camera
+frame of the chosen episode, the onboard view beside the top-down plot."""
+
+import sys
+
+import pytest
+from conftest import ROOT
+
+sys.path.insert(0, str(ROOT / "scripts"))
+import flight_gif  # noqa: E402
+
+
+def test_a_bag_becomes_a_gif_of_its_episode(tmp_path):
+    fl = flight_gif.read_flight(ROOT / "bags" / "fake_seed3", episode=1)
+    assert len(fl.frames) == len(fl.frame_stamps) > 10
+    assert fl.gates and fl.path
+    assert any(w == "gate_passed" for _, w in fl.events)
+    out = tmp_path / "f.gif"
+    assert flight_gif.main([str(ROOT / "bags" / "fake_seed3"), str(out), "--episode", "1"]) == 0
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(out)
+    assert len(frames) == (len(fl.frames) + 1) // 2
+    h, w = frames[0].shape[:2]
+    assert (h, w) == (64 * 4, 2 * 64 * 4), "view and plot side by side"
+
+
+def test_an_episode_the_bag_does_not_have_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="episode 7"):
+        flight_gif.read_flight(ROOT / "bags" / "fake_seed3", episode=7)
