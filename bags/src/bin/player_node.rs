@@ -4,6 +4,7 @@
 //! - `bag` (bag directory or `.mcap`; required),
 //! - `rate` (1.0 = recorded speed, N = N times faster, 0 = as fast as possible),
 //! - `loop` (false), `start_offset` (s of bag time skipped from the start, 0),
+//!   `duration` (s of bag time played from there, 0 = to the end),
 //! - `topics` (comma-separated filter; default every topic in the bag),
 //! - `clock` (true: publish `/clock` as `rosgraph_msgs/msg/Clock` with the bag
 //!   time of each message; the bag's own `/clock` is then not replayed),
@@ -39,6 +40,7 @@ const PARAMS: &[&str] = &[
     "delay",
     "linger_secs",
     "timing_report",
+    "duration",
 ];
 
 fn main() -> Result<()> {
@@ -58,6 +60,7 @@ fn main() -> Result<()> {
     let delay: f64 = rt.args.param("delay", 0.5)?;
     let linger: f64 = rt.args.param("linger_secs", 1.0)?;
     let timing_report: String = rt.args.param("timing_report", String::new())?;
+    let duration: f64 = rt.args.param("duration", 0.0)?;
     let filter: Vec<String> = filter
         .split(',')
         .map(|s| s.trim().to_string())
@@ -157,6 +160,9 @@ fn main() -> Result<()> {
                 .get_or_insert_with(|| (t + (start_offset.max(0.0) * 1e9) as u64, Instant::now()));
             if t < bag_t0 {
                 continue;
+            }
+            if duration > 0.0 && (t - bag_t0) as f64 * 1e-9 > duration {
+                break;
             }
             let scheduled = (rate > 0.0)
                 .then(|| wall_t0 + Duration::from_secs_f64((t - bag_t0) as f64 * 1e-9 / rate));
