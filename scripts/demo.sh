@@ -1,11 +1,17 @@
 #!/usr/bin/env bash
-# `make demo`: the most complete headless run of what exists today: the ROS 2
-# graph of ros_ws/src/visdyn_bringup/launch/visdyn_sim.launch.yaml, started by
-# the project launcher (as `ros2 launch` would on a ROS 2 host), flies seeded
-# courses in the PyBullet world in lockstep with the scripted expert as the
-# policy, and prints the scoreboard. The learned vision-only policy, the
-# recorded bag and the video come with later issues. Everything stays on
-# loopback, in a network namespace of its own where possible.
+# `make demo`: a headless flight of the whole ROS 2 graph
+# (ros_ws/src/visdyn_bringup/launch/visdyn_sim.launch.yaml, started by the
+# project launcher as `ros2 launch` would start it on a ROS 2 host): the
+# PyBullet bridge in lockstep on a seeded course, the Rust dynamics_node,
+# policy_node and cmd_vel_node, and the recorder. It prints the scoreboard,
+# records the flight as a ROS 2 mcap bag and writes an animated GIF of the
+# onboard view beside the top-down trajectory (runs/demo/).
+#
+# The policy: the shipped vision-only agent (models/shipped/vision: the
+# phase-1 policy on the dynamics module's predictions) when its weights are
+# there, else the scripted expert (said so on screen). VISDYN_DEMO_POLICY=expert
+# forces the expert. Everything stays on loopback, in a network namespace of
+# its own where possible.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -15,11 +21,28 @@ source scripts/env.sh
 echo "==> building the Rust nodes"
 cargo build --workspace --bins --locked --quiet
 seed=${VISDYN_DEMO_SEED:-3}
-episodes=${VISDYN_DEMO_EPISODES:-2}
-echo "==> demo: visdyn_sim.launch.yaml (bridge: PyBullet, lockstep, seed $seed, $episodes episodes;"
-echo "    policy_node: scripted expert; dynamics_node: privileged pass-through; cmd_vel_node)"
+episodes=${VISDYN_DEMO_EPISODES:-1}
+out=runs/demo
+agent=models/shipped/vision
+mkdir -p "$out"
+rm -rf "$out/bag"
+if [ "${VISDYN_DEMO_POLICY:-auto}" != expert ] && [ -f "$agent/dynamics.safetensors" ]; then
+  policy_args=(policy:=learned checkpoint:="$agent" objects:=predicted dynamics_model:=learned)
+  what="the shipped vision-only policy ($agent: policy on the dynamics module's predictions)"
+else
+  policy_args=(policy:=scripted_expert)
+  what="the scripted expert (no shipped vision-only weights in $agent)"
+fi
+echo "==> demo: visdyn_sim.launch.yaml, PyBullet, lockstep, seed $seed, $episodes episode(s)"
+echo "    policy: $what"
 ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-42} scripts/isolated.sh python -m visdyn_bridge.launch \
-  ros_ws/src/visdyn_bringup/launch/visdyn_sim.launch.yaml seed:="$seed" episodes:="$episodes"
+  ros_ws/src/visdyn_bringup/launch/visdyn_sim.launch.yaml seed:="$seed" episodes:="$episodes" \
+  "${policy_args[@]}" record:=true bag:="$out/bag" scoreboard_path:="$out/scoreboard.json"
 echo
-echo "demo: flew the ROS 2 graph with the scripted expert."
-echo "Not built yet: the learned vision-only policy, the recorded bag and the video."
+echo "==> the recorded bag"
+"$CARGO_TARGET_DIR/debug/bag_info" "$out/bag" | tail -n 15
+echo "==> the flight as a GIF"
+python scripts/flight_gif.py "$out/bag" "$out/flight.gif"
+echo
+echo "demo: flew the ROS 2 graph with $what."
+echo "  scoreboard $out/scoreboard.json, bag $out/bag, video $out/flight.gif"

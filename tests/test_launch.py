@@ -35,6 +35,24 @@ def test_the_launch_file_parses_into_the_graph_with_arguments_applied():
     assert cmd[-2:] == ["-p", "use_sim_time:=true"] and "--params-file" in cmd
 
 
+def test_if_conditions_choose_nodes_and_the_policy_arguments_reach_the_nodes():
+    names = [n.name for n in parse_launch(LAUNCH, {"record": "true", "bag": "/tmp/b"})]
+    assert names[0] == "recorder_node", "the recorder starts first, so it misses nothing"
+    nodes = {n.name: n for n in parse_launch(LAUNCH, {"policy": "learned", "checkpoint": "ck"})}
+    assert "recorder_node" not in nodes
+    assert ("policy", "learned") in nodes["policy_node"].params
+    assert ("checkpoint", "ck") in nodes["dynamics_node"].params
+    with pytest.raises(LaunchError, match="expected true or false"):
+        parse_launch(LAUNCH, {"record": "maybe"})
+    teleop = ROOT / "ros_ws/src/visdyn_bringup/launch/visdyn_teleop.launch.yaml"
+    tn = {n.name: n for n in parse_launch(teleop, {"pilot": "ann", "seed": "1000"})}
+    assert list(tn) == ["cmd_vel_node", "recorder_node", "teleop", "visdyn_bridge"]
+    assert ("run_log_path", "runs/human/ann.jsonl") in tn["teleop"].params
+    assert tn["visdyn_bridge"].shutdown_on_exit
+    for n in tn.values():
+        command(n)  # every executable resolves
+
+
 @pytest.mark.parametrize(
     ("text", "match"),
     [

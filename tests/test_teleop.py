@@ -134,3 +134,58 @@ def test_a_scripted_pilot_flies_the_fake_course_in_real_time_and_each_run_is_log
     assert run["realtime_factor"] == 2.0
     assert run["time_s"] == pytest.approx(record["time_s"], abs=0.1)
     assert run["mean_time_between_gates_s"] > 0
+
+
+def test_the_teleop_launch_records_every_run_as_a_bag_and_logs_it(domain_id, tmp_path):
+    """visdyn_teleop.launch.yaml end to end: cmd_vel_node, recorder, the scripted
+    pilot and the real-time fake-world bridge; the run is in the pilot's run log
+    and in a bag whose episode events and velocity targets an outside reader reads."""
+    from conftest import ROOT
+
+    env = dict(
+        os.environ, ROS_DOMAIN_ID=str(domain_id), SDL_VIDEODRIVER="dummy", SDL_AUDIODRIVER="dummy"
+    )
+    script = tmp_path / "pilot.json"
+    script.write_text(json.dumps([{"until_s": 30.0, "keys": ["w", "shift"]}]))
+    run_dir = tmp_path / "human"
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "visdyn_bridge.launch",
+            str(ROOT / "ros_ws/src/visdyn_bringup/launch/visdyn_teleop.launch.yaml"),
+            "pilot:=robot",
+            "seed:=15",
+            "episodes:=1",
+            "realtime_factor:=2.0",
+            "input:=script",
+            f"script_path:={script}",
+            f"run_dir:={run_dir}",
+            "fake_world:=true",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    [run] = [json.loads(line) for line in (run_dir / "robot.jsonl").read_text().splitlines()]
+    assert (run["seed"], run["outcome"], run["realtime_factor"]) == (15, "success", 2.0)
+    [bag] = list((run_dir / "bags").iterdir())
+    assert bag.name == "robot_nominal_seed15_x2.0"
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    events, targets = [], 0
+    for path in sorted(bag.glob("*.mcap")):
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _s, ch, _m, msg in reader.iter_decoded_messages(
+                topics=["/visdyn/episode", "/visdyn/velocity_target"]
+            ):
+                if ch.topic == "/visdyn/episode":
+                    events.append((msg.event, msg.outcome))
+                else:
+                    targets += 1
+    assert events[0][0] == 0 and events[-1] == (4, "success"), events
+    assert targets > 20, "the pilot's targets are in the bag"

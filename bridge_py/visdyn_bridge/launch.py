@@ -8,7 +8,7 @@ here the same file runs with
 The part of the YAML launch format the project's files use is supported:
 `arg` (name, default), `node` (pkg, exec, name, namespace, param as
 name/value or `from:` a params file, remap, respawn, respawn_delay,
-`on_exit: shutdown`), and the substitutions `$(var name)`,
+`on_exit: shutdown`, `if` / `unless` conditions), and the substitutions `$(var name)`,
 `$(env NAME)`, `$(env NAME default)` and `$(find-pkg-share pkg)`. Anything
 else is an error that names it, not silently ignored.
 
@@ -146,10 +146,17 @@ def parse_launch(path: Path, overrides: dict[str, str]) -> list[NodeSpec]:
                 "respawn_delay",
                 "on_exit",
                 "output",
+                "if",
+                "unless",
             }
             unknown = set(body) - known
             if unknown:
                 raise LaunchError(f"{where}: unsupported node attributes {sorted(unknown)}")
+            # `if` / `unless` (ROS 2 launch): the node only when the condition holds
+            if "if" in body and not _bool(substitute(str(body["if"]), args, where), where):
+                continue
+            if "unless" in body and _bool(substitute(str(body["unless"]), args, where), where):
+                continue
             spec = NodeSpec(
                 pkg=body["pkg"],
                 exec=body["exec"],

@@ -9,6 +9,27 @@ launch:
 - arg: {name: fake_world, default: "false"}
 - arg: {name: condition, default: "nominal"}
 - arg: {name: scoreboard_path, default: ""}
+# The policy: scripted_expert, hover, or learned (a checkpoint folder; objects
+# privileged = the phase-1 policy, predicted = the vision-only policy on
+# dynamics_model learned).
+- arg: {name: policy, default: "scripted_expert"}
+- arg: {name: checkpoint, default: ""}
+- arg: {name: objects, default: "privileged"}
+- arg: {name: dynamics_model, default: "passthrough"}
+# record:=true records every topic into the bag folder `bag`.
+- arg: {name: record, default: "false"}
+- arg: {name: bag, default: "runs/bags/visdyn_sim"}
+- arg: {name: gates, default: "5"}
+- arg: {name: time_limit_s, default: "20.0"}
+
+- node:
+    pkg: visdyn_bags
+    exec: recorder_node
+    name: recorder_node
+    if: "$(var record)"
+    param:
+    - {name: use_sim_time, value: true}
+    - {name: output, value: "$(var bag)"}
 
 - node:
     pkg: visdyn_nodes
@@ -29,6 +50,8 @@ launch:
     param:
     - {from: "$(find-pkg-share visdyn_bringup)/config/visdyn.params.yaml"}
     - {name: use_sim_time, value: true}
+    - {name: model, value: "$(var dynamics_model)"}
+    - {name: checkpoint, value: "$(var checkpoint)"}
 
 - node:
     pkg: visdyn_nodes
@@ -39,6 +62,9 @@ launch:
     param:
     - {from: "$(find-pkg-share visdyn_bringup)/config/visdyn.params.yaml"}
     - {name: use_sim_time, value: true}
+    - {name: policy, value: "$(var policy)"}
+    - {name: checkpoint, value: "$(var checkpoint)"}
+    - {name: objects, value: "$(var objects)"}
 
 # When the bridge ends (its episodes are flown), the whole graph ends.
 - node:
@@ -55,3 +81,5 @@ launch:
     - {name: condition, value: "$(var condition)"}
     - {name: scoreboard_path, value: "$(var scoreboard_path)"}
     - {name: lockstep_timeout_s, value: 2.0}
+    - {name: gates, value: "$(var gates)"}
+    - {name: time_limit_s, value: "$(var time_limit_s)"}
