@@ -18,6 +18,8 @@ help:
 	@echo "make expert-eval  the scripted expert on 100 seeds x presets (docs/sim.md)"
 	@echo "make evaluate  variants x condition presets -> results/eval (table, CSV, plots); EPISODES=100"
 	@echo "make pictures  course overviews and onboard strips per preset (docs/img)"
+	@echo "make train-phase1 CONFIG=train/configs/phase1_reduced.toml [NAME=...] [ARGS=...]  phase-1 PPO (docs/training.md)"
+	@echo "make bench-ppo  phase-1 PPO steps/s vs the raw env and SB3 (bench/results/ppo.json)"
 	@echo "make bags      re-record the small test/demo bags in bags/ (lockstep graph + recorder_node)"
 	@echo "make bench-bags  recorder drops at 224x224/30 Hz, writer and reader MB/s vs rosbags, player jitter (bench/results/bags.json)"
 
@@ -72,3 +74,12 @@ bags: setup
 bench-bags: setup
 	@$(ENV) cargo build --locked --release -p visdyn-bags --bins && \
 	  scripts/isolated.sh python bench/bench_bags.py
+
+.PHONY: train-phase1 bench-ppo
+CONFIG ?= train/configs/phase1_reduced.toml
+train-phase1: setup
+	@$(ENV) cargo build --release --locked -p visdyn-train --bin train && \
+	  "$$CARGO_TARGET_DIR/release/train" phase1 --config $(CONFIG) $(if $(NAME),--name $(NAME)) $(ARGS)
+
+bench-ppo: setup
+	@$(ENV) python bench/bench_ppo.py

@@ -98,7 +98,7 @@ impl Agent {
     }
 
     /// `(batch, frames, ...rep)` -> image tokens `(batch, frames, tokens, dim)`.
-    fn image_tokens(&self, hist: &Tensor) -> Tensor {
+    pub fn image_tokens(&self, hist: &Tensor) -> Tensor {
         match &self.encoder {
             Encoder::Patch(e) => {
                 let s = hist.size(); // (b, f, h, w, 3)
@@ -195,11 +195,10 @@ impl FrameHistory {
         let first = &reps[0];
         let mut row: Vec<Tensor> = (0..self.frames).map(|_| first.shallow_clone()).collect();
         for r in &reps[1..] {
-            row.remove(0);
-            row.push(r.shallow_clone());
+            row.rotate_left(1);
+            *row.last_mut().unwrap() = r.shallow_clone();
         }
         let row = Tensor::cat(&row, 0); // (frames, ...)
-        let mut h = h.shallow_clone();
         h.get(i).copy_(&row);
     }
 }

@@ -45,6 +45,10 @@ pub struct RunConfig {
     /// libtorch intra-op threads (`tch::set_num_threads`); results are exact for a fixed value.
     #[serde(default = "one")]
     pub torch_threads: i32,
+    /// libtorch threads for the PPO update only (the sim workers are idle then);
+    /// default: torch_threads. Exact for fixed values too.
+    #[serde(default)]
+    pub update_threads: Option<i32>,
     /// Write a checkpoint every this many iterations (and at the end).
     #[serde(default = "ten")]
     pub checkpoint_every: u64,
@@ -308,6 +312,9 @@ impl TrainConfig {
                 format!("must be >= 1, got {}", r.torch_threads),
             ));
         }
+        if r.update_threads.is_some_and(|t| t < 1) {
+            return Err(err("run.update_threads", "must be >= 1"));
+        }
         if r.checkpoint_every < 1 {
             return Err(err("run.checkpoint_every", "must be >= 1"));
         }
@@ -318,7 +325,7 @@ impl TrainConfig {
                 format!("must be >= 1, got {}", e.num_envs),
             ));
         }
-        if !(e.step_timeout_s > 0.0) {
+        if e.step_timeout_s.is_nan() || e.step_timeout_s <= 0.0 {
             return Err(err("env.step_timeout_s", "must be > 0"));
         }
         if !e.condition_weights.is_empty() && e.condition_weights.len() != e.conditions.len() {
@@ -380,7 +387,7 @@ impl TrainConfig {
         if p.update_epochs < 1 {
             return Err(err("ppo.update_epochs", "must be >= 1"));
         }
-        if p.num_minibatches < 1 || self.batch_size() % p.num_minibatches != 0 {
+        if p.num_minibatches < 1 || !self.batch_size().is_multiple_of(p.num_minibatches) {
             return Err(err(
                 "ppo.num_minibatches",
                 format!(

@@ -263,7 +263,7 @@ impl Shm {
     }
 
     fn atomic(&self, off: usize) -> &AtomicU32 {
-        assert!(off % 4 == 0 && off + 4 <= self.len);
+        assert!(off.is_multiple_of(4) && off + 4 <= self.len);
         // SAFETY: aligned, in bounds, lives as long as the mapping.
         unsafe { &*(self.ptr.add(off) as *const AtomicU32) }
     }

@@ -496,6 +496,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         let mut clipfracs = Vec::new();
         let mut last = None;
         let mut grad_norm = 0.0;
+        let update_threads = cfg.run.update_threads.unwrap_or(cfg.run.torch_threads);
+        tch::set_num_threads(update_threads);
         'epochs: for epoch in 0..cfg.ppo.update_epochs {
             let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, device));
             for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
@@ -556,6 +558,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                 }
             }
         }
+        tch::set_num_threads(cfg.run.torch_threads);
         let last = last.expect("at least one minibatch");
         let ev = explained_variance(&values, &returns);
 

@@ -29,7 +29,10 @@ pub fn gae(
     gae_lambda: f32,
 ) -> (Vec<f32>, Vec<f32>) {
     let len = rewards.len();
-    assert!(n_envs > 0 && len % n_envs == 0, "gae: ragged rollout");
+    assert!(
+        n_envs > 0 && len.is_multiple_of(n_envs),
+        "gae: ragged rollout"
+    );
     for (name, l) in [
         ("values", values.len()),
         ("ends", ends.len()),
@@ -91,6 +94,7 @@ pub struct LossCoefs {
 }
 
 /// CleanRL's PPO loss for one minibatch (all `(batch,)`; `entropy` per sample).
+#[allow(clippy::too_many_arguments)]
 pub fn ppo_loss(
     new_logprob: &Tensor,
     old_logprob: &Tensor,

@@ -20,7 +20,12 @@ def action(i: int, t: int) -> list[float]:
 
 
 def main() -> None:
-    sim, seed0, n, steps = json.loads(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+    sim, seed0, n, steps = (
+        json.loads(sys.argv[1]),
+        int(sys.argv[2]),
+        int(sys.argv[3]),
+        int(sys.argv[4]),
+    )
     out = []
     for i in range(n):
         env = VisdynEnv(SimConfig.from_dict(sim))
@@ -42,7 +47,12 @@ def main() -> None:
             if term or trunc:
                 ep = info["episode"]
                 rec["episodes"].append(
-                    {"seed": ep["seed"], "outcome": ep["outcome"], "return": ep["return"], "steps": ep["steps"]}
+                    {
+                        "seed": ep["seed"],
+                        "outcome": ep["outcome"],
+                        "return": ep["return"],
+                        "steps": ep["steps"],
+                    }
                 )
                 rec["final_privileged"].append(obs["privileged"].tolist())
                 obs, _ = env.reset()

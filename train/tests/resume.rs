@@ -43,6 +43,7 @@ fn train_bin() -> Command {
 }
 
 #[test]
+#[allow(clippy::zombie_processes)] // every path waits or panics the test
 fn resume_after_kill_9_is_bit_exact() {
     let iterations = 8;
     let tmp = tempfile::tempdir().unwrap();
@@ -82,7 +83,11 @@ fn resume_after_kill_9_is_bit_exact() {
                 break it;
             }
         }
-        assert!(t0.elapsed() < Duration::from_secs(60), "no checkpoint");
+        if t0.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("no checkpoint within 60 s");
+        }
         std::thread::sleep(Duration::from_millis(5));
     };
     let after_kill = latest_checkpoint(&broken).unwrap().unwrap();

@@ -156,7 +156,9 @@ def check_shapes(hdr: dict, config) -> None:
     }
     for key, value in want.items():
         if hdr[key] != value:
-            raise HeaderError(f"shm header.{key}: the sim config gives {value}, the header {hdr[key]}")
+            raise HeaderError(
+                f"shm header.{key}: the sim config gives {value}, the header {hdr[key]}"
+            )
 
 
 def choose_condition(episode_seed: int, names: list[str], weights: list[float]) -> str | None:

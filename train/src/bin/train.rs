@@ -51,6 +51,15 @@ enum Cmd {
     },
     /// Learning curves of a run to <run>/curves.png (train/plot_curves.py).
     Plot { run: PathBuf },
+    /// The raw vectorized env rate: the config's EnvPool stepped with uniform random
+    /// actions, no learning (bench/bench_ppo.py); prints one JSON line.
+    EnvRate {
+        #[arg(long)]
+        config: PathBuf,
+        /// Vectorized steps (each steps every env once).
+        #[arg(long, default_value_t = 512)]
+        steps: u64,
+    },
 }
 
 fn plot(run: &std::path::Path) -> anyhow::Result<()> {
@@ -65,10 +74,52 @@ fn plot(run: &std::path::Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn env_rate(config: &std::path::Path, steps: u64) -> anyhow::Result<()> {
+    let cfg = TrainConfig::load(config)?;
+    phase1::check_config(&cfg)?;
+    let mut pool = visdyn_train::EnvPool::new(phase1::pool_spec(&cfg, cfg.env.num_envs))?;
+    pool.reset(cfg.run.seed)?;
+    let n = pool.num_envs();
+    let mut state = cfg
+        .run
+        .seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1);
+    let mut uniform = || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((state >> 40) as f32 / (1u64 << 24) as f32) * 6.0 - 3.0
+    };
+    let t0 = std::time::Instant::now();
+    let mut episodes = 0;
+    for _ in 0..steps {
+        let actions: Vec<[f32; 3]> = (0..n).map(|_| [uniform(), uniform(), uniform()]).collect();
+        let out = pool.step(&actions)?;
+        // what the trainer reads per step: the observation blocks as tensors
+        let _ = (&out.obs.image, &out.obs.privileged);
+        episodes += out.episodes.len();
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    pool.close();
+    println!(
+        "{}",
+        serde_json::json!({
+            "env_steps": steps * n as u64,
+            "wall_s": wall,
+            "steps_per_s": (steps * n as u64) as f64 / wall,
+            "episodes": episodes,
+            "num_envs": n,
+        })
+    );
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Plot { run } => plot(&run),
+        Cmd::EnvRate { config, steps } => env_rate(&config, steps),
         Cmd::Phase1 {
             config,
             name,

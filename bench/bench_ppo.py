@@ -1,0 +1,220 @@
+"""``make bench-ppo``: phase-1 PPO env steps per second, learning included.
+
+In the same run, interleaved, ``BENCH_REPS`` (default 3) repetitions of:
+
+* ours: the Rust trainer (``train phase1``, release build) on
+  ``train/configs/bench_ppo.toml``: the image task (nominal world, 5 gates,
+  projectiles, 64x64 camera), the full method, 2 envs, n_steps 256,
+  4 minibatches of 128, 4 epochs; env steps / wall time of the training loop
+  (rollouts + updates + the final checkpoint; worker start-up excluded);
+* raw: the same EnvPool with uniform random actions and no learning
+  (``train env-rate``), the ceiling the trainer can reach;
+* SB3: stable-baselines3 PPO, ``CnnPolicy``, the same env wrapped to
+  image-only observations (64x64), ``SubprocVecEnv`` with the same number of
+  envs, the same n_steps / batch size / epochs / learning rate, torch threads
+  as ours; env steps / wall time of ``learn()`` (start-up excluded).
+
+Prints human lines, then ONE JSON line (also ``bench/results/ppo.json``):
+medians, ``overhead_vs_raw_env = 1 - steps_per_s / raw_env_steps_per_s``,
+``ratio_vs_sb3 = steps_per_s / sb3_steps_per_s``, the machine load.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "train" / "configs" / "bench_ppo.toml"
+RESULT = ROOT / "bench" / "results" / "ppo.json"
+
+
+def build() -> Path:
+    print("building the trainer (cargo build --release) ...", flush=True)
+    cmd = [
+        "cargo",
+        "build",
+        "--release",
+        "--locked",
+        "-p",
+        "visdyn-train",
+        "--bin",
+        "train",
+        "--message-format=json",
+    ]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"cargo build failed:\n{proc.stderr[-4000:]}")
+    for line in proc.stdout.splitlines():
+        msg = json.loads(line)
+        if msg.get("reason") == "compiler-artifact" and msg.get("executable"):
+            if msg["target"]["name"] == "train":
+                return Path(msg["executable"])
+    raise SystemExit("cargo did not report the train executable")
+
+
+def last_json(text: str) -> dict:
+    for line in reversed(text.strip().splitlines()):
+        if line.startswith("{"):
+            return json.loads(line)
+    raise ValueError(f"no JSON line in:\n{text[-2000:]}")
+
+
+def ours(exe: Path, runs: Path, rep: int) -> float:
+    proc = subprocess.run(
+        [str(exe), "phase1", "--config", str(CONFIG), "--runs-dir", str(runs)]
+        + ["--name", f"rep{rep}", "--no-plot", "--log-every", "0"],
+        capture_output=True,
+        text=True,
+    )
+    if proc.returncode != 0:
+        raise SystemExit(f"train phase1 failed:\n{proc.stderr[-4000:]}")
+    return float(last_json(proc.stdout)["steps_per_s"])
+
+
+def raw(exe: Path, steps: int) -> float:
+    proc = subprocess.run(
+        [str(exe), "env-rate", "--config", str(CONFIG), "--steps", str(steps)],
+        capture_output=True,
+        text=True,
+    )
+    if proc.returncode != 0:
+        raise SystemExit(f"train env-rate failed:\n{proc.stderr[-4000:]}")
+    return float(last_json(proc.stdout)["steps_per_s"])
+
+
+SB3_CHILD = r"""
+import json, sys, time, warnings
+import gymnasium as gym
+import torch
+cfg = json.loads(sys.argv[1])
+torch.set_num_threads(cfg["threads"])
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import SubprocVecEnv
+
+class ImageOnly(gym.ObservationWrapper):
+    def __init__(self, env):
+        super().__init__(env)
+        self.observation_space = env.observation_space["image"]
+    def observation(self, obs):
+        return obs["image"]
+
+def make(i):
+    def f():
+        warnings.simplefilter("ignore")
+        from visdyn_bridge.sim.config import SimConfig
+        from visdyn_bridge.sim.env import VisdynEnv
+        return ImageOnly(VisdynEnv(SimConfig.from_dict(cfg["sim"])))
+    return f
+
+if __name__ == "__main__":
+    venv = SubprocVecEnv([make(i) for i in range(cfg["num_envs"])], start_method="spawn")
+    venv.seed(cfg["seed"])
+    model = PPO("CnnPolicy", venv, n_steps=cfg["n_steps"], batch_size=cfg["batch_size"],
+                n_epochs=cfg["epochs"], learning_rate=cfg["lr"], gamma=cfg["gamma"],
+                gae_lambda=cfg["gae_lambda"], clip_range=cfg["clip"], ent_coef=0.0,
+                vf_coef=0.5, max_grad_norm=0.5, device="cpu", seed=cfg["seed"], verbose=0)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=cfg["total_steps"])
+    wall = time.perf_counter() - t0
+    venv.close()
+    print(json.dumps({"steps_per_s": model.num_timesteps / wall, "steps": model.num_timesteps}))
+"""
+
+
+def sb3(cfg: dict) -> float:
+    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
+        f.write(SB3_CHILD)
+        script = f.name
+    try:
+        proc = subprocess.run(
+            [sys.executable, script, json.dumps(cfg)], capture_output=True, text=True
+        )
+    finally:
+        os.unlink(script)
+    if proc.returncode != 0:
+        raise SystemExit(f"SB3 run failed:\n{proc.stderr[-4000:]}")
+    return float(last_json(proc.stdout)["steps_per_s"])
+
+
+def main() -> int:
+    reps = int(os.environ.get("BENCH_REPS", "3"))
+    t_start = time.time()
+    exe = build()
+    tc = tomllib.loads(CONFIG.read_text())
+    ppo, env, run = tc["ppo"], tc["env"], tc["run"]
+    batch = env["num_envs"] * ppo["num_steps"]
+    sb3_cfg = {
+        "sim": tc.get("sim", {}),
+        "num_envs": env["num_envs"],
+        "n_steps": ppo["num_steps"],
+        "batch_size": batch // ppo["num_minibatches"],
+        "epochs": ppo["update_epochs"],
+        "lr": ppo["learning_rate"],
+        "gamma": ppo["gamma"],
+        "gae_lambda": ppo["gae_lambda"],
+        "clip": ppo["clip_coef"],
+        "seed": run["seed"],
+        "threads": run["torch_threads"],
+        "total_steps": run["total_steps"],
+    }
+    load_start = os.getloadavg()
+    per = {"ours": [], "raw": [], "sb3": []}
+    with tempfile.TemporaryDirectory() as runs:
+        for r in range(reps):
+            per["raw"].append(raw(exe, run["total_steps"] // env["num_envs"]))
+            per["ours"].append(ours(exe, Path(runs), r))
+            per["sb3"].append(sb3(sb3_cfg))
+            print(
+                f"rep {r + 1}/{reps}: ours {per['ours'][-1]:.1f} steps/s, raw env "
+                f"{per['raw'][-1]:.1f} steps/s, SB3 {per['sb3'][-1]:.1f} steps/s "
+                f"(load {os.getloadavg()[0]:.2f})",
+                flush=True,
+            )
+    load_end = os.getloadavg()
+    med = {k: statistics.median(v) for k, v in per.items()}
+    result = {
+        "steps_per_s": round(med["ours"], 2),
+        "raw_env_steps_per_s": round(med["raw"], 2),
+        "overhead_vs_raw_env": round(1.0 - med["ours"] / med["raw"], 4),
+        "sb3_steps_per_s": round(med["sb3"], 2),
+        "ratio_vs_sb3": round(med["ours"] / med["sb3"], 3),
+        "reps": reps,
+        "per_rep_steps_per_s": {k: [round(x, 2) for x in v] for k, v in per.items()},
+        "load_1m_start": round(load_start[0], 2),
+        "load_1m_end": round(load_end[0], 2),
+        "cpus": os.cpu_count(),
+        "config": {
+            "file": str(CONFIG.relative_to(ROOT)),
+            "variant": tc["model"]["variant"],
+            "image": "64x64",
+            "num_envs": env["num_envs"],
+            "n_steps": ppo["num_steps"],
+            "minibatch": batch // ppo["num_minibatches"],
+            "epochs": ppo["update_epochs"],
+            "env_steps_per_rep": run["total_steps"],
+            "torch_threads": run["torch_threads"],
+        },
+        "targets": {"overhead_vs_raw_env_max": 0.25, "ratio_vs_sb3_min": 3.0},
+        "wall_s": round(time.time() - t_start, 1),
+    }
+    print(
+        f"median: ours {result['steps_per_s']} steps/s, raw env {result['raw_env_steps_per_s']}"
+        f" (overhead {result['overhead_vs_raw_env']:.1%}), SB3 {result['sb3_steps_per_s']}"
+        f" (ratio {result['ratio_vs_sb3']:.2f}x); load {load_start[0]:.2f} -> {load_end[0]:.2f}"
+    )
+    RESULT.parent.mkdir(parents=True, exist_ok=True)
+    RESULT.write_text(json.dumps(result, indent=1) + "\n")
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
