@@ -21,7 +21,7 @@ use crate::run::{
     Csv, STATE_FORMAT, STATE_VERSION,
 };
 
-pub const METRICS_COLUMNS: [&str; 17] = [
+pub const METRICS_COLUMNS: [&str; 19] = [
     "iteration",
     "global_step",
     "charts/learning_rate",
@@ -39,9 +39,17 @@ pub const METRICS_COLUMNS: [&str; 17] = [
     "losses/grad_norm",
     "charts/sps",
     "time/wall_s",
+    "time/rollout_s",
+    "time/update_s",
 ];
 /// Columns that depend on the wall clock (excluded when runs are compared).
-pub const WALL_CLOCK_COLUMNS: [&str; 3] = ["charts/sps", "time/wall_s", "time/eval_s"];
+pub const WALL_CLOCK_COLUMNS: [&str; 5] = [
+    "charts/sps",
+    "time/wall_s",
+    "time/rollout_s",
+    "time/update_s",
+    "time/eval_s",
+];
 pub const EPISODE_COLUMNS: [&str; 10] = [
     "global_step",
     "env",
@@ -493,6 +501,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         let _ = n;
 
         // ---- optimize the policy and value network ----------------------------
+        let rollout_s = it_start.elapsed().as_secs_f64();
         let mut clipfracs = Vec::new();
         let mut last = None;
         let mut grad_norm = 0.0;
@@ -561,6 +570,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         tch::set_num_threads(cfg.run.torch_threads);
         let last = last.expect("at least one minibatch");
         let ev = explained_variance(&values, &returns);
+        let update_s = it_start.elapsed().as_secs_f64() - rollout_s;
 
         // ---- record -----------------------------------------------------------
         let wall = wall_before + start.elapsed().as_secs_f64();
@@ -589,6 +599,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             fmt_f(Some(grad_norm)),
             fmt_f(Some(sps)),
             fmt_f(Some(wall)),
+            fmt_f(Some(rollout_s)),
+            fmt_f(Some(update_s)),
         ])?;
         bar.set_position(global_step);
         if opts.log_every > 0 && (iteration % opts.log_every == 0 || iteration == num_iterations) {
