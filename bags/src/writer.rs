@@ -29,7 +29,7 @@ pub enum Compression {
     None,
     /// LZ4 frames.
     Lz4,
-    /// Zstandard.
+    /// Zstandard, level 1 (rosbag2's `fastest` preset).
     Zstd,
 }
 
@@ -364,7 +364,13 @@ impl BagWriter {
         };
         let file = File::create(&path).map_err(|e| io("creating", e))?;
         let stat_handle = file.try_clone().map_err(|e| io("opening", e))?;
-        let mcap = mcap::WriteOptions::new()
+        let mut mcap_options = mcap::WriteOptions::new();
+        if self.options.compression == Compression::Zstd {
+            // zstd level 1: rosbag2's "fastest" preset; the recorder must keep
+            // up with 224x224 frames on a small shared machine.
+            mcap_options = mcap_options.compression_level(1);
+        }
+        let mcap = mcap_options
             .profile("ros2")
             .library(concat!("visdyn-bags ", env!("CARGO_PKG_VERSION")))
             .compression(self.options.compression.to_mcap())

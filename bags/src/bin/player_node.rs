@@ -249,8 +249,8 @@ fn sleep_until(when: Instant, rt: &NodeRuntime) {
             return;
         }
         let left = when - now;
-        if left > Duration::from_micros(1500) {
-            std::thread::sleep(left - Duration::from_micros(1000));
+        if left > Duration::from_micros(2500) {
+            std::thread::sleep(left - Duration::from_micros(2000));
         } else {
             std::thread::yield_now();
         }
