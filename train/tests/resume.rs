@@ -177,3 +177,58 @@ fn smoke_variants_train_end_to_end() {
         assert!(latest_checkpoint(&opts.run_dir).unwrap().is_some());
     }
 }
+
+#[test]
+fn frozen_dinov2_tokens_are_stored_and_the_run_trains() {
+    common::python();
+    // a tiny random DINOv2 (2 layers, 32 wide) written as safetensors
+    let dcfg = visdyn_models::Dinov2Config {
+        hidden_size: 32,
+        num_hidden_layers: 2,
+        num_attention_heads: 2,
+        mlp_ratio: 4,
+        patch_size: 14,
+        pretrained_image_size: 518,
+        image_size: 56,
+        layer_norm_eps: 1e-6,
+        token_pool: 1,
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = tmp.path().join("dinov2_tiny.safetensors");
+    {
+        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        visdyn_models::Dinov2::new(&vs.root(), &dcfg).unwrap();
+        vs.save(&weights).unwrap();
+    }
+    let mut cfg = smoke(2);
+    cfg.model.dinov2_weights = Some(weights);
+    cfg.model.dinov2 = Some(dcfg);
+    let opts = RunOptions {
+        run_dir: tmp.path().join("dino"),
+        resume: false,
+        progress: false,
+        stop: Arc::new(AtomicBool::new(false)),
+        log_every: 0,
+    };
+    // what the rollout buffer stores per frame: DINOv2 tokens (4 x 4 grid, 32 wide)
+    let agent = visdyn_train::agent::Agent::new(&cfg, tch::Device::Cpu).unwrap();
+    let frames = tch::Tensor::zeros([2, 64, 64, 3], (tch::Kind::Uint8, tch::Device::Cpu));
+    let rep = agent.frame_rep(&frames).unwrap();
+    assert_eq!(rep.size(), vec![2, 16, 32]);
+    assert_eq!(rep.kind(), tch::Kind::Float);
+    let s = phase1::train(&cfg, &opts).unwrap();
+    assert_eq!(s.iterations, 2);
+    let ck = latest_checkpoint(&opts.run_dir).unwrap().unwrap();
+    assert!(ck.join("policy.safetensors").exists());
+    // frozen: no encoder checkpoint (the weights file is the encoder)
+    assert!(!ck.join("encoder.safetensors").exists());
+    let policy: visdyn_models::PolicyConfig = serde_json::from_value(
+        serde_json::from_str::<serde_json::Value>(
+            &std::fs::read_to_string(ck.join("policy.json")).unwrap(),
+        )
+        .unwrap()["config"]
+            .clone(),
+    )
+    .unwrap();
+    assert_eq!(policy.image_dim, 32);
+}
