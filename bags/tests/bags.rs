@@ -391,3 +391,40 @@ fn file_bytes_cached() -> Vec<u8> {
     static BYTES: OnceLock<Vec<u8>> = OnceLock::new();
     BYTES.get_or_init(file_bytes).clone()
 }
+
+#[test]
+fn the_recorded_fake_world_bag_gives_windows_per_episode_with_the_expert_actions() {
+    let bag = Path::new(env!("CARGO_MANIFEST_DIR")).join("fake_seed3");
+    let mut reader = WindowReader::new(vec![bag], DatasetOptions::default());
+    let windows: Vec<_> = reader.by_ref().map(|w| w.unwrap()).collect();
+    let stats = reader.stats();
+    assert_eq!(stats.frames, 240);
+    assert_eq!(stats.frames_without_truth, 0, "truth precedes every frame");
+    // 2 episodes of 120 frames, N = 4: 3 warm-up frames each.
+    assert_eq!(windows.len(), 240 - 2 * 3);
+    let seeds: std::collections::BTreeSet<_> = windows
+        .iter()
+        .map(|w| (w.episode_index, w.episode_seed))
+        .collect();
+    assert_eq!(seeds.into_iter().collect::<Vec<_>>(), [(0, 3), (1, 4)]);
+    for w in &windows {
+        assert_eq!(
+            (w.height, w.width, w.images.len()),
+            (64, 64, 4 * 64 * 64 * 3)
+        );
+        assert!(
+            w.action_taken.is_some(),
+            "each frame has its velocity target"
+        );
+        assert_eq!(w.mask[3], 1.0, "the gate row is always present");
+        assert_eq!(w.privileged.len(), 4 * 9);
+    }
+    // The actions of a window are the previous frames' targets: the newest
+    // frame of window k+1 carries window k's label as the action before it.
+    for pair in windows.windows(2) {
+        if pair[0].episode_index == pair[1].episode_index {
+            let label = pair[0].action_taken.unwrap();
+            assert_eq!(&pair[1].actions[9..12], &label[..]);
+        }
+    }
+}
