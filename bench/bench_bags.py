@@ -205,6 +205,11 @@ def play_jitter(bag: Path, reps: int, seconds: float, domain: int, tmp: Path) ->
         p50s.append(s["schedule_error_p50_ms"])
         maxes.append(s["schedule_error_max_ms"])
         recv_p99.append(receive_spacing_p99_ms(bag, again))
+        per_topic = s.get("schedule_error_p99_ms_per_topic", {})
+        print(
+            "    p99 per topic (ms): "
+            + ", ".join(f"{t} {v:.2f}" for t, v in sorted(per_topic.items()))
+        )
         shutil.rmtree(again)
     p50, p99 = statistics.median(p50s), statistics.median(p99s)
     print(f"  play x1 publish error p50 {p50:.3f} ms, p99 {p99:.3f} ms (runs {runs(p99s, 3)})")

@@ -51,6 +51,9 @@ enum Cmd {
     Read {
         /// The bag.
         bag: PathBuf,
+        /// Only read (no decode), to see where the time goes.
+        #[arg(long)]
+        no_decode: bool,
     },
     /// Publish the mix on DDS in real time.
     Publish {
@@ -251,7 +254,7 @@ fn write(dir: PathBuf, seconds: f64, compression: &str, side: u32) -> Result<()>
     Ok(())
 }
 
-fn read(bag: PathBuf) -> Result<()> {
+fn read(bag: PathBuf, no_decode: bool) -> Result<()> {
     let started = Instant::now();
     let mut n = 0u64;
     let mut bytes = 0u64;
@@ -260,6 +263,9 @@ fn read(bag: PathBuf) -> Result<()> {
         let m = m?;
         n += 1;
         bytes += m.data.len() as u64;
+        if no_decode {
+            continue;
+        }
         match m.check_known() {
             Some(Ok(())) => {}
             _ => undecodable += 1,
@@ -365,7 +371,7 @@ fn main() -> Result<()> {
             compression,
             image,
         } => write(dir, seconds, &compression, image),
-        Cmd::Read { bag } => read(bag),
+        Cmd::Read { bag, no_decode } => read(bag, no_decode),
         Cmd::Publish { seconds, hz, image } => publish(seconds, hz, image),
     }
 }

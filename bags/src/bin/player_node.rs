@@ -141,6 +141,7 @@ fn main() -> Result<()> {
     std::thread::sleep(Duration::from_secs_f64(delay.max(0.0)));
 
     let mut errors_ns: Vec<i64> = Vec::new();
+    let mut errors_by_topic: HashMap<String, Vec<i64>> = HashMap::new();
     let mut published: u64 = 0;
     let mut failed: u64 = 0;
     'play: loop {
@@ -191,6 +192,10 @@ fn main() -> Result<()> {
                     -(when.duration_since(now).as_nanos() as i64)
                 };
                 errors_ns.push(err);
+                errors_by_topic
+                    .entry(m.channel.topic.clone())
+                    .or_default()
+                    .push(err.abs());
             }
             // With a source timestamp, as ros2-client publishers send: recorders
             // order topics by it.
@@ -219,6 +224,14 @@ fn main() -> Result<()> {
         let i = ((p * abs.len() as f64).ceil() as usize).clamp(1, abs.len()) - 1;
         abs[i] as f64 * 1e-6
     };
+    let per_topic: serde_json::Map<String, serde_json::Value> = errors_by_topic
+        .into_iter()
+        .map(|(t, mut v)| {
+            v.sort_unstable();
+            let i = ((0.99 * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+            (t, serde_json::json!(v[i] as f64 * 1e-6))
+        })
+        .collect();
     let report = serde_json::json!({
         "published": published,
         "failed": failed,
@@ -226,6 +239,7 @@ fn main() -> Result<()> {
         "schedule_error_p50_ms": pct(0.5),
         "schedule_error_p99_ms": pct(0.99),
         "schedule_error_max_ms": pct(1.0),
+        "schedule_error_p99_ms_per_topic": per_topic,
     });
     if !timing_report.is_empty() {
         let full = serde_json::json!({"summary": report, "errors_ns": errors_ns});
@@ -240,8 +254,8 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-/// Sleeps until `when`: coarse sleep, then a short spin for the last
-/// stretch (the scheduler's wake-up latency is what the jitter budget is about).
+/// Sleeps until `when`: coarse sleep to 2 ms before, then a yielding spin
+/// (a pure busy spin measured worse on this shared 2-core machine).
 fn sleep_until(when: Instant, rt: &NodeRuntime) {
     loop {
         let now = Instant::now();
