@@ -21,6 +21,7 @@ medians, ``overhead_vs_raw_env = 1 - steps_per_s / raw_env_steps_per_s``,
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import statistics
@@ -67,7 +68,8 @@ def last_json(text: str) -> dict:
     raise ValueError(f"no JSON line in:\n{text[-2000:]}")
 
 
-def ours(exe: Path, runs: Path, rep: int) -> float:
+def ours(exe: Path, runs: Path, rep: int) -> tuple[float, float, float]:
+    """(env steps/s of the training loop, env steps/s during rollouts, update s/iteration)."""
     proc = subprocess.run(
         [str(exe), "phase1", "--config", str(CONFIG), "--runs-dir", str(runs)]
         + ["--name", f"rep{rep}", "--no-plot", "--log-every", "0"],
@@ -76,7 +78,12 @@ def ours(exe: Path, runs: Path, rep: int) -> float:
     )
     if proc.returncode != 0:
         raise SystemExit(f"train phase1 failed:\n{proc.stderr[-4000:]}")
-    return float(last_json(proc.stdout)["steps_per_s"])
+    rows = list(csv.DictReader((runs / f"rep{rep}" / "metrics.csv").open()))
+    steps = [int(r["global_step"]) for r in rows]
+    per_it = steps[0]
+    rollout = statistics.median(per_it / float(r["time/rollout_s"]) for r in rows)
+    update = statistics.median(float(r["time/update_s"]) for r in rows)
+    return float(last_json(proc.stdout)["steps_per_s"]), rollout, update
 
 
 def raw(exe: Path, steps: int) -> float:
@@ -105,13 +112,20 @@ class ImageOnly(gym.ObservationWrapper):
         self.observation_space = env.observation_space["image"]
     def observation(self, obs):
         return obs["image"]
+    def step(self, action):
+        obs, r, term, trunc, info = super().step(action)
+        if "episode" in info:  # SB3's Monitor owns info["episode"]
+            info = dict(info)
+            info["visdyn_episode"] = info.pop("episode")
+        return obs, r, term, trunc, info
 
 def make(i):
     def f():
         warnings.simplefilter("ignore")
         from visdyn_bridge.sim.config import SimConfig
         from visdyn_bridge.sim.env import VisdynEnv
-        return ImageOnly(VisdynEnv(SimConfig.from_dict(cfg["sim"])))
+        from stable_baselines3.common.monitor import Monitor
+        return Monitor(ImageOnly(VisdynEnv(SimConfig.from_dict(cfg["sim"]))))
     return f
 
 if __name__ == "__main__":
@@ -166,11 +180,14 @@ def main() -> int:
         "total_steps": run["total_steps"],
     }
     load_start = os.getloadavg()
-    per = {"ours": [], "raw": [], "sb3": []}
+    per = {"ours": [], "raw": [], "sb3": [], "ours_rollout": [], "ours_update_s": []}
     with tempfile.TemporaryDirectory() as runs:
         for r in range(reps):
             per["raw"].append(raw(exe, run["total_steps"] // env["num_envs"]))
-            per["ours"].append(ours(exe, Path(runs), r))
+            total, rollout, update = ours(exe, Path(runs), r)
+            per["ours"].append(total)
+            per["ours_rollout"].append(rollout)
+            per["ours_update_s"].append(update)
             per["sb3"].append(sb3(sb3_cfg))
             print(
                 f"rep {r + 1}/{reps}: ours {per['ours'][-1]:.1f} steps/s, raw env "
@@ -186,6 +203,11 @@ def main() -> int:
         "overhead_vs_raw_env": round(1.0 - med["ours"] / med["raw"], 4),
         "sb3_steps_per_s": round(med["sb3"], 2),
         "ratio_vs_sb3": round(med["ours"] / med["sb3"], 3),
+        # where the trainer's time goes: env steps/s while collecting (EnvPool +
+        # batch-2 policy inference) and seconds per PPO update (4 epochs x 4 x 128)
+        "rollout_steps_per_s": round(med["ours_rollout"], 2),
+        "update_s_per_iteration": round(med["ours_update_s"], 3),
+        "env_steps_per_iteration": batch,
         "reps": reps,
         "per_rep_steps_per_s": {k: [round(x, 2) for x in v] for k, v in per.items()},
         "load_1m_start": round(load_start[0], 2),
