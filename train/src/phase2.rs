@@ -1456,6 +1456,17 @@ mod tests {
     }
 
     #[test]
+    fn the_committed_phase2_configs_have_only_known_keys() {
+        // (their paths exist once phase 1 and the rollouts are done, so parse only)
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        for name in ["phase2_vision.toml", "phase2_b3.toml"] {
+            let text = std::fs::read_to_string(dir.join(name)).unwrap();
+            let cfg: Phase2Config = toml::from_str(&text).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(cfg.data.bags.len(), 4, "{name}: one bag per preset");
+        }
+    }
+
+    #[test]
     fn a_config_with_an_unknown_key_or_an_impossible_value_names_the_key() {
         let dir = std::env::temp_dir();
         let base = format!(

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Phase-2 data (docs/training.md, "Phase 2"): the whole graph flies a phase-1
+# policy on the privileged truth in lockstep (PyBullet, seeded) while
+# recorder_node records every topic; one bag per condition preset.
+#
+#   scripts/record_rollouts.sh CHECKPOINT OUT_DIR [EPISODES] [SEED] [CONDITIONS]
+#   scripts/record_rollouts.sh runs/phase1_privileged runs/rollouts/phase1_privileged 20 100
+#
+# CHECKPOINT: a phase-1 checkpoint folder or run folder (its latest checkpoint).
+# Bags: OUT_DIR/<condition>_seed<SEED>/ with EPISODES episodes, seeds SEED...
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$root"
+[ $# -ge 2 ] || { sed -n 2,12p "$0"; exit 2; }
+ck=$1 out=$2 episodes=${3:-20} seed=${4:-100} conditions=${5:-nominal,wind,lighting,scenery}
+if [ ! -f "$ck/policy.safetensors" ]; then
+  [ -f "$ck/checkpoints/latest" ] || { echo "record_rollouts: $ck is no checkpoint or run folder" >&2; exit 2; }
+  ck="$ck/checkpoints/$(cat "$ck/checkpoints/latest")"
+fi
+scripts/setup.sh >/dev/null
+# shellcheck source=scripts/env.sh
+source scripts/env.sh
+cargo build --workspace --bins --locked --quiet
+mkdir -p "$out"
+IFS=, read -r -a conds <<<"$conditions"
+for c in "${conds[@]}"; do
+  bag="$out/${c}_seed${seed}"
+  rm -rf "$bag"
+  echo "==> $bag: $episodes episodes of $ck under $c"
+  ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-43} scripts/isolated.sh python -m visdyn_bridge.launch \
+    ros_ws/src/visdyn_bringup/launch/visdyn_sim.launch.yaml \
+    policy:=learned checkpoint:="$ck" objects:=privileged \
+    seed:="$seed" episodes:="$episodes" condition:="$c" record:=true bag:="$bag" \
+    scoreboard_path:="$bag.scoreboard.json" | grep -E "^success|^\[launch\] done"
+done
