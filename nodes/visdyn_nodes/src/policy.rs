@@ -186,11 +186,15 @@ impl Policy for ExpertPolicy {
     }
 }
 
+/// Model-time samples a policy node keeps (an hour at 30 Hz).
+pub const ACT_SAMPLES_KEPT: usize = 108_000;
+
 /// The policy node's state.
 pub struct PolicyNode<P: Policy> {
     policy: P,
-    /// Time spent in `Policy::act` per frame, s (for the latency benchmark).
-    pub act_secs: Vec<f64>,
+    /// Time spent in `Policy::act` per frame, s (for the latency benchmark):
+    /// the last [`ACT_SAMPLES_KEPT`] frames, so a long-running node stays bounded.
+    pub act_secs: std::collections::VecDeque<f64>,
     match_timeout_secs: f64,
     image: Option<(sensor_msgs::Image, f64)>,
     truth: LatestTruth,
@@ -209,7 +213,7 @@ impl<P: Policy> PolicyNode<P> {
     pub fn new(policy: P, match_timeout_secs: f64) -> Self {
         Self {
             policy,
-            act_secs: Vec::new(),
+            act_secs: std::collections::VecDeque::new(),
             match_timeout_secs,
             image: None,
             truth: LatestTruth::default(),
@@ -299,7 +303,10 @@ impl<P: Policy> PolicyNode<P> {
         };
         let started = std::time::Instant::now();
         let result = self.policy.act(&input);
-        self.act_secs.push(started.elapsed().as_secs_f64());
+        if self.act_secs.len() == ACT_SAMPLES_KEPT {
+            self.act_secs.pop_front();
+        }
+        self.act_secs.push_back(started.elapsed().as_secs_f64());
         let action = match result {
             Ok(a) if a.iter().all(|x| x.is_finite()) => a,
             Ok(a) => {
