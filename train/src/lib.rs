@@ -14,6 +14,7 @@ pub mod agent;
 pub mod config;
 pub mod env_pool;
 pub mod phase1;
+pub mod phase2;
 pub mod ppo;
 pub mod run;
 
