@@ -26,7 +26,11 @@ fn every_committed_config_is_valid() {
     let mut n = 0;
     for entry in std::fs::read_dir(dir).unwrap() {
         let p = entry.unwrap().path();
-        if p.extension().is_some_and(|e| e == "toml") {
+        let phase2 = p
+            .file_name()
+            .is_some_and(|n| n.to_string_lossy().starts_with("phase2"));
+        // phase-2 configs are another type (train/src/phase2.rs, tested there)
+        if p.extension().is_some_and(|e| e == "toml") && !phase2 {
             let cfg = TrainConfig::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
             check_config(&cfg).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
             n += 1;
