@@ -232,3 +232,57 @@ fn frozen_dinov2_tokens_are_stored_and_the_run_trains() {
     .unwrap();
     assert_eq!(policy.image_dim, 32);
 }
+
+#[test]
+fn sigint_checkpoints_stops_and_leaves_no_workers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg_path = tmp.path().join("cfg.toml");
+    std::fs::write(&cfg_path, smoke(200).to_toml()).unwrap();
+    let run_dir = tmp.path().join("runs").join("int");
+    let mut child = train_bin()
+        .args(["phase1", "--no-plot", "--config"])
+        .arg(&cfg_path)
+        .arg("--runs-dir")
+        .arg(tmp.path().join("runs"))
+        .args(["--name", "int"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while latest_checkpoint(&run_dir).ok().flatten().is_none() {
+        if t0.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("no checkpoint within 60 s");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // SAFETY: signalling our own child.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGINT);
+    }
+    let trainer_pid = child.id();
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("continue with --resume"), "{stderr}");
+    let summary: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    assert_eq!(summary["stopped_early"], true);
+    let it = summary["iterations"].as_u64().unwrap();
+    assert!(it < 200);
+    let latest = latest_checkpoint(&run_dir).unwrap().unwrap();
+    assert!(latest.ends_with(format!("iter-{it:06}")));
+    // no shm_worker of this trainer is left (their --shm path names the trainer's pid)
+    if let Ok(ps) = Command::new("pgrep")
+        .args(["-f", &format!("visdyn-pool-{trainer_pid}-")])
+        .output()
+    {
+        assert!(
+            ps.stdout.is_empty(),
+            "workers left: {}",
+            String::from_utf8_lossy(&ps.stdout)
+        );
+    }
+}
