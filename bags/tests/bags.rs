@@ -130,7 +130,7 @@ fn a_bag_reads_back_every_message_in_order_with_every_compression() {
             .map(|m| {
                 let m = m.unwrap();
                 assert!(m.check_known().unwrap().is_ok());
-                (m.topic().to_string(), m.data)
+                (m.topic().to_string(), m.data.to_vec())
             })
             .collect();
         assert_eq!(read, written, "{c:?}");
@@ -141,6 +141,39 @@ fn a_bag_reads_back_every_message_in_order_with_every_compression() {
         assert_eq!(info.relative_file_paths.len(), 1);
         assert!(info.relative_file_paths[0].ends_with("_0.mcap"));
         assert_eq!(info.topics_with_message_count.len(), 5);
+    }
+}
+
+#[test]
+fn every_read_thread_count_gives_the_same_messages_and_held_messages_stay_intact() {
+    for c in [Compression::None, Compression::Lz4, Compression::Zstd] {
+        let dir = tmp(&format!("threads_{c:?}"));
+        let written = write_episode(
+            &dir,
+            40,
+            WriterOptions {
+                max_file_duration_nanos: Some(300_000_000),
+                ..small_chunks(c)
+            },
+        );
+        for read_threads in [0, 1, 2, 3] {
+            let options = ReaderOptions {
+                read_threads,
+                ..Default::default()
+            };
+            // Every message is kept (its Bytes share a chunk buffer, which
+            // must not be reused while a message holds it).
+            let held: Vec<_> = BagReader::open_with(&dir, &options)
+                .unwrap()
+                .map(|m| m.unwrap())
+                .collect();
+            let read: Vec<_> = held
+                .iter()
+                .map(|m| (m.topic().to_string(), m.data.to_vec()))
+                .collect();
+            assert_eq!(read, written, "{c:?}, {read_threads} read threads");
+            assert!(held.iter().all(|m| m.check_known().unwrap().is_ok()));
+        }
     }
 }
 
@@ -161,7 +194,7 @@ fn a_bag_split_by_duration_reads_back_in_log_time_order() {
         .unwrap()
         .map(|m| {
             let m = m.unwrap();
-            (m.topic().to_string(), m.data)
+            (m.topic().to_string(), m.data.to_vec())
         })
         .collect();
     assert_eq!(read, written);

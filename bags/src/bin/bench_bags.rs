@@ -10,6 +10,10 @@
 //!   writes, finish. Prints JSON: bytes, seconds, MB/s.
 //! - `read <bag>`: reads every message and decodes it into its
 //!   `visdyn_msgs` type (the same work as rosbags' deserialize_cdr). JSON.
+//!   `--read-threads 1` (default, the reader's default): a reader thread
+//!   reads and decompresses the next chunks while this one parses and
+//!   decodes; 2: two reader threads decompress alternate chunks; 0:
+//!   everything in this one thread.
 //! - `publish --seconds S --hz 30`: publishes that mix on DDS in real time
 //!   (the recorder's load test). JSON: messages published per topic.
 
@@ -54,6 +58,11 @@ enum Cmd {
         /// Only read (no decode), to see where the time goes.
         #[arg(long)]
         no_decode: bool,
+        /// Reader threads that read and decompress chunks while this one
+        /// parses and decodes (`ReaderOptions::read_threads`); 0: all in
+        /// this one thread.
+        #[arg(long, default_value_t = 1)]
+        read_threads: usize,
     },
     /// Publish the mix on DDS in real time.
     Publish {
@@ -254,12 +263,16 @@ fn write(dir: PathBuf, seconds: f64, compression: &str, side: u32) -> Result<()>
     Ok(())
 }
 
-fn read(bag: PathBuf, no_decode: bool) -> Result<()> {
+fn read(bag: PathBuf, no_decode: bool, read_threads: usize) -> Result<()> {
+    let options = visdyn_bags::reader::ReaderOptions {
+        read_threads,
+        ..Default::default()
+    };
     let started = Instant::now();
     let mut n = 0u64;
     let mut bytes = 0u64;
     let mut undecodable = 0u64;
-    for m in BagReader::open(&bag)? {
+    for m in BagReader::open_with(&bag, &options)? {
         let m = m?;
         n += 1;
         bytes += m.data.len() as u64;
@@ -278,6 +291,8 @@ fn read(bag: PathBuf, no_decode: bool) -> Result<()> {
             "messages": n,
             "message_bytes": bytes,
             "undecodable": undecodable,
+            "decoded": !no_decode,
+            "read_threads": read_threads,
             "seconds": secs,
             "mb_per_s": bytes as f64 / 1e6 / secs,
         })
@@ -371,7 +386,11 @@ fn main() -> Result<()> {
             compression,
             image,
         } => write(dir, seconds, &compression, image),
-        Cmd::Read { bag, no_decode } => read(bag, no_decode),
+        Cmd::Read {
+            bag,
+            no_decode,
+            read_threads,
+        } => read(bag, no_decode, read_threads),
         Cmd::Publish { seconds, hz, image } => publish(seconds, hz, image),
     }
 }
