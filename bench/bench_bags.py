@@ -14,11 +14,17 @@ their reference in the same run (docs/bags.md "Benchmark").
       read + decode every message into its visdyn_msgs type) beside PyPI
       rosbags (AnyReader over the bag + deserialize_cdr of every message,
       typestore built from the bag's schemas). ratio = ours / rosbags, MB/s
-      of message bytes.
+      of message bytes. read_mb_per_s is the reader's default: 2 threads
+      (read_threads), one reading and decompressing chunks ahead, the
+      caller parsing and decoding; also reported: everything in one thread
+      (..._single_thread) and 3 threads (two decompress alternate chunks).
+      Rosbags runs in one thread (its zstd is C, its images numpy views).
+      The four are run in turn in each repetition (same load).
 (iv)  player timing at x1: player_node plays the bag recorded in (i) (10 s)
-      and reports, per publish, the time it actually published minus the
-      scheduled time; a recorder beside it gives the receive-side spacing
-      error (includes the recorder's ~1 kHz polling).
+      and reports, per publish of a bag message (the player's own /clock
+      apart), the time just before its write call minus its scheduled time
+      (bag log time offset / rate from the start); a recorder beside it gives
+      the receive-side spacing error (includes the recorder's ~1 kHz polling).
 Medians of --reps repetitions. Prints lines, ends with ONE JSON line, writes
 bench/results/bags.json. Usage: python bench/bench_bags.py [--reps 3]
 """
@@ -154,20 +160,39 @@ def rosbags_read(bag: Path) -> dict:
     }
 
 
+READ_THREADS = (1, 0, 2)
+
+
 def read_rates(bag: Path, reps: int) -> dict:
-    ours = [run_json([str(bin_path("bench_bags")), "read", str(bag)]) for _ in range(reps)]
-    theirs = [rosbags_read(bag) for _ in range(reps)]
-    assert ours[0]["messages"] == theirs[0]["messages"], (ours[0], theirs[0])
-    assert ours[0]["undecodable"] == 0
-    o = statistics.median(x["mb_per_s"] for x in ours)
+    """Ours with 1 reader thread (the default: it reads and decompresses the
+    next chunks while the caller parses and decodes), 0 (all in one thread)
+    and 2 (two threads decompress alternate chunks), then rosbags: one
+    round of the four per repetition, so all see the same load."""
+    ours: dict[int, list[dict]] = {k: [] for k in READ_THREADS}
+    theirs = []
+    for _ in range(reps):
+        for k in READ_THREADS:
+            cmd = [str(bin_path("bench_bags")), "read", str(bag), "--read-threads", str(k)]
+            ours[k].append(run_json(cmd))
+        theirs.append(rosbags_read(bag))
+    for k in READ_THREADS:
+        assert ours[k][0]["messages"] == theirs[0]["messages"], (ours[k][0], theirs[0])
+        assert all(x["undecodable"] == 0 and x["decoded"] for x in ours[k])
     r = statistics.median(x["mb_per_s"] for x in theirs)
-    print(f"  read ours   : {o:8.1f} MB/s (runs {runs([x['mb_per_s'] for x in ours])})")
+    med = {k: statistics.median(x["mb_per_s"] for x in ours[k]) for k in READ_THREADS}
+    for k in READ_THREADS:
+        rates = [x["mb_per_s"] for x in ours[k]]
+        print(
+            f"  read ours, {k} reader threads: {med[k]:8.1f} MB/s, {med[k] / r:.2f}x "
+            f"(runs {runs(rates)})"
+        )
     print(f"  read rosbags: {r:8.1f} MB/s (runs {runs([x['mb_per_s'] for x in theirs])})")
     return {
-        "ours_mb_per_s": o,
+        "ours_mb_per_s": med[1],
+        "ours_mb_per_s_by_threads": med,
         "rosbags_mb_per_s": r,
-        "ratio": o / r,
-        "messages": ours[0]["messages"],
+        "ratio": med[1] / r,
+        "messages": ours[1][0]["messages"],
     }
 
 
@@ -209,6 +234,11 @@ def play_jitter(bag: Path, reps: int, seconds: float, domain: int, tmp: Path) ->
         print(
             "    p99 per topic (ms): "
             + ", ".join(f"{t} {v:.2f}" for t, v in sorted(per_topic.items()))
+        )
+        writes = s.get("write_call_p99_ms_per_topic", {})
+        print(
+            "    write call p99 per topic (ms): "
+            + ", ".join(f"{t} {v:.2f}" for t, v in sorted(writes.items()))
         )
         shutil.rmtree(again)
     p50, p99 = statistics.median(p50s), statistics.median(p99s)
@@ -293,6 +323,15 @@ def main() -> None:
         "read_mb_per_s": round(rd["ours_mb_per_s"], 1),
         "rosbags_read_mb_per_s": round(rd["rosbags_mb_per_s"], 1),
         "read_ratio_vs_rosbags": round(rd["ratio"], 2),
+        "read_threads": 2,
+        "read_mb_per_s_single_thread": round(rd["ours_mb_per_s_by_threads"][0], 1),
+        "read_ratio_vs_rosbags_single_thread": round(
+            rd["ours_mb_per_s_by_threads"][0] / rd["rosbags_mb_per_s"], 2
+        ),
+        "read_mb_per_s_3_threads": round(rd["ours_mb_per_s_by_threads"][2], 1),
+        "read_ratio_vs_rosbags_3_threads": round(
+            rd["ours_mb_per_s_by_threads"][2] / rd["rosbags_mb_per_s"], 2
+        ),
         "play_jitter_p99_ms": round(pj["p99_ms"], 3),
         "play_jitter_p50_ms": round(pj["p50_ms"], 3),
         "play_receive_jitter_p99_ms": round(pj["receive_p99_ms"], 3),

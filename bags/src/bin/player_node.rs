@@ -19,6 +19,9 @@
 //! when it is one of the system's, else the topic table's, else reliable.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _, Result};
@@ -79,6 +82,7 @@ fn main() -> Result<()> {
         None
     };
     let mut writers: HashMap<String, Option<DataWriter<RawSample, RawAdapter>>> = HashMap::new();
+    let mut types: HashMap<String, String> = HashMap::new();
     // Create the writers up front (from a scan of the channels), so discovery
     // happens during `delay`, not during playback.
     {
@@ -130,6 +134,7 @@ fn main() -> Result<()> {
             } else {
                 None
             };
+            types.insert(ch.topic.clone(), ch.type_name.clone());
             writers.insert(ch.topic.clone(), w);
         }
     }
@@ -140,10 +145,76 @@ fn main() -> Result<()> {
     );
     std::thread::sleep(Duration::from_secs_f64(delay.max(0.0)));
 
-    let mut errors_ns: Vec<i64> = Vec::new();
-    let mut errors_by_topic: HashMap<String, Vec<i64>> = HashMap::new();
-    let mut published: u64 = 0;
-    let mut failed: u64 = 0;
+    // Publishing lanes (threads), each fed in bag order by a bounded
+    // channel: every topic of large messages (images, point clouds) has a
+    // lane of its own, the small topics and /clock share one. A topic's
+    // messages keep their order, and a large image being written does not
+    // delay the other topics' messages scheduled at the same time (a
+    // lane per small topic too measured worse on 2 shared cores: a step's
+    // ten messages share one log time, and ten threads waking at once
+    // compete for the CPU).
+    let stop = Arc::new(AtomicBool::new(false));
+    // topic -> (lane, index of its writer in the lane)
+    let mut routes: HashMap<String, (usize, usize)> = HashMap::new();
+    let mut lane_writers: Vec<Vec<(String, Box<dyn Publish>)>> = vec![Vec::new()];
+    for (topic, w) in writers.into_iter() {
+        let Some(w) = w else { continue };
+        let large = types
+            .get(&topic)
+            .is_some_and(|t| LARGE_TYPES.contains(&t.as_str()));
+        let lane = if large {
+            lane_writers.push(Vec::new());
+            lane_writers.len() - 1
+        } else {
+            0
+        };
+        let name = topic.clone();
+        let publish = move |data: Vec<u8>, ts: rustdds::Timestamp| {
+            w.write(RawSample(data), Some(ts))
+                .map_err(|e| tracing::warn!(topic = name, "publish failed: {e:?}"))
+                .is_ok()
+        };
+        routes.insert(topic.clone(), (lane, lane_writers[lane].len()));
+        lane_writers[lane].push((topic, Box::new(publish)));
+    }
+    let clock_route = clock_pub.map(|clock| {
+        let publish = move |data: Vec<u8>, _ts: rustdds::Timestamp| {
+            let t = u64::from_le_bytes(data[..8].try_into().expect("8 bytes"));
+            let msg = rosgraph_msgs::Clock {
+                clock: builtin_interfaces::Time {
+                    sec: (t / 1_000_000_000) as i32,
+                    nanosec: (t % 1_000_000_000) as u32,
+                },
+            };
+            clock
+                .publish(msg)
+                .map_err(|e| tracing::warn!("/clock publish failed: {e:?}"))
+                .is_ok()
+        };
+        lane_writers[0].push((CLOCK_KEY.to_string(), Box::new(publish)));
+        (0usize, lane_writers[0].len() - 1)
+    });
+    let mut senders: Vec<SyncSender<Job>> = Vec::new();
+    let mut workers = Vec::new();
+    for (i, ws) in lane_writers.into_iter().enumerate() {
+        if ws.is_empty() {
+            continue;
+        }
+        while senders.len() < i {
+            // Placeholder for an empty lane 0 (no small topics, no clock).
+            senders.push(std::sync::mpsc::sync_channel::<Job>(1).0);
+        }
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Job>(LANE_DEPTH);
+        let stop = stop.clone();
+        let handle = std::thread::Builder::new()
+            .name(format!("play-lane-{i}"))
+            .spawn(move || lane(rx, &stop, ws))
+            .context("starting a publishing thread")?;
+        senders.push(tx);
+        workers.push(handle);
+    }
+
+    let mut source_ts = SourceClock::default();
     'play: loop {
         let reader = BagReader::open(&bag).with_context(|| format!("opening bag {bag}"))?;
         let mut base: Option<(u64, Instant)> = None;
@@ -153,7 +224,7 @@ fn main() -> Result<()> {
                 break 'play;
             }
             let m = m.with_context(|| format!("reading bag {bag}"))?;
-            let Some(Some(writer)) = writers.get(m.topic()) else {
+            let Some(&(lane_index, writer)) = routes.get(m.topic()) else {
                 continue;
             };
             let t = m.log_time_nanos;
@@ -168,47 +239,72 @@ fn main() -> Result<()> {
             let scheduled = (rate > 0.0)
                 .then(|| wall_t0 + Duration::from_secs_f64((t - bag_t0) as f64 * 1e-9 / rate));
             if let Some(when) = scheduled {
-                sleep_until(when, &rt);
+                // Hand it over a little ahead: the lane sleeps to the time itself.
+                sleep_until(when.checked_sub(HANDOVER_LEAD).unwrap_or(when), &stop, &rt);
+                if !rt.running() {
+                    break 'play;
+                }
             }
-            if let Some(clock) = &clock_pub {
+            // The source timestamp is the scheduled time on the wall clock
+            // (strictly increasing in bag order), so a recorder that orders
+            // topics by it sees the bag's order although lanes run in parallel.
+            let ts = source_ts.stamp(scheduled);
+            if let Some((clock_lane, clock_writer)) = clock_route {
                 if last_clock != Some(t) {
                     last_clock = Some(t);
-                    let msg = rosgraph_msgs::Clock {
-                        clock: builtin_interfaces::Time {
-                            sec: (t / 1_000_000_000) as i32,
-                            nanosec: (t % 1_000_000_000) as u32,
-                        },
+                    let job = Job {
+                        scheduled,
+                        source_ts: ts,
+                        writer: clock_writer,
+                        data: t.to_le_bytes().to_vec(),
                     };
-                    if let Err(e) = clock.publish(msg) {
-                        tracing::warn!("/clock publish failed: {e:?}");
+                    if senders[clock_lane].send(job).is_err() {
+                        break 'play;
                     }
                 }
             }
-            if let Some(when) = scheduled {
-                let now = Instant::now();
-                let err = if now >= when {
-                    now.duration_since(when).as_nanos() as i64
-                } else {
-                    -(when.duration_since(now).as_nanos() as i64)
-                };
-                errors_ns.push(err);
-                errors_by_topic
-                    .entry(m.channel.topic.clone())
-                    .or_default()
-                    .push(err.abs());
-            }
-            // With a source timestamp, as ros2-client publishers send: recorders
-            // order topics by it.
-            match writer.write(RawSample(m.data), Some(rustdds::Timestamp::now())) {
-                Ok(()) => published += 1,
-                Err(e) => {
-                    failed += 1;
-                    tracing::warn!(topic = m.channel.topic, "publish failed: {e:?}");
-                }
+            let job = Job {
+                scheduled,
+                source_ts: ts,
+                writer,
+                data: m.data.to_vec(),
+            };
+            if senders[lane_index].send(job).is_err() {
+                break 'play;
             }
         }
         if !looping || !rt.running() {
             break;
+        }
+    }
+    // Lanes finish what they were given (or stop at once on SIGINT/SIGTERM).
+    let interrupted = !rt.running();
+    if interrupted {
+        stop.store(true, Ordering::SeqCst);
+    }
+    drop(senders);
+    let mut errors_ns: Vec<i64> = Vec::new();
+    let mut errors_by_topic: HashMap<String, Vec<i64>> = HashMap::new();
+    let mut write_by_topic: HashMap<String, Vec<i64>> = HashMap::new();
+    let mut clock_errors: Vec<i64> = Vec::new();
+    let mut published: u64 = 0;
+    let mut failed: u64 = 0;
+    let mut keep_writers = Vec::new();
+    for handle in workers {
+        let (reports, writers) = handle
+            .join()
+            .map_err(|_| anyhow::anyhow!("a publishing thread panicked"))?;
+        keep_writers.push(writers);
+        for (topic, r) in reports {
+            if topic == CLOCK_KEY {
+                clock_errors = r.errors_ns.iter().map(|e| e.abs()).collect();
+                continue;
+            }
+            published += r.published;
+            failed += r.failed;
+            errors_by_topic.insert(topic.clone(), r.errors_ns.iter().map(|e| e.abs()).collect());
+            write_by_topic.insert(topic, r.write_ns);
+            errors_ns.extend(r.errors_ns);
         }
     }
     let end = Instant::now() + Duration::from_secs_f64(linger.max(0.0));
@@ -224,13 +320,23 @@ fn main() -> Result<()> {
         let i = ((p * abs.len() as f64).ceil() as usize).clamp(1, abs.len()) - 1;
         abs[i] as f64 * 1e-6
     };
+    let p99 = |mut v: Vec<i64>| -> f64 {
+        if v.is_empty() {
+            return 0.0;
+        }
+        v.sort_unstable();
+        let i = ((0.99 * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+        v[i] as f64 * 1e-6
+    };
     let per_topic: serde_json::Map<String, serde_json::Value> = errors_by_topic
         .into_iter()
-        .map(|(t, mut v)| {
-            v.sort_unstable();
-            let i = ((0.99 * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
-            (t, serde_json::json!(v[i] as f64 * 1e-6))
-        })
+        .filter(|(_, v)| !v.is_empty())
+        .map(|(t, v)| (t, serde_json::json!(p99(v))))
+        .collect();
+    let write_p99: serde_json::Map<String, serde_json::Value> = write_by_topic
+        .into_iter()
+        .filter(|(_, v)| !v.is_empty())
+        .map(|(t, v)| (t, serde_json::json!(p99(v))))
         .collect();
     let report = serde_json::json!({
         "published": published,
@@ -240,6 +346,8 @@ fn main() -> Result<()> {
         "schedule_error_p99_ms": pct(0.99),
         "schedule_error_max_ms": pct(1.0),
         "schedule_error_p99_ms_per_topic": per_topic,
+        "clock_schedule_error_p99_ms": p99(clock_errors),
+        "write_call_p99_ms_per_topic": write_p99,
     });
     if !timing_report.is_empty() {
         let full = serde_json::json!({"summary": report, "errors_ns": errors_ns});
@@ -247,6 +355,7 @@ fn main() -> Result<()> {
             .with_context(|| format!("writing {timing_report}"))?;
     }
     println!("{report}");
+    drop(keep_writers);
     rt.stop();
     if failed > 0 {
         bail!("{failed} messages could not be published");
@@ -254,19 +363,150 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-/// Sleeps until `when`: coarse sleep to 2 ms before, then a yielding spin
-/// (a pure busy spin measured worse on this shared 2-core machine).
-fn sleep_until(when: Instant, rt: &NodeRuntime) {
+/// Messages a topic's lane may hold ahead (bounded memory; the scheduler
+/// hands a message over [`HANDOVER_LEAD`] before its time, so a lane holds
+/// a few at most).
+const LANE_DEPTH: usize = 64;
+
+/// How long before its scheduled time the scheduler hands a message to its
+/// lane (the lane then sleeps to the time itself).
+const HANDOVER_LEAD: Duration = Duration::from_millis(20);
+
+/// One publish for a lane.
+struct Job {
+    /// When to publish (`None`: at once, `rate:=0`).
+    scheduled: Option<Instant>,
+    /// The DDS source timestamp to send.
+    source_ts: rustdds::Timestamp,
+    /// Which of the lane's writers.
+    writer: usize,
+    /// The bytes (raw CDR; for /clock the bag time, u64 little endian).
+    data: Vec<u8>,
+}
+
+/// A writer of a lane: publishes bytes with a source timestamp; false on failure.
+trait Publish: Send {
+    fn publish(&mut self, data: Vec<u8>, ts: rustdds::Timestamp) -> bool;
+}
+
+impl<F: FnMut(Vec<u8>, rustdds::Timestamp) -> bool + Send> Publish for F {
+    fn publish(&mut self, data: Vec<u8>, ts: rustdds::Timestamp) -> bool {
+        self(data, ts)
+    }
+}
+
+/// Types whose topics get a publishing lane of their own.
+const LARGE_TYPES: &[&str] = &[
+    "sensor_msgs/msg/Image",
+    "sensor_msgs/msg/CompressedImage",
+    "sensor_msgs/msg/PointCloud2",
+];
+
+/// The key of the player's own /clock in the lanes' reports.
+const CLOCK_KEY: &str = "(player /clock)";
+
+/// What a lane did for one of its writers.
+#[derive(Default)]
+struct LaneReport {
+    published: u64,
+    failed: u64,
+    /// Per publish: the time just before the write call minus the scheduled time.
+    errors_ns: Vec<i64>,
+    /// Per publish: how long the write call took.
+    write_ns: Vec<i64>,
+}
+
+/// Per writer what it did, and the writers themselves: the caller keeps
+/// them until the linger is over (a dropped DDS writer takes its reliable
+/// samples that are not acknowledged yet with it).
+type LaneResult = (Vec<(String, LaneReport)>, Vec<(String, Box<dyn Publish>)>);
+
+/// A publishing thread: waits for each job's time, then publishes it.
+fn lane(
+    rx: Receiver<Job>,
+    stop: &AtomicBool,
+    mut writers: Vec<(String, Box<dyn Publish>)>,
+) -> LaneResult {
+    let mut reports: Vec<LaneReport> = writers.iter().map(|_| LaneReport::default()).collect();
+    while let Ok(job) = rx.recv() {
+        if stop.load(Ordering::SeqCst) {
+            break;
+        }
+        let report = &mut reports[job.writer];
+        if let Some(when) = job.scheduled {
+            sleep_until_flag(when, stop);
+            if stop.load(Ordering::SeqCst) {
+                break;
+            }
+            let now = Instant::now();
+            report.errors_ns.push(if now >= when {
+                now.duration_since(when).as_nanos() as i64
+            } else {
+                -(when.duration_since(now).as_nanos() as i64)
+            });
+        }
+        let t = Instant::now();
+        let ok = writers[job.writer].1.publish(job.data, job.source_ts);
+        report.write_ns.push(t.elapsed().as_nanos() as i64);
+        if ok {
+            report.published += 1;
+        } else {
+            report.failed += 1;
+        }
+    }
+    let topics = writers.iter().map(|(t, _)| t.clone()).collect::<Vec<_>>();
+    (topics.into_iter().zip(reports).collect(), writers)
+}
+
+/// Source timestamps: the scheduled instant on the wall clock, strictly
+/// increasing (now, for `rate:=0`).
+#[derive(Default)]
+struct SourceClock {
+    origin: Option<(Instant, u64)>,
+    last: u64,
+}
+
+impl SourceClock {
+    fn stamp(&mut self, scheduled: Option<Instant>) -> rustdds::Timestamp {
+        let (i0, ticks0) = *self
+            .origin
+            .get_or_insert_with(|| (Instant::now(), rustdds::Timestamp::now().to_ticks()));
+        let at = scheduled.unwrap_or_else(Instant::now);
+        let nanos = at.saturating_duration_since(i0).as_nanos();
+        let ticks = ticks0 + ((nanos << 32) / 1_000_000_000) as u64;
+        self.last = ticks.max(self.last + 1);
+        rustdds::Timestamp::from_ticks(self.last)
+    }
+}
+
+/// Sleeps until `when` or until the node is told to stop.
+fn sleep_until(when: Instant, stop: &AtomicBool, rt: &NodeRuntime) {
     loop {
         let now = Instant::now();
-        if now >= when || !rt.running() {
+        if now >= when || !rt.running() || stop.load(Ordering::Relaxed) {
+            return;
+        }
+        std::thread::sleep((when - now).min(Duration::from_millis(20)));
+    }
+}
+
+/// Sleeps until `when` (or a stop): coarse sleep to [`SPIN_BEFORE`]
+/// before, then a yielding spin (a pure busy spin measured worse on this
+/// shared 2-core machine; 0.2 ms instead of 2 measured the same).
+fn sleep_until_flag(when: Instant, stop: &AtomicBool) {
+    loop {
+        let now = Instant::now();
+        if now >= when || stop.load(Ordering::Relaxed) {
             return;
         }
         let left = when - now;
-        if left > Duration::from_micros(2500) {
-            std::thread::sleep(left - Duration::from_micros(2000));
+        if left > SPIN_BEFORE {
+            std::thread::sleep((left - SPIN_BEFORE).min(Duration::from_millis(50)));
         } else {
             std::thread::yield_now();
         }
     }
 }
+
+/// How long before a publish a lane stops sleeping and spins.
+const SPIN_BEFORE: Duration = Duration::from_micros(2000);
