@@ -72,6 +72,7 @@ DEFAULTS: dict[str, Any] = {
     "camera_height": 64,
     "gates": 5,
     "max_projectiles": 3,
+    "projectiles": True,  # false: no throws (the reduced task)
     "time_limit_s": 20.0,
     "fake_world": False,
     "scoreboard_path": "",
@@ -459,7 +460,9 @@ def make_world(params: dict[str, Any]) -> WorldLike:
         time_limit_s=params["time_limit_s"],
         camera=CameraConfig(width=params["camera_width"], height=params["camera_height"]),
         course=CourseConfig(num_gates=params["gates"]),
-        projectiles=ProjectileConfig(max_in_flight=params["max_projectiles"]),
+        projectiles=ProjectileConfig(
+            enabled=params["projectiles"], max_in_flight=params["max_projectiles"]
+        ),
     )
     return World(cfg)
 

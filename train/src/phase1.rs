@@ -141,7 +141,7 @@ fn python(cfg: &TrainConfig) -> String {
 }
 
 /// The speed cap of the sim config (`control.speed_cap_mps`, default 3 m/s).
-fn speed_cap(cfg: &TrainConfig) -> f32 {
+pub fn speed_cap(cfg: &TrainConfig) -> f32 {
     cfg.sim
         .get("control")
         .and_then(|c| c.as_table())
@@ -772,7 +772,8 @@ pub fn load_weights(agent: &Agent, ck: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn load_adam(adam: &mut Adam, named: &[(String, Tensor)], path: &Path) -> anyhow::Result<()> {
+/// Loads Adam's moments for `named` from a checkpoint's `optimizer.safetensors`.
+pub fn load_adam(adam: &mut Adam, named: &[(String, Tensor)], path: &Path) -> anyhow::Result<()> {
     let file: std::collections::HashMap<String, Tensor> =
         Tensor::read_safetensors(path)?.into_iter().collect();
     for (k, (name, p)) in named.iter().enumerate() {

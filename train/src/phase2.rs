@@ -46,7 +46,7 @@ use visdyn_models::{
 use crate::agent::{Agent, Encoder};
 use crate::config::{ConfigError, DebugConfig, EnvConfig, TrainConfig};
 use crate::env_pool::{check_sim_config, EnvPool};
-use crate::phase1::{iteration_seed, load_weights, pool_spec, RunOptions};
+use crate::phase1::{iteration_seed, load_adam, load_weights, pool_spec, speed_cap, RunOptions};
 use crate::ppo::{clip_grad_norm, Adam};
 use crate::run::{checkpoint_dir, fmt_f, latest_checkpoint, publish_checkpoint, write_atomic, Csv};
 
@@ -1024,15 +1024,6 @@ fn phase1_config(ck: &Path, cfg: &Phase2Config) -> anyhow::Result<TrainConfig> {
     Ok(p1)
 }
 
-fn speed_cap(p1: &TrainConfig) -> f64 {
-    p1.sim
-        .get("control")
-        .and_then(|c| c.as_table())
-        .and_then(|c| c.get("speed_cap_mps"))
-        .and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64)))
-        .unwrap_or(3.0)
-}
-
 /// Trains phase 2 as `cfg` says into `opts.run_dir` (new, or resumed from its last
 /// checkpoint). A non-finite loss stops the run; the last good checkpoint stays.
 pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summary> {
@@ -1043,7 +1034,7 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
     let spec = pool_spec(&p1, cfg.env.num_envs);
     check_sim_config(&spec.python, &p1.sim_json())?;
     let run_dir = &opts.run_dir;
-    let cap = speed_cap(&p1);
+    let cap = f64::from(speed_cap(&p1));
 
     // ---- seeding ------------------------------------------------------------
     tch::set_num_threads(cfg.run.torch_threads);
@@ -1408,30 +1399,6 @@ fn load_params(named: &[(String, Tensor)], path: &Path) -> anyhow::Result<()> {
     })
 }
 
-fn load_adam(adam: &mut Adam, named: &[(String, Tensor)], path: &Path) -> anyhow::Result<()> {
-    let file: std::collections::HashMap<String, Tensor> =
-        Tensor::read_safetensors(path)?.into_iter().collect();
-    for (k, (name, p)) in named.iter().enumerate() {
-        for (key, dst) in [
-            (format!("exp_avg/{name}"), &mut adam.exp_avg[k]),
-            (format!("exp_avg_sq/{name}"), &mut adam.exp_avg_sq[k]),
-        ] {
-            let t = file
-                .get(&key)
-                .with_context(|| format!("{}: no tensor {key}", path.display()))?;
-            anyhow::ensure!(
-                t.size() == p.size(),
-                "{}: {key} has shape {:?}, the parameter {:?}",
-                path.display(),
-                t.size(),
-                p.size()
-            );
-            *dst = t.to_kind(p.kind());
-        }
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1459,10 +1426,10 @@ mod tests {
     fn the_committed_phase2_configs_have_only_known_keys() {
         // (their paths exist once phase 1 and the rollouts are done, so parse only)
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
-        for name in ["phase2_vision.toml", "phase2_b3.toml"] {
+        for name in ["phase2_vision.toml", "phase2_b3.toml", "phase2_reduced.toml"] {
             let text = std::fs::read_to_string(dir.join(name)).unwrap();
             let cfg: Phase2Config = toml::from_str(&text).unwrap_or_else(|e| panic!("{name}: {e}"));
-            assert_eq!(cfg.data.bags.len(), 4, "{name}: one bag per preset");
+            assert!(!cfg.data.bags.is_empty(), "{name}: trains from bags");
         }
     }
 

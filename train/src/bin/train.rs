@@ -1,4 +1,5 @@
-//! `train phase1 --config train/configs/X.toml [--name N] [--resume runs/N] [--total-steps S]`
+//! `train phase1 --config train/configs/X.toml [--name N] [--resume runs/N] [--total-steps S]`,
+//! `train phase2 --config train/configs/phase2_X.toml [--name N] [--resume runs/N]`
 //! and `train plot runs/N` (docs/training.md).
 
 use std::path::PathBuf;
@@ -8,6 +9,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use visdyn_train::phase1::{self, RunOptions};
+use visdyn_train::phase2::{self, Phase2Config};
 use visdyn_train::TrainConfig;
 
 #[derive(Parser)]
@@ -48,6 +50,28 @@ enum Cmd {
         /// Skip the curves PNG at the end.
         #[arg(long)]
         no_plot: bool,
+    },
+    /// Phase 2: the dynamics module for a frozen phase-1 policy, from recorded bags
+    /// plus on-policy rounds flown on its own predictions.
+    Phase2 {
+        /// The TOML config (train/configs/phase2_*.toml); with --resume the run's own.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Run folder name under runs/ (default: the config's run.name).
+        #[arg(long)]
+        name: Option<String>,
+        /// Continue the run in this folder from its last checkpoint.
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Override run.rounds (with --resume: extend the run).
+        #[arg(long)]
+        rounds: Option<u64>,
+        /// Folder that holds the run folders.
+        #[arg(long, default_value = "runs")]
+        runs_dir: PathBuf,
+        /// Print a line per evaluation (0: none).
+        #[arg(long, default_value_t = 1)]
+        log_every: u64,
     },
     /// Learning curves of a run to <run>/curves.png (train/plot_curves.py).
     Plot { run: PathBuf },
@@ -115,9 +139,82 @@ fn env_rate(config: &std::path::Path, steps: u64) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// SIGINT/SIGTERM: checkpoint at the end of the current iteration and stop.
+fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            eprintln!("second interrupt: exiting now");
+            std::process::exit(130);
+        }
+        eprintln!("interrupt: checkpointing at the end of this iteration");
+    })?;
+    Ok(stop)
+}
+
+fn run_phase2(
+    config: Option<PathBuf>,
+    name: Option<String>,
+    resume: Option<PathBuf>,
+    rounds: Option<u64>,
+    runs_dir: PathBuf,
+    log_every: u64,
+) -> anyhow::Result<()> {
+    let (mut cfg, run_dir) = match (&resume, &config) {
+        (Some(dir), _) => (Phase2Config::load(&dir.join("config.toml"))?, dir.clone()),
+        (None, Some(path)) => {
+            let cfg = Phase2Config::load(path)?;
+            let name = name.unwrap_or_else(|| cfg.run.name.clone());
+            (cfg, runs_dir.join(name))
+        }
+        (None, None) => anyhow::bail!("phase2: give --config FILE or --resume runs/NAME"),
+    };
+    if let Some(r) = rounds {
+        cfg.run.rounds = r;
+        if resume.is_some() {
+            visdyn_train::run::write_atomic(
+                &run_dir.join("config.toml"),
+                cfg.to_toml().as_bytes(),
+            )?;
+        }
+    }
+    let opts = RunOptions {
+        run_dir: run_dir.clone(),
+        resume: resume.is_some(),
+        progress: true,
+        stop: stop_flag()?,
+        log_every,
+    };
+    eprintln!("run folder: {}", run_dir.display());
+    let s = phase2::train(&cfg, &opts)?;
+    let (bags, episodes, flight) = s.last_eval.clone().unwrap_or_default();
+    println!(
+        "{}",
+        serde_json::json!({
+            "run_dir": run_dir.display().to_string(),
+            "rounds": s.rounds,
+            "wall_s": s.wall_s,
+            "stopped_early": s.stopped_early,
+            "nmse_heldout_bags": bags.map(|n| n.all),
+            "nmse_heldout_episodes": episodes.map(|n| n.all),
+            "success_rate_predicted": flight.success_rate(),
+        })
+    );
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
+        Cmd::Phase2 {
+            config,
+            name,
+            resume,
+            rounds,
+            runs_dir,
+            log_every,
+        } => run_phase2(config, name, resume, rounds, runs_dir, log_every),
         Cmd::Plot { run } => plot(&run),
         Cmd::EnvRate { config, steps } => env_rate(&config, steps),
         Cmd::Phase1 {
@@ -155,17 +252,7 @@ fn main() -> anyhow::Result<()> {
             if let Some(s) = total_steps {
                 cfg.run.total_steps = s;
             }
-            let stop = Arc::new(AtomicBool::new(false));
-            {
-                let stop = stop.clone();
-                ctrlc::set_handler(move || {
-                    if stop.swap(true, Ordering::SeqCst) {
-                        eprintln!("second interrupt: exiting now");
-                        std::process::exit(130);
-                    }
-                    eprintln!("interrupt: checkpointing at the end of this iteration");
-                })?;
-            }
+            let stop = stop_flag()?;
             let opts = RunOptions {
                 run_dir: run_dir.clone(),
                 resume: resume.is_some(),

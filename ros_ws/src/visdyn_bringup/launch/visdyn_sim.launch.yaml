@@ -21,6 +21,7 @@ launch:
 - arg: {name: bag, default: "runs/bags/visdyn_sim"}
 - arg: {name: gates, default: "5"}
 - arg: {name: time_limit_s, default: "20.0"}
+- arg: {name: projectiles, default: "true"}
 
 - node:
     pkg: visdyn_bags
@@ -83,3 +84,4 @@ launch:
     - {name: lockstep_timeout_s, value: 2.0}
     - {name: gates, value: "$(var gates)"}
     - {name: time_limit_s, value: "$(var time_limit_s)"}
+    - {name: projectiles, value: "$(var projectiles)"}
