@@ -100,3 +100,28 @@ def test_bad_inputs_are_named(tmp_path):
     with pytest.raises(EvaluationError, match=r"bad.jsonl:1: missing keys"):
         read_human_runs(tmp_path, 5)
     assert main(["--episodes", "0"]) == 2
+
+
+def test_a_learned_agent_is_flown_by_the_rust_evaluator_and_counted_the_same_way(tmp_path):
+    import shutil
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    weights = tmp_path / "weights"
+    shutil.copytree(root / "train" / "results" / "reduced", weights / "privileged")
+    small = {"course.num_gates": 1, "projectiles.enabled": False, "time_limit_s": 8.0}
+    eps, rows, text = evaluate(
+        ["privileged", "b1"],
+        ["nominal"],
+        [1000, 1001],
+        tmp_path / "out",
+        workers=2,
+        weights_dir=weights,
+        overrides=small,
+        plots=False,
+    )
+    assert [(e.variant, e.seed) for e in eps] == [("privileged", 1000), ("privileged", 1001)]
+    s = rows[("privileged", "nominal")]
+    assert s.gate_success_rate == sum(e.gates_passed for e in eps) / 2
+    assert "nodes' logic" in s.source
+    assert rows[("b1", "nominal")] == "not trained"

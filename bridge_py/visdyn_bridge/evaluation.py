@@ -21,9 +21,13 @@ Where each variant's episodes come from (the table says it too):
   from its run logs (``*.jsonl`` under ``--human``), one line per episode as the
   teleop node wrote it from the bridge's episode events; until a person has
   flown, the row says "not measured";
-* the learned variants (``privileged``, ``vision``, ``b1``, ``b2``, ``b3``) need
-  their shipped weights; a variant without weights is reported as
-  "not trained", never with a number.
+* the learned variants (``privileged``, ``vision``, ``b1``, ``b2``, ``b3``): the
+  agent folder ``--weights/<variant>`` flown by ``train evaluate`` (the Rust
+  trainer's binary): the nodes' own logic (learned models, the cmd_vel safety
+  layer) on the simulator's arrays, frame by frame what the lockstep graph
+  computes (``tests/test_evaluation_learned.py`` flies seeds both ways and
+  compares); a variant without weights is reported as "not trained", never
+  with a number.
 
 Outputs under ``--out``: ``episodes.csv`` (one row per episode), ``summary.csv``,
 ``results.md`` (the README table), ``eval.json`` (config, seeds, summary) and
@@ -228,6 +232,79 @@ def run_expert(
             e = Episode.from_stats("expert", rec["stats"], "direct: Python expert on World")
             e.path_xy, e.gates_xyyaw = rec["path"], rec["gates"]
             eps.append(e)
+    return eps
+
+
+def train_binary() -> Path:
+    """The Rust trainer's binary (release if built, else debug)."""
+    target = Path(
+        os.environ.get("CARGO_TARGET_DIR", Path(__file__).resolve().parents[2] / "target")
+    )
+    for profile in ("release", "debug"):
+        if (target / profile / "train").exists():
+            return target / profile / "train"
+    raise EvaluationError(f"no train binary under {target}: cargo build -p visdyn-train --bins")
+
+
+def run_learned(
+    variant: str,
+    agent: Path,
+    conditions: Sequence[str],
+    seeds: Sequence[int],
+    workers: int,
+    overrides: dict[str, Any],
+    out_dir: Path,
+) -> list[Episode]:
+    """A learned agent folder flown by ``train evaluate`` (one run per condition)."""
+    import subprocess
+
+    from visdyn_bridge.sim import SimConfig, with_overrides
+
+    sim = with_overrides(SimConfig(), overrides).to_dict() if overrides else {}
+    eps: list[Episode] = []
+    for c in conditions:
+        path = out_dir / f".{variant}_{c}.jsonl"
+        cmd = [
+            str(train_binary()),
+            "evaluate",
+            "--agent",
+            str(agent),
+            "--variant",
+            variant,
+            "--condition",
+            c,
+            "--episodes",
+            str(len(seeds)),
+            "--seed0",
+            str(seeds[0]),
+            "--num-envs",
+            str(max(1, workers)),
+            "--sim",
+            json.dumps(sim),
+            "--out",
+            str(path),
+        ]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise EvaluationError(f"{variant} / {c}: train evaluate failed:\n{res.stderr[-2000:]}")
+        for line in path.read_text().splitlines():
+            rec = json.loads(line)
+            tbg = rec.get("mean_time_between_gates_s")
+            eps.append(
+                Episode(
+                    variant=variant,
+                    condition=rec["condition"],
+                    seed=int(rec["seed"]),
+                    outcome=rec["outcome"],
+                    gates_passed=int(rec["gates_passed"]),
+                    gate_count=int(rec["gate_count"]),
+                    hits=int(rec["hits"]),
+                    time_s=float(rec["time_s"]),
+                    time_between_gates_s=[float(tbg)] * int(rec["gates_passed"]) if tbg else [],
+                    source=rec["source"],
+                )
+            )
+        path.unlink()
     return eps
 
 
@@ -511,11 +588,12 @@ def evaluate(
             eps = read_human_runs(human_dir or Path("runs/human"), SimConfig().course.num_gates)
         else:
             ckpt = (weights_dir or Path("models/shipped")) / v
-            for c in conditions:
-                rows[(v, c)] = (
-                    "not trained" if not ckpt.exists() else "weights present; no evaluator yet"
-                )
-            continue
+            if not (ckpt / "policy.safetensors").exists():
+                for c in conditions:
+                    rows[(v, c)] = "not trained"
+                continue
+            out.mkdir(parents=True, exist_ok=True)
+            eps = run_learned(v, ckpt, conditions, seeds, workers, overrides, out)
         episodes.extend(eps)
         for c in conditions:
             mine = [e for e in eps if e.condition == c]

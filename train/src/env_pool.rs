@@ -25,7 +25,7 @@ use std::time::{Duration, Instant};
 use tch::{Kind, Tensor};
 
 pub const MAGIC: &[u8; 8] = b"VDSHM\0\0\x01";
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2; // 2: episode time and mean time between gates in the record
 pub const HEADER_BYTES: usize = 4096;
 pub const RECORD_BYTES: usize = 256;
 pub const ERROR_BYTES: usize = 4096;
@@ -100,6 +100,10 @@ pub struct EpisodeStats {
     pub seed: i64,
     pub condition: String,
     pub actions_clamped: i64,
+    /// Sim time of the episode, s.
+    pub time_s: f64,
+    /// Mean time between gates (the first from the start), s; `None`: no gate passed.
+    pub mean_time_between_gates_s: Option<f64>,
 }
 
 /// A batch of observations: `image (n, h, w, 3) uint8`, `privileged (n, (p_max+1)*9)`,
@@ -801,6 +805,9 @@ impl EnvPool {
             seed: self.shm.read::<i64>(r + 160),
             condition: String::from_utf8_lossy(&cond[..end]).into_owned(),
             actions_clamped: self.shm.read::<i64>(r + 200),
+            time_s: self.shm.read::<f64>(r + 208),
+            mean_time_between_gates_s: Some(self.shm.read::<f64>(r + 216))
+                .filter(|t| t.is_finite()),
         }
     }
 

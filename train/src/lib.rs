@@ -8,11 +8,14 @@
 //!   clipping (pure functions, parity-tested against PyTorch);
 //! - [`agent`]: encoder + policy, frame representation and history;
 //! - [`run`]: run folders, CSVs, atomic checkpoints;
-//! - [`phase1`]: the phase-1 PPO loop with exact resume.
+//! - [`phase1`]: the phase-1 PPO loop with exact resume;
+//! - [`phase2`]: the dynamics module from bags + on-policy rounds, exact resume;
+//! - [`evaluate`]: a learned agent flown directly with the nodes' own logic.
 
 pub mod agent;
 pub mod config;
 pub mod env_pool;
+pub mod evaluate;
 pub mod phase1;
 pub mod phase2;
 pub mod ppo;

@@ -17,7 +17,7 @@ checked field by field, a mismatch is an error naming the field):
 header (4096 bytes)::
 
     0   8s   magic b"VDSHM\\0\\0\\1"
-    8   u32  version (1)
+    8   u32  version (2)
     12  u32  num_envs
     16  u32  image height, 20 u32 image width
     24  u32  privileged length ((P_max + 1) * 9), 28 u32 mask length (P_max + 1)
@@ -38,6 +38,7 @@ per env record (256 bytes, at records + i * 256)::
     128 f64 finished episode: return   136 i64 length   144 i32 outcome index
     148 i32 gates passed   152 i32 hits   156 i32 gate count   160 i64 seed
     168 32s condition name (NUL padded)   200 i64 actions clamped
+    208 f64 episode time, s   216 f64 mean time between gates, s (NaN: no gate passed)
 
 Reset ``(first_seed, skip)``: the episode seed stream of a ``VisdynEnv``
 reset with ``seed=first_seed``, advanced ``skip`` episodes (``skip = 0`` is
@@ -68,7 +69,7 @@ import warnings
 import numpy as np
 
 MAGIC = b"VDSHM\x00\x00\x01"
-VERSION = 1
+VERSION = 2  # 2: episode time and mean time between gates in the record
 HEADER_BYTES = 4096
 RECORD_BYTES = 256
 ERROR_BYTES = 4096
@@ -261,8 +262,9 @@ class Worker:
             ep = info["episode"]
             cond = str(ep["condition"]).encode()[:31].ljust(32, b"\0")
             outcome = self.outcomes.index(ep["outcome"]) if ep["outcome"] in self.outcomes else -1
+            tbg = ep.get("mean_time_between_gates_s")
             self._put(
-                "<dqiiiiq32sq",
+                "<dqiiiiq32sqdd",
                 128,
                 float(ep["return"]),
                 int(ep["steps"]),
@@ -273,6 +275,8 @@ class Worker:
                 int(ep["seed"]),
                 cond,
                 int(ep["actions_clamped"]),
+                float(ep["time_s"]),
+                float("nan") if tbg is None else float(tbg),
             )
             self.episode_index += 1
             self._start_episode(next_seed(self.seed_rng))

@@ -73,6 +73,35 @@ enum Cmd {
         #[arg(long, default_value_t = 1)]
         log_every: u64,
     },
+    /// Fly a learned agent folder on seeded episodes with the nodes' own logic
+    /// (no graph); one JSON line per episode to --out (the evaluation harness).
+    Evaluate {
+        /// The agent folder (policy.*, encoder.*, dynamics.*, dynamics_encoder.*).
+        #[arg(long)]
+        agent: PathBuf,
+        /// privileged, vision, b1, b2 or b3.
+        #[arg(long)]
+        variant: String,
+        /// Condition preset of every episode.
+        #[arg(long, default_value = "nominal")]
+        condition: String,
+        #[arg(long, default_value_t = 100)]
+        episodes: u64,
+        /// First seed (episodes use seed0, seed0 + 1, ...).
+        #[arg(long, default_value_t = 1000)]
+        seed0: u64,
+        #[arg(long, default_value_t = 2)]
+        num_envs: usize,
+        /// SimConfig overrides as JSON (default: the full task).
+        #[arg(long, default_value = "{}")]
+        sim: String,
+        /// DINOv2 weights, for agents trained on DINOv2 features.
+        #[arg(long)]
+        dinov2_weights: Option<PathBuf>,
+        /// The JSON-lines file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Learning curves of a run to <run>/curves.png (train/plot_curves.py).
     Plot { run: PathBuf },
     /// The raw vectorized env rate: the config's EnvPool stepped with uniform random
@@ -207,6 +236,44 @@ fn run_phase2(
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
+        Cmd::Evaluate {
+            agent,
+            variant,
+            condition,
+            episodes,
+            seed0,
+            num_envs,
+            sim,
+            dinov2_weights,
+            out,
+        } => {
+            let sim: serde_json::Value =
+                serde_json::from_str(&sim).context("--sim: not a JSON object")?;
+            anyhow::ensure!(sim.is_object(), "--sim: expected a JSON object");
+            visdyn_train::env_pool::check_sim_config(
+                &visdyn_train::env_pool::default_python(),
+                &sim,
+            )?;
+            tch::set_num_threads(1);
+            let records = visdyn_train::evaluate::evaluate(&visdyn_train::evaluate::EvalSpec {
+                agent: &agent,
+                variant: &variant,
+                condition: &condition,
+                first_seed: seed0,
+                episodes,
+                num_envs,
+                sim,
+                dinov2_weights: dinov2_weights.as_deref(),
+            })?;
+            let mut text = String::new();
+            for r in &records {
+                text.push_str(&serde_json::to_string(r)?);
+                text.push('\n');
+            }
+            visdyn_train::run::write_atomic(&out, text.as_bytes())?;
+            eprintln!("evaluate: {} episodes -> {}", records.len(), out.display());
+            Ok(())
+        }
         Cmd::Phase2 {
             config,
             name,
