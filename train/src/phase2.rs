@@ -1426,7 +1426,11 @@ mod tests {
     fn the_committed_phase2_configs_have_only_known_keys() {
         // (their paths exist once phase 1 and the rollouts are done, so parse only)
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
-        for name in ["phase2_vision.toml", "phase2_b3.toml", "phase2_reduced.toml"] {
+        for name in [
+            "phase2_vision.toml",
+            "phase2_b3.toml",
+            "phase2_reduced.toml",
+        ] {
             let text = std::fs::read_to_string(dir.join(name)).unwrap();
             let cfg: Phase2Config = toml::from_str(&text).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(!cfg.data.bags.is_empty(), "{name}: trains from bags");
