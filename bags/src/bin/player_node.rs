@@ -208,7 +208,10 @@ fn main() -> Result<()> {
         let stop = stop.clone();
         let handle = std::thread::Builder::new()
             .name(format!("play-lane-{i}"))
-            .spawn(move || lane(rx, &stop, ws))
+            .spawn(move || {
+                request_short_slice();
+                lane(rx, &stop, ws)
+            })
             .context("starting a publishing thread")?;
         senders.push(tx);
         workers.push(handle);
@@ -490,9 +493,10 @@ fn sleep_until(when: Instant, stop: &AtomicBool, rt: &NodeRuntime) {
     }
 }
 
-/// Sleeps until `when` (or a stop): coarse sleep to [`SPIN_BEFORE`]
-/// before, then a yielding spin (a pure busy spin measured worse on this
-/// shared 2-core machine; 0.2 ms instead of 2 measured the same).
+/// Sleeps until `when` (or a stop): sleep to [`SPIN_BEFORE`] before, then a
+/// yielding spin (a pure busy spin measured worse on this shared 2-core
+/// machine; spinning 2 ms measured the same as 0.2 ms, 0.05 ms worse: the
+/// timer slack is 0.05 ms).
 fn sleep_until_flag(when: Instant, stop: &AtomicBool) {
     loop {
         let now = Instant::now();
@@ -509,4 +513,37 @@ fn sleep_until_flag(when: Instant, stop: &AtomicBool) {
 }
 
 /// How long before a publish a lane stops sleeping and spins.
-const SPIN_BEFORE: Duration = Duration::from_micros(2000);
+const SPIN_BEFORE: Duration = Duration::from_micros(200);
+
+/// The scheduler slice a lane asks for (the kernel's minimum).
+const LANE_SLICE_NANOS: u64 = 100_000;
+
+/// Asks for a short scheduler slice for this thread (Linux >= 6.12, EEVDF:
+/// `sched_runtime` of a SCHED_OTHER thread is its slice; a shorter slice
+/// gets an earlier deadline, so the thread runs sooner when it wakes, with
+/// the same CPU share). Needs no privilege; ignored where unsupported.
+fn request_short_slice() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: sched_setattr on the calling thread (pid 0) with a zeroed,
+    // sized sched_attr that lives across the call; it only reads it.
+    unsafe {
+        let nice = libc::getpriority(libc::PRIO_PROCESS, 0);
+        let mut attr: libc::sched_attr = std::mem::zeroed();
+        attr.size = std::mem::size_of::<libc::sched_attr>() as u32;
+        attr.sched_policy = libc::SCHED_OTHER as u32;
+        attr.sched_nice = nice;
+        attr.sched_runtime = LANE_SLICE_NANOS;
+        let r = libc::syscall(
+            libc::SYS_sched_setattr,
+            0,
+            &attr as *const libc::sched_attr,
+            0,
+        );
+        if r != 0 {
+            tracing::debug!(
+                "sched_setattr (short slice): {}",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+}
