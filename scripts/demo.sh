@@ -7,10 +7,12 @@
 # records the flight as a ROS 2 mcap bag and writes an animated GIF of the
 # onboard view beside the top-down trajectory (runs/demo/).
 #
-# The policy: the shipped vision-only agent (models/shipped/vision: the
-# phase-1 policy on the dynamics module's predictions) when its weights are
-# there, else the scripted expert (said so on screen). VISDYN_DEMO_POLICY=expert
-# forces the expert. Everything stays on loopback, in a network namespace of
+# The policy: the shipped vision-only agent (the phase-1 policy on the
+# dynamics module's predictions; no privileged input reaches the policy):
+# models/shipped/vision on the full task when it is there, else
+# models/shipped/reduced/vision on the reduced task it was trained for (one
+# gate, no projectiles), else the scripted expert; the screen says which.
+# VISDYN_DEMO_POLICY=expert forces the expert on the full task. Everything stays on loopback, in a network namespace of
 # its own where possible.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -23,15 +25,22 @@ cargo build --workspace --bins --locked --quiet
 seed=${VISDYN_DEMO_SEED:-3}
 episodes=${VISDYN_DEMO_EPISODES:-1}
 out=runs/demo
-agent=models/shipped/vision
 mkdir -p "$out"
 rm -rf "$out/bag"
-if [ "${VISDYN_DEMO_POLICY:-auto}" != expert ] && [ -f "$agent/dynamics.safetensors" ]; then
-  policy_args=(policy:=learned checkpoint:="$agent" objects:=predicted dynamics_model:=learned)
-  what="the shipped vision-only policy ($agent: policy on the dynamics module's predictions)"
+vision=(objects:=predicted dynamics_model:=learned policy:=learned)
+if [ "${VISDYN_DEMO_POLICY:-auto}" = expert ]; then
+  policy_args=(policy:=scripted_expert)
+  what="the scripted expert (VISDYN_DEMO_POLICY=expert)"
+elif [ -f models/shipped/vision/dynamics.safetensors ]; then
+  policy_args=("${vision[@]}" checkpoint:=models/shipped/vision)
+  what="the shipped vision-only policy (models/shipped/vision), full task"
+elif [ -f models/shipped/reduced/vision/dynamics.safetensors ]; then
+  policy_args=("${vision[@]}" checkpoint:=models/shipped/reduced/vision
+    gates:=1 projectiles:=false time_limit_s:=8.0)
+  what="the shipped vision-only policy of the reduced task (models/shipped/reduced/vision: one gate, no projectiles; the full-task models are still training)"
 else
   policy_args=(policy:=scripted_expert)
-  what="the scripted expert (no shipped vision-only weights in $agent)"
+  what="the scripted expert (no shipped vision-only weights)"
 fi
 echo "==> demo: visdyn_sim.launch.yaml, PyBullet, lockstep, seed $seed, $episodes episode(s)"
 echo "    policy: $what"

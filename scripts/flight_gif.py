@@ -97,8 +97,9 @@ def read_flight(bag: Path, episode: int = 0) -> Flight:
     return fl
 
 
-def render(fl: Flight, every: int = 2, scale: int = 4) -> list[np.ndarray]:
-    """One RGB array per shown frame: onboard view | top-down plot."""
+def render(fl: Flight, every: int = 2, scale: int = 4, hold: int = 8) -> list[np.ndarray]:
+    """One RGB array per shown frame: onboard view | top-down plot; the last
+    `hold` frames show the end of the episode (final score)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -114,8 +115,12 @@ def render(fl: Flight, every: int = 2, scale: int = 4) -> list[np.ndarray]:
     cx, cy = (max(xs) + min(xs)) / 2, (max(ys) + min(ys)) / 2
     out = []
     path = np.array([(s, x, y) for s, x, y in fl.path])
-    for k in range(0, len(fl.frames), every):
-        stamp = fl.frame_stamps[k]
+    shown = [(k, fl.frame_stamps[k]) for k in range(0, len(fl.frames), every)]
+    # the episode's end comes after its last image (no image for the final state):
+    # hold the last view with the final score for a moment
+    end = max([s for s, _ in fl.events] + [s for s, _, _ in fl.path])
+    shown += [(len(fl.frames) - 1, end)] * hold
+    for k, stamp in shown:
         ax.clear()
         for gx, gy, yaw in fl.gates.values():
             dx, dy = -math.sin(yaw) * 0.4, math.cos(yaw) * 0.4

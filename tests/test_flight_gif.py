@@ -20,7 +20,8 @@ def test_a_bag_becomes_a_gif_of_its_episode(tmp_path):
     import imageio.v2 as imageio
 
     frames = imageio.mimread(out)
-    assert len(frames) == (len(fl.frames) + 1) // 2
+    shown = (len(fl.frames) + 1) // 2  # every 2nd frame, then the end held (GIF merges repeats)
+    assert shown < len(frames) <= shown + 8
     h, w = frames[0].shape[:2]
     assert (h, w) == (64 * 4, 2 * 64 * 4), "view and plot side by side"
 
