@@ -138,6 +138,12 @@ pub struct ModelConfig {
     /// DINOv2 architecture (default ViT-S/14, token_pool 2).
     #[serde(default)]
     pub dinov2: Option<Dinov2Config>,
+    /// Start a new run from these weights (a phase-1 checkpoint folder with the same
+    /// variant and sizes: `policy.*`, `encoder.*`), e.g. the reduced task's policy as
+    /// a curriculum; names and shapes are checked. Ignored on `--resume` (the run's
+    /// own checkpoint wins).
+    #[serde(default)]
+    pub init_from: Option<PathBuf>,
 }
 
 /// Periodic evaluation on fixed seeds, deterministic (mean action).
@@ -411,6 +417,14 @@ impl TrainConfig {
             ));
         }
         let m = &self.model;
+        if let Some(d) = &m.init_from {
+            if !d.join("policy.safetensors").exists() {
+                return Err(err(
+                    "model.init_from",
+                    format!("{} holds no policy.safetensors", d.display()),
+                ));
+            }
+        }
         if let Some(w) = &m.dinov2_weights {
             if !w.exists() {
                 return Err(err(

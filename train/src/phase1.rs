@@ -283,6 +283,10 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
 
     // ---- agent + optimizer --------------------------------------------------
     let agent = Agent::new(cfg, device)?;
+    if let (Some(init), None) = (&cfg.model.init_from, &resume_from) {
+        load_weights(&agent, init)
+            .with_context(|| format!("model.init_from {}", init.display()))?;
+    }
     let named = agent.named_parameters();
     let params: Vec<Tensor> = named.iter().map(|(_, t)| t.shallow_clone()).collect();
     let mut adam = Adam::new(&params, cfg.ppo.adam_eps);
