@@ -22,6 +22,8 @@ fn error_of(text: &str) -> String {
 #[test]
 fn every_committed_config_is_valid() {
     common::python();
+    // paths inside the configs are relative to the repository root, where the commands run
+    std::env::set_current_dir(common::repo_root()).unwrap();
     let dir = common::repo_root().join("train/configs");
     let mut n = 0;
     for entry in std::fs::read_dir(dir).unwrap() {
