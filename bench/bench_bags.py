@@ -14,10 +14,10 @@ their reference in the same run (docs/bags.md "Benchmark").
       read + decode every message into its visdyn_msgs type) beside PyPI
       rosbags (AnyReader over the bag + deserialize_cdr of every message,
       typestore built from the bag's schemas). ratio = ours / rosbags, MB/s
-      of message bytes. read_mb_per_s is the reader's default: 2 threads
-      (read_threads), one reading and decompressing chunks ahead, the
-      caller parsing and decoding; also reported: everything in one thread
-      (..._single_thread) and 3 threads (two decompress alternate chunks).
+      of message bytes. read_mb_per_s is the reader's default: one thread
+      (read_threads) reads, decompresses, parses and decodes; also
+      reported: 2 threads (one reads and decompresses chunks ahead, the
+      caller parses and decodes) and 3 (two decompress alternate chunks).
       Rosbags runs in one thread (its zstd is C, its images numpy views).
       The four are run in turn in each repetition (same load).
 (iv)  player timing at x1: player_node plays the bag recorded in (i) (10 s)
@@ -160,14 +160,14 @@ def rosbags_read(bag: Path) -> dict:
     }
 
 
-READ_THREADS = (1, 0, 2)
+READ_THREADS = (0, 1, 2)
 
 
 def read_rates(bag: Path, reps: int) -> dict:
-    """Ours with 1 reader thread (the default: it reads and decompresses the
-    next chunks while the caller parses and decodes), 0 (all in one thread)
-    and 2 (two threads decompress alternate chunks), then rosbags: one
-    round of the four per repetition, so all see the same load."""
+    """Ours with 0 reader threads (the default: all in one thread), 1 (it
+    reads and decompresses the next chunks while the caller parses and
+    decodes) and 2 (two threads decompress alternate chunks), then rosbags:
+    one round of the four per repetition, so all see the same load."""
     ours: dict[int, list[dict]] = {k: [] for k in READ_THREADS}
     theirs = []
     for _ in range(reps):
@@ -188,11 +188,11 @@ def read_rates(bag: Path, reps: int) -> dict:
         )
     print(f"  read rosbags: {r:8.1f} MB/s (runs {runs([x['mb_per_s'] for x in theirs])})")
     return {
-        "ours_mb_per_s": med[1],
+        "ours_mb_per_s": med[0],
         "ours_mb_per_s_by_threads": med,
         "rosbags_mb_per_s": r,
-        "ratio": med[1] / r,
-        "messages": ours[1][0]["messages"],
+        "ratio": med[0] / r,
+        "messages": ours[0][0]["messages"],
     }
 
 
@@ -323,10 +323,10 @@ def main() -> None:
         "read_mb_per_s": round(rd["ours_mb_per_s"], 1),
         "rosbags_read_mb_per_s": round(rd["rosbags_mb_per_s"], 1),
         "read_ratio_vs_rosbags": round(rd["ratio"], 2),
-        "read_threads": 2,
-        "read_mb_per_s_single_thread": round(rd["ours_mb_per_s_by_threads"][0], 1),
-        "read_ratio_vs_rosbags_single_thread": round(
-            rd["ours_mb_per_s_by_threads"][0] / rd["rosbags_mb_per_s"], 2
+        "read_threads": 1,
+        "read_mb_per_s_2_threads": round(rd["ours_mb_per_s_by_threads"][1], 1),
+        "read_ratio_vs_rosbags_2_threads": round(
+            rd["ours_mb_per_s_by_threads"][1] / rd["rosbags_mb_per_s"], 2
         ),
         "read_mb_per_s_3_threads": round(rd["ours_mb_per_s_by_threads"][2], 1),
         "read_ratio_vs_rosbags_3_threads": round(

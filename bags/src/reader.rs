@@ -9,7 +9,7 @@
 //! - Each chunk is decompressed once into a buffer of its own; a message's
 //!   [`RawMessage::data`] is a [`Bytes`] slice of it (no per-message copy).
 //!   Chunk buffers are recycled once no message uses them. With
-//!   [`ReaderOptions::read_threads`] = k (default 1) k threads per file read
+//!   [`ReaderOptions::read_threads`] = k (default 0) k threads per file read
 //!   and decompress the next chunks (chunk i on thread i mod k) while the
 //!   caller parses and decodes: memory is the chunk being parsed plus at
 //!   most k x [`READ_AHEAD_CHUNKS`] more per file.
@@ -197,9 +197,12 @@ pub struct ReaderOptions {
     /// early end is a [`ReadError::Truncated`].
     pub allow_truncated: bool,
     /// Threads per file that read and decompress (and CRC-check) chunks
-    /// while the caller parses and decodes: 0 = all in the caller's thread;
-    /// k >= 1: each reads the file and decompresses every k-th chunk, at
-    /// most [`READ_AHEAD_CHUNKS`] ahead (so k = 2 uses two cores for zstd).
+    /// while the caller parses and decodes: 0 (default) = all in the
+    /// caller's thread; k >= 1: each reads the file and decompresses every
+    /// k-th chunk, at most [`READ_AHEAD_CHUNKS`] ahead (k = 2 uses two
+    /// cores for zstd). On the shared 2-core machine, with its other core
+    /// busy, threads measured slower than 0 (hand-offs wait on wake-ups),
+    /// so the default is 0.
     pub read_threads: usize,
 }
 
@@ -208,7 +211,7 @@ impl Default for ReaderOptions {
         Self {
             max_record_bytes: 256 << 20,
             allow_truncated: true,
-            read_threads: 1,
+            read_threads: 0,
         }
     }
 }

@@ -10,10 +10,10 @@
 //!   writes, finish. Prints JSON: bytes, seconds, MB/s.
 //! - `read <bag>`: reads every message and decodes it into its
 //!   `visdyn_msgs` type (the same work as rosbags' deserialize_cdr). JSON.
-//!   `--read-threads 1` (default, the reader's default): a reader thread
-//!   reads and decompresses the next chunks while this one parses and
-//!   decodes; 2: two reader threads decompress alternate chunks; 0:
-//!   everything in this one thread.
+//!   `--read-threads 0` (default, the reader's default): everything in
+//!   this one thread; 1: a reader thread reads and decompresses the next
+//!   chunks while this one parses and decodes; 2: two reader threads
+//!   decompress alternate chunks.
 //! - `publish --seconds S --hz 30`: publishes that mix on DDS in real time
 //!   (the recorder's load test). JSON: messages published per topic.
 
@@ -61,7 +61,7 @@ enum Cmd {
         /// Reader threads that read and decompress chunks while this one
         /// parses and decodes (`ReaderOptions::read_threads`); 0: all in
         /// this one thread.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 0)]
         read_threads: usize,
     },
     /// Publish the mix on DDS in real time.

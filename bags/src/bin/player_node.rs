@@ -366,14 +366,15 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-/// Messages a topic's lane may hold ahead (bounded memory; the scheduler
-/// hands a message over [`HANDOVER_LEAD`] before its time, so a lane holds
-/// a few at most).
-const LANE_DEPTH: usize = 64;
+/// Messages a lane may hold ahead (bounded memory; the scheduler hands a
+/// message over [`HANDOVER_LEAD`] before its time, so a lane holds that
+/// much of the bag: ~30 messages, 3 images at 30 Hz).
+const LANE_DEPTH: usize = 256;
 
 /// How long before its scheduled time the scheduler hands a message to its
-/// lane (the lane then sleeps to the time itself).
-const HANDOVER_LEAD: Duration = Duration::from_millis(20);
+/// lane (the lane then sleeps to the time itself): a scheduler held up by
+/// a slow read or a busy CPU for less than this delays nothing.
+const HANDOVER_LEAD: Duration = Duration::from_millis(100);
 
 /// One publish for a lane.
 struct Job {
