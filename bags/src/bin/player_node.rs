@@ -19,7 +19,7 @@
 //! when it is one of the system's, else the topic table's, else reliable.
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -147,13 +147,18 @@ fn main() -> Result<()> {
 
     // Publishing lanes (threads), each fed in bag order by a bounded
     // channel: every topic of large messages (images, point clouds) has a
-    // lane of its own, the small topics and /clock share one. A topic's
+    // lane of its own, the small topics share one, /clock has one. A topic's
     // messages keep their order, and a large image being written does not
     // delay the other topics' messages scheduled at the same time (a
     // lane per small topic too measured worse on 2 shared cores: a step's
     // ten messages share one log time, and ten threads waking at once
     // compete for the CPU).
     let stop = Arc::new(AtomicBool::new(false));
+    // The bag-order number of the last message the small lane has published:
+    // a large message waits for the small ones before it in the bag (a
+    // step's truth goes out before its image, as recorded), not for those
+    // after it.
+    let small_done = Arc::new(AtomicU64::new(0));
     // topic -> (lane, index of its writer in the lane)
     let mut routes: HashMap<String, (usize, usize)> = HashMap::new();
     let mut lane_writers: Vec<Vec<(String, Box<dyn Publish>)>> = vec![Vec::new()];
@@ -191,8 +196,10 @@ fn main() -> Result<()> {
                 .map_err(|e| tracing::warn!("/clock publish failed: {e:?}"))
                 .is_ok()
         };
-        lane_writers[0].push((CLOCK_KEY.to_string(), Box::new(publish)));
-        (0usize, lane_writers[0].len() - 1)
+        // A lane of its own: a /clock write that blocks (reliable, a slow
+        // reader) must not hold up the bag's messages.
+        lane_writers.push(vec![(CLOCK_KEY.to_string(), Box::new(publish))]);
+        (lane_writers.len() - 1, 0usize)
     });
     let mut senders: Vec<SyncSender<Job>> = Vec::new();
     let mut workers = Vec::new();
@@ -206,18 +213,21 @@ fn main() -> Result<()> {
         }
         let (tx, rx) = std::sync::mpsc::sync_channel::<Job>(LANE_DEPTH);
         let stop = stop.clone();
+        let small_done = small_done.clone();
         let handle = std::thread::Builder::new()
             .name(format!("play-lane-{i}"))
             .spawn(move || {
                 request_short_slice();
-                lane(rx, &stop, ws)
+                lane(rx, &stop, ws, &small_done, i == SMALL_LANE)
             })
             .context("starting a publishing thread")?;
         senders.push(tx);
         workers.push(handle);
     }
 
-    let mut source_ts = SourceClock::default();
+    let mut source_ts = SourceClock::start();
+    let mut seq: u64 = 0;
+    let mut last_small: u64 = 0;
     'play: loop {
         let reader = BagReader::open(&bag).with_context(|| format!("opening bag {bag}"))?;
         let mut base: Option<(u64, Instant)> = None;
@@ -251,13 +261,14 @@ fn main() -> Result<()> {
             // The source timestamp is the scheduled time on the wall clock
             // (strictly increasing in bag order), so a recorder that orders
             // topics by it sees the bag's order although lanes run in parallel.
-            let ts = source_ts.stamp(scheduled);
             if let Some((clock_lane, clock_writer)) = clock_route {
                 if last_clock != Some(t) {
                     last_clock = Some(t);
                     let job = Job {
                         scheduled,
-                        source_ts: ts,
+                        source_ts: source_ts.stamp(scheduled),
+                        seq: 0,
+                        wait_for: 0,
                         writer: clock_writer,
                         data: t.to_le_bytes().to_vec(),
                     };
@@ -266,9 +277,18 @@ fn main() -> Result<()> {
                     }
                 }
             }
+            seq += 1;
+            let wait_for = if lane_index == SMALL_LANE {
+                last_small = seq;
+                0
+            } else {
+                last_small
+            };
             let job = Job {
                 scheduled,
-                source_ts: ts,
+                source_ts: source_ts.stamp(scheduled),
+                seq,
+                wait_for,
                 writer,
                 data: m.data.to_vec(),
             };
@@ -290,6 +310,7 @@ fn main() -> Result<()> {
     let mut errors_by_topic: HashMap<String, Vec<i64>> = HashMap::new();
     let mut write_by_topic: HashMap<String, Vec<i64>> = HashMap::new();
     let mut clock_errors: Vec<i64> = Vec::new();
+    let mut clock_writes: Vec<i64> = Vec::new();
     let mut published: u64 = 0;
     let mut failed: u64 = 0;
     let mut keep_writers = Vec::new();
@@ -301,6 +322,7 @@ fn main() -> Result<()> {
         for (topic, r) in reports {
             if topic == CLOCK_KEY {
                 clock_errors = r.errors_ns.iter().map(|e| e.abs()).collect();
+                clock_writes = r.write_ns;
                 continue;
             }
             published += r.published;
@@ -350,6 +372,7 @@ fn main() -> Result<()> {
         "schedule_error_max_ms": pct(1.0),
         "schedule_error_p99_ms_per_topic": per_topic,
         "clock_schedule_error_p99_ms": p99(clock_errors),
+        "clock_write_call_p99_ms": p99(clock_writes),
         "write_call_p99_ms_per_topic": write_p99,
     });
     if !timing_report.is_empty() {
@@ -382,6 +405,11 @@ struct Job {
     scheduled: Option<Instant>,
     /// The DDS source timestamp to send.
     source_ts: rustdds::Timestamp,
+    /// Its number in bag order (1, 2, ...; 0 for /clock).
+    seq: u64,
+    /// Publish only once the small lane has published message `wait_for`
+    /// (0: no wait).
+    wait_for: u64,
     /// Which of the lane's writers.
     writer: usize,
     /// The bytes (raw CDR; for /clock the bag time, u64 little endian).
@@ -405,6 +433,9 @@ const LARGE_TYPES: &[&str] = &[
     "sensor_msgs/msg/CompressedImage",
     "sensor_msgs/msg/PointCloud2",
 ];
+
+/// The lane of the small topics.
+const SMALL_LANE: usize = 0;
 
 /// The key of the player's own /clock in the lanes' reports.
 const CLOCK_KEY: &str = "(player /clock)";
@@ -430,6 +461,8 @@ fn lane(
     rx: Receiver<Job>,
     stop: &AtomicBool,
     mut writers: Vec<(String, Box<dyn Publish>)>,
+    small_done: &AtomicU64,
+    is_small: bool,
 ) -> LaneResult {
     let mut reports: Vec<LaneReport> = writers.iter().map(|_| LaneReport::default()).collect();
     while let Ok(job) = rx.recv() {
@@ -439,9 +472,17 @@ fn lane(
         let report = &mut reports[job.writer];
         if let Some(when) = job.scheduled {
             sleep_until_flag(when, stop);
-            if stop.load(Ordering::SeqCst) {
-                break;
-            }
+        }
+        while job.wait_for > 0
+            && small_done.load(Ordering::Acquire) < job.wait_for
+            && !stop.load(Ordering::Relaxed)
+        {
+            std::thread::yield_now();
+        }
+        if stop.load(Ordering::SeqCst) {
+            break;
+        }
+        if let Some(when) = job.scheduled {
             let now = Instant::now();
             report.errors_ns.push(if now >= when {
                 now.duration_since(when).as_nanos() as i64
@@ -452,6 +493,9 @@ fn lane(
         let t = Instant::now();
         let ok = writers[job.writer].1.publish(job.data, job.source_ts);
         report.write_ns.push(t.elapsed().as_nanos() as i64);
+        if is_small {
+            small_done.store(job.seq, Ordering::Release);
+        }
         if ok {
             report.published += 1;
         } else {
@@ -462,23 +506,33 @@ fn lane(
     (topics.into_iter().zip(reports).collect(), writers)
 }
 
-/// Source timestamps: the scheduled instant on the wall clock, strictly
-/// increasing (now, for `rate:=0`).
-#[derive(Default)]
+/// Source timestamps: the scheduled instant on the wall clock (now, for
+/// `rate:=0`), increasing by at least 1 us from one message to the next
+/// in bag order: a step's messages share a log time, and a receiver that
+/// orders by source timestamp in whole nanoseconds must not see a tie.
 struct SourceClock {
-    origin: Option<(Instant, u64)>,
+    origin: (Instant, u64),
     last: u64,
 }
 
+/// 1 us in DDS timestamp ticks (2^-32 s).
+const MIN_STEP_TICKS: u64 = 4295;
+
 impl SourceClock {
+    /// Starts now: stamp only instants from here on.
+    fn start() -> Self {
+        Self {
+            origin: (Instant::now(), rustdds::Timestamp::now().to_ticks()),
+            last: 0,
+        }
+    }
+
     fn stamp(&mut self, scheduled: Option<Instant>) -> rustdds::Timestamp {
-        let (i0, ticks0) = *self
-            .origin
-            .get_or_insert_with(|| (Instant::now(), rustdds::Timestamp::now().to_ticks()));
+        let (i0, ticks0) = self.origin;
         let at = scheduled.unwrap_or_else(Instant::now);
         let nanos = at.saturating_duration_since(i0).as_nanos();
         let ticks = ticks0 + ((nanos << 32) / 1_000_000_000) as u64;
-        self.last = ticks.max(self.last + 1);
+        self.last = ticks.max(self.last + MIN_STEP_TICKS);
         rustdds::Timestamp::from_ticks(self.last)
     }
 }
