@@ -147,7 +147,7 @@ fn main() -> Result<()> {
 
     // Publishing lanes (threads), each fed in bag order by a bounded
     // channel: every topic of large messages (images, point clouds) has a
-    // lane of its own, the small topics share one, /clock has one. A topic's
+    // lane of its own, the small topics and /clock share one. A topic's
     // messages keep their order, and a large image being written does not
     // delay the other topics' messages scheduled at the same time (a
     // lane per small topic too measured worse on 2 shared cores: a step's
@@ -196,10 +196,10 @@ fn main() -> Result<()> {
                 .map_err(|e| tracing::warn!("/clock publish failed: {e:?}"))
                 .is_ok()
         };
-        // A lane of its own: a /clock write that blocks (reliable, a slow
-        // reader) must not hold up the bag's messages.
-        lane_writers.push(vec![(CLOCK_KEY.to_string(), Box::new(publish))]);
-        (lane_writers.len() - 1, 0usize)
+        // In the small lane (a lane of its own measured worse: p99 1.0-2.5
+        // ms vs 0.4-1.1 ms, three threads waking at each step).
+        lane_writers[SMALL_LANE].push((CLOCK_KEY.to_string(), Box::new(publish)));
+        (SMALL_LANE, lane_writers[SMALL_LANE].len() - 1)
     });
     let mut senders: Vec<SyncSender<Job>> = Vec::new();
     let mut workers = Vec::new();
@@ -493,7 +493,7 @@ fn lane(
         let t = Instant::now();
         let ok = writers[job.writer].1.publish(job.data, job.source_ts);
         report.write_ns.push(t.elapsed().as_nanos() as i64);
-        if is_small {
+        if is_small && job.seq > 0 {
             small_done.store(job.seq, Ordering::Release);
         }
         if ok {
