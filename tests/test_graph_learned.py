@@ -95,7 +95,8 @@ def test_a_learned_policy_flies_every_frame_in_lockstep_and_repeats_itself(
     rust_bin, domain_id, tmp_path, agent_dir, objects
 ):
     first, second = fly(rust_bin, domain_id, tmp_path, agent_dir, objects)
-    assert first["lockstep_timeouts"] == 0, "every frame got its estimate and target in time"
+    for run in (first, second):
+        assert run["lockstep_timeouts"] == 0, "every frame got its estimate and target in time"
     # random weights fly nowhere in particular: the episode ends by the world's rules
     # (timeout after 60 steps, or a crash), with one command per step
     assert first["outcome"] in ("timeout", "crash", "done"), first["outcome"]

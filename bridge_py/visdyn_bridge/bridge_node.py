@@ -312,10 +312,12 @@ class BridgeNode:
         gate: int,
         outcome: str = "",
         detail: str = "",
+        at_s: float | None = None,
     ) -> None:
+        t = self._now() if at_s is None else at_s
         self.pub_episode.write(
             visdyn_msgs.EpisodeEvent(
-                header=std_msgs.Header(stamp=stamp(self._now()), frame_id="world"),
+                header=std_msgs.Header(stamp=stamp(t), frame_id="world"),
                 event=code,
                 episode_seed=record.seed,
                 episode_index=index,
@@ -356,20 +358,25 @@ class BridgeNode:
 
     def run_episode(self, index: int, seed: int) -> EpisodeRecord:
         condition = self.params["condition"]
-        obs = self.world.reset(seed, condition)
         lockstep = self.params["mode"] == "lockstep"
         factor = float(self.params["realtime_factor"])
         record = EpisodeRecord(
             seed=seed,
             condition=condition,
-            gate_count=self.world.truth().gate_count,
             mode=self.params["mode"],
             realtime_factor=1.0 if lockstep else factor,
         )
+        # RESET first, stamped with the new episode's start (its first frame's
+        # stamp), then the world's reset: the event gets a head start over the
+        # first frame on the other topics (the nodes also take it in any order)
+        self.publish_event(
+            visdyn_msgs.EpisodeEvent.RESET, record, index, 0, 0, at_s=self.clock_offset_s
+        )
+        obs = self.world.reset(seed, condition)
+        record.gate_count = self.world.truth().gate_count
         self.last_cmd = (0.0, 0.0, 0.0)
         self._take_commands()  # drop commands made for the previous episode
         self.last_cmd = (0.0, 0.0, 0.0)
-        self.publish_event(visdyn_msgs.EpisodeEvent.RESET, record, index, 0, 0)
         self.publish_step(obs, record)
         timeout = float(self.params["lockstep_timeout_s"])
         next_wall = time.monotonic()

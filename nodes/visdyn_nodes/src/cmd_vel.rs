@@ -180,6 +180,19 @@ impl CmdVelSafety {
         self.last_tick_secs = None;
     }
 
+    /// A new episode that started at `start_secs` (its RESET's stamp): starts
+    /// over, unless the new episode's first target (stamped exactly then) came
+    /// before its RESET and was commanded already (the topics are not ordered
+    /// with each other).
+    pub fn reset_at(&mut self, start_secs: f64) {
+        if !self
+            .last_tick_secs
+            .is_some_and(|t| (t - start_secs).abs() < 1e-6)
+        {
+            self.reset();
+        }
+    }
+
     /// What [`CmdVelSafety::tick`] would do at `now_secs`, without doing it.
     pub fn state_at(&self, now_secs: f64) -> CmdVelState {
         match &self.target {

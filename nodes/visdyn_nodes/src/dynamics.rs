@@ -180,6 +180,30 @@ impl<M: DynamicsModel> DynamicsNode<M> {
         self.truth.clear();
     }
 
+    /// A new episode that started at `start_secs` (its RESET's stamp, which is
+    /// the stamp of its first frame). Topics are not ordered with each other,
+    /// so that first frame may be here before the RESET: it stays, as the
+    /// window's only pair, with no action before it (a match is equality, so a
+    /// restarted simulation whose clock starts again is no confusion).
+    pub fn reset_at(&mut self, start_secs: f64) {
+        let first = |t: f64| (t - start_secs).abs() < 1e-6;
+        let keep = self
+            .window
+            .back()
+            .filter(|p| first(header_secs(&p.image.header)))
+            .cloned();
+        let pending = self.pending.filter(|(s, _)| first(*s));
+        let truth = std::mem::take(&mut self.truth);
+        self.reset();
+        self.truth = truth;
+        self.truth.keep_only(start_secs);
+        if let Some(mut pair) = keep {
+            pair.action = [0.0; 3];
+            self.window.push_back(pair);
+            self.pending = pending;
+        }
+    }
+
     /// The policy's latest velocity target (the action of the next pair). A
     /// target for the frame before the pending one that arrives after the
     /// pending frame (the topics are not ordered with each other) is still
@@ -346,6 +370,38 @@ mod tests {
         };
         t.twist.linear.x = vx;
         t
+    }
+
+    #[test]
+    fn a_reset_that_comes_after_the_new_episodes_first_frame_keeps_that_frame() {
+        let mut n = DynamicsNode::new(PrivilegedPassthrough { max_projectiles: 3 }, 4, 0.5);
+        for sec in 1..=3 {
+            n.on_image(image(sec), 0.0);
+        }
+        n.on_action(&target(3, 2.0));
+        n.on_image(image(10), 0.0); // the new episode's first frame, before its RESET
+        n.reset_at(10.0);
+        let w: Vec<_> = n
+            .window()
+            .iter()
+            .map(|p| (p.image.header.stamp.sec, p.action))
+            .collect();
+        assert_eq!(
+            w,
+            [(10, [0.0; 3])],
+            "only the new first frame, with no action before it"
+        );
+        let (arr, gate) = truth(10);
+        n.on_projectiles(arr);
+        n.on_gate(gate);
+        assert!(
+            n.poll(0.0).unwrap().is_ok(),
+            "it is estimated without waiting for a target"
+        );
+        // a restarted simulation (its clock starts again): nothing of the old one stays
+        n.on_image(image(11), 0.0);
+        n.reset_at(0.0);
+        assert!(n.window().is_empty());
     }
 
     #[test]

@@ -206,6 +206,8 @@ pub struct PolicyNode<P: Policy> {
     pub failures: u64,
     /// Frames acted on without their own truth (it did not come in time).
     pub truth_timeouts: u64,
+    /// Stamp of the last frame acted on.
+    last_acted_secs: Option<f64>,
 }
 
 impl<P: Policy> PolicyNode<P> {
@@ -222,6 +224,7 @@ impl<P: Policy> PolicyNode<P> {
             published: 0,
             failures: 0,
             truth_timeouts: 0,
+            last_acted_secs: None,
         }
     }
 
@@ -262,7 +265,37 @@ impl<P: Policy> PolicyNode<P> {
         self.image = None;
         self.truth.clear();
         self.dynamics = None;
+        self.last_acted_secs = None;
         self.policy.reset();
+    }
+
+    /// A new episode that started at `start_secs` (its RESET's stamp, which is
+    /// the stamp of its first frame). Topics are not ordered with each other,
+    /// so that first frame, its truth or its estimate may be here before the
+    /// RESET: they stay (a match is equality, so a restarted simulation whose
+    /// clock starts again is no confusion); everything else goes.
+    pub fn reset_at(&mut self, start_secs: f64) {
+        let first = |t: f64| (t - start_secs).abs() < 1e-6;
+        if !self.last_acted_secs.is_some_and(first) {
+            self.prev_action = [0.0; 3];
+            self.last_acted_secs = None;
+            self.policy.reset();
+        }
+        if !self
+            .image
+            .as_ref()
+            .is_some_and(|(img, _)| first(header_secs(&img.header)))
+        {
+            self.image = None;
+        }
+        self.truth.keep_only(start_secs);
+        if !self
+            .dynamics
+            .as_ref()
+            .is_some_and(|d| first(header_secs(&d.header)))
+        {
+            self.dynamics = None;
+        }
     }
 
     /// Whether everything the policy waits for has come in for this frame.
@@ -322,6 +355,7 @@ impl<P: Policy> PolicyNode<P> {
             }
         };
         self.prev_action = action;
+        self.last_acted_secs = Some(frame);
         self.published += 1;
         Some(Ok(geometry_msgs::TwistStamped {
             header: std_msgs::Header {

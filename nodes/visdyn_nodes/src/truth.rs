@@ -31,6 +31,18 @@ impl LatestTruth {
         *self = Self::default();
     }
 
+    /// Forgets all but the truth stamped `start_secs` (a new episode that
+    /// started then: its first step's truth may come before its RESET).
+    pub fn keep_only(&mut self, start_secs: f64) {
+        let other = |h: &std_msgs::Header| (header_secs(h) - start_secs).abs() >= 1e-6;
+        if self.projectiles.as_ref().is_some_and(|p| other(&p.header)) {
+            self.projectiles = None;
+        }
+        if self.gate.as_ref().is_some_and(|g| other(&g.header)) {
+            self.gate = None;
+        }
+    }
+
     /// The newest projectiles, whatever their stamp.
     pub fn projectiles(&self) -> Option<&msg::ProjectileArray> {
         self.projectiles.as_ref()

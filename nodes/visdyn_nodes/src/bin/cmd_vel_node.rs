@@ -55,7 +55,8 @@ fn main() -> Result<()> {
         };
         while let Some(e) = rt.take(&episodes, topics::EPISODE.name) {
             if e.event == msg::EpisodeEvent::RESET {
-                safety.reset(); // a new episode starts from rest
+                // a new episode starts from rest (unless its first target came first)
+                safety.reset_at(visdyn_ros::clock::time_secs(&e.header.stamp));
                 last_publish = None;
             }
         }

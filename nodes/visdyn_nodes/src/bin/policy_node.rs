@@ -84,7 +84,8 @@ fn main() -> Result<()> {
         let now = wall.elapsed().as_secs_f64();
         while let Some(e) = rt.take(&episodes, topics::EPISODE.name) {
             if e.event == msg::EpisodeEvent::RESET {
-                node.reset();
+                // order-independent: the new episode's first frame may be in already
+                node.reset_at(visdyn_nodes::truth::header_secs(&e.header));
             }
         }
         while let Some(p) = rt.take(&projectiles, topics::PROJECTILES.name) {
