@@ -208,20 +208,37 @@ fn err(key: &str, message: impl Into<String>) -> ConfigError {
     }
 }
 
+/// A TOML config file: parsed (unknown keys are errors naming the key), then
+/// validated; every error is prefixed with where the text came from.
+pub fn parse_toml<T: serde::de::DeserializeOwned>(
+    text: &str,
+    origin: &str,
+    validate: impl Fn(&T) -> Result<(), ConfigError>,
+) -> anyhow::Result<T> {
+    let cfg: T =
+        toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim()))?;
+    validate(&cfg).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+    Ok(cfg)
+}
+
+/// [`parse_toml`] on a file.
+pub fn load_toml<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    validate: impl Fn(&T) -> Result<(), ConfigError>,
+) -> anyhow::Result<T> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    parse_toml(&text, &path.display().to_string(), validate)
+}
+
 impl TrainConfig {
     /// Parses TOML text (unknown keys are errors naming the key) and validates.
     pub fn from_toml(text: &str, origin: &str) -> anyhow::Result<Self> {
-        let cfg: TrainConfig = toml::from_str(text)
-            .map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim()))?;
-        cfg.validate()
-            .map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
-        Ok(cfg)
+        parse_toml(text, origin, Self::validate)
     }
 
     pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        Self::from_toml(&text, &path.display().to_string())
+        load_toml(path, Self::validate)
     }
 
     pub fn to_toml(&self) -> String {

@@ -124,13 +124,9 @@ struct EnvState {
 }
 
 fn twist(a: [f32; 3], t_secs: f64) -> TwistStamped {
-    let sec = t_secs.floor();
     TwistStamped {
         header: Header {
-            stamp: visdyn_msgs::builtin_interfaces::Time {
-                sec: sec as i32,
-                nanosec: ((t_secs - sec) * 1e9).round().min(999_999_999.0) as u32,
-            },
+            stamp: visdyn_ros::clock::time_from_secs(t_secs),
             frame_id: "world".into(),
         },
         twist: Twist {

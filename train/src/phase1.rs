@@ -17,7 +17,7 @@ use crate::ppo::{
     LossCoefs,
 };
 use crate::run::{
-    checkpoint_dir, fmt_f, latest_checkpoint, publish_checkpoint, write_atomic, CheckpointState,
+    checkpoint_tmp, fmt_f, latest_checkpoint, publish_checkpoint, write_atomic, CheckpointState,
     Csv, STATE_FORMAT, STATE_VERSION,
 };
 
@@ -303,7 +303,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             ck.display()
         );
         load_weights(&agent, ck)?;
-        load_adam(&mut adam, &named, &ck.join("optimizer.safetensors"))?;
+        adam.load_moments(&named, &ck.join("optimizer.safetensors"))?;
         adam.step = state.adam_step;
         iteration0 = state.iteration;
         global_step = state.global_step;
@@ -737,27 +737,12 @@ pub fn save_checkpoint(
     adam: &Adam,
     state: &CheckpointState,
 ) -> anyhow::Result<()> {
-    let final_dir = checkpoint_dir(run_dir, state.iteration);
-    let tmp = run_dir
-        .join("checkpoints")
-        .join(format!(".tmp-iter-{:06}", state.iteration));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)?;
-    }
-    std::fs::create_dir_all(&tmp)?;
+    let (tmp, final_dir) = checkpoint_tmp(run_dir, state.iteration)?;
     agent.policy.save(&tmp.join("policy"))?;
     if let Encoder::Patch(e) = &agent.encoder {
         e.save(&tmp.join("encoder"))?;
     }
-    let mut opt: Vec<(String, Tensor)> = Vec::new();
-    for (k, (name, _)) in named.iter().enumerate() {
-        opt.push((format!("exp_avg/{name}"), adam.exp_avg[k].shallow_clone()));
-        opt.push((
-            format!("exp_avg_sq/{name}"),
-            adam.exp_avg_sq[k].shallow_clone(),
-        ));
-    }
-    Tensor::write_safetensors(&opt, tmp.join("optimizer.safetensors"))?;
+    adam.write_moments(named, &tmp.join("optimizer.safetensors"))?;
     std::fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state)?)?;
     std::fs::write(tmp.join("config.toml"), cfg.to_toml())?;
     publish_checkpoint(&tmp, &final_dir, KEEP_CHECKPOINTS)?;
@@ -772,31 +757,6 @@ pub fn load_weights(agent: &Agent, ck: &Path) -> anyhow::Result<()> {
     if let Encoder::Patch(e) = &agent.encoder {
         let p = ck.join("encoder.safetensors");
         copy_into(&e.vs, read_tensors(&p)?, &p, &[])?;
-    }
-    Ok(())
-}
-
-/// Loads Adam's moments for `named` from a checkpoint's `optimizer.safetensors`.
-pub fn load_adam(adam: &mut Adam, named: &[(String, Tensor)], path: &Path) -> anyhow::Result<()> {
-    let file: std::collections::HashMap<String, Tensor> =
-        Tensor::read_safetensors(path)?.into_iter().collect();
-    for (k, (name, p)) in named.iter().enumerate() {
-        for (key, dst) in [
-            (format!("exp_avg/{name}"), &mut adam.exp_avg[k]),
-            (format!("exp_avg_sq/{name}"), &mut adam.exp_avg_sq[k]),
-        ] {
-            let t = file
-                .get(&key)
-                .with_context(|| format!("{}: no tensor {key}", path.display()))?;
-            anyhow::ensure!(
-                t.size() == p.size(),
-                "{}: {key} has shape {:?}, the parameter {:?}",
-                path.display(),
-                t.size(),
-                p.size()
-            );
-            *dst = t.to_kind(p.kind());
-        }
     }
     Ok(())
 }

@@ -46,9 +46,9 @@ use visdyn_models::{
 use crate::agent::{Agent, Encoder};
 use crate::config::{ConfigError, DebugConfig, EnvConfig, TrainConfig};
 use crate::env_pool::{check_sim_config, EnvPool};
-use crate::phase1::{iteration_seed, load_adam, load_weights, pool_spec, speed_cap, RunOptions};
+use crate::phase1::{iteration_seed, load_weights, pool_spec, speed_cap, RunOptions};
 use crate::ppo::{clip_grad_norm, Adam};
-use crate::run::{checkpoint_dir, fmt_f, latest_checkpoint, publish_checkpoint, write_atomic, Csv};
+use crate::run::{checkpoint_tmp, fmt_f, latest_checkpoint, publish_checkpoint, write_atomic, Csv};
 
 /// The phase-2 config (TOML, `train/configs/phase2_*.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -234,17 +234,11 @@ fn err(key: &str, message: impl Into<String>) -> ConfigError {
 impl Phase2Config {
     /// Parses TOML (unknown keys are errors naming the key) and validates.
     pub fn from_toml(text: &str, origin: &str) -> anyhow::Result<Self> {
-        let cfg: Phase2Config = toml::from_str(text)
-            .map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim()))?;
-        cfg.validate()
-            .map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
-        Ok(cfg)
+        crate::config::parse_toml(text, origin, Self::validate)
     }
 
     pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        Self::from_toml(&text, &path.display().to_string())
+        crate::config::load_toml(path, Self::validate)
     }
 
     pub fn to_toml(&self) -> String {
@@ -1109,7 +1103,7 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
             ck.display()
         );
         load_params(&named, &ck.join("trainable.safetensors"))?;
-        load_adam(&mut adam, &named, &ck.join("optimizer.safetensors"))?;
+        adam.load_moments(&named, &ck.join("optimizer.safetensors"))?;
         adam.step = state.adam_step;
         round0 = state.round;
         updates = state.updates;
@@ -1335,14 +1329,7 @@ fn save_checkpoint(
     adam: &Adam,
     state: &Phase2State,
 ) -> anyhow::Result<()> {
-    let final_dir = checkpoint_dir(run_dir, state.round);
-    let tmp = run_dir
-        .join("checkpoints")
-        .join(format!(".tmp-iter-{:06}", state.round));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp)?;
-    }
-    std::fs::create_dir_all(&tmp)?;
+    let (tmp, final_dir) = checkpoint_tmp(run_dir, state.round)?;
     // a complete vision-only agent: the frozen phase-1 parts, then phase 2's
     model.agent.policy.save(&tmp.join("policy"))?;
     if let Encoder::Patch(e) = &model.agent.encoder {
@@ -1362,15 +1349,7 @@ fn save_checkpoint(
         .map(|(k, t)| (k.clone(), t.shallow_clone()))
         .collect();
     Tensor::write_safetensors(&trainable, tmp.join("trainable.safetensors"))?;
-    let mut opt: Vec<(String, Tensor)> = Vec::new();
-    for (k, (name, _)) in named.iter().enumerate() {
-        opt.push((format!("exp_avg/{name}"), adam.exp_avg[k].shallow_clone()));
-        opt.push((
-            format!("exp_avg_sq/{name}"),
-            adam.exp_avg_sq[k].shallow_clone(),
-        ));
-    }
-    Tensor::write_safetensors(&opt, tmp.join("optimizer.safetensors"))?;
+    adam.write_moments(named, &tmp.join("optimizer.safetensors"))?;
     std::fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state)?)?;
     std::fs::write(tmp.join("config.toml"), cfg.to_toml())?;
     publish_checkpoint(&tmp, &final_dir, KEEP_CHECKPOINTS)?;

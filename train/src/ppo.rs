@@ -207,6 +207,54 @@ impl Adam {
         }
     }
 
+    /// Writes the moments as `exp_avg/<name>`, `exp_avg_sq/<name>` (a checkpoint's
+    /// `optimizer.safetensors`); `named` are the parameters in the optimizer's order.
+    pub fn write_moments(
+        &self,
+        named: &[(String, Tensor)],
+        path: &std::path::Path,
+    ) -> Result<(), tch::TchError> {
+        let mut opt: Vec<(String, Tensor)> = Vec::new();
+        for (k, (name, _)) in named.iter().enumerate() {
+            opt.push((format!("exp_avg/{name}"), self.exp_avg[k].shallow_clone()));
+            opt.push((
+                format!("exp_avg_sq/{name}"),
+                self.exp_avg_sq[k].shallow_clone(),
+            ));
+        }
+        Tensor::write_safetensors(&opt, path)
+    }
+
+    /// Reads the moments [`Self::write_moments`] wrote (names and shapes checked).
+    pub fn load_moments(
+        &mut self,
+        named: &[(String, Tensor)],
+        path: &std::path::Path,
+    ) -> anyhow::Result<()> {
+        use anyhow::Context;
+        let file: std::collections::HashMap<String, Tensor> =
+            Tensor::read_safetensors(path)?.into_iter().collect();
+        for (k, (name, p)) in named.iter().enumerate() {
+            for (key, dst) in [
+                (format!("exp_avg/{name}"), &mut self.exp_avg[k]),
+                (format!("exp_avg_sq/{name}"), &mut self.exp_avg_sq[k]),
+            ] {
+                let t = file
+                    .get(&key)
+                    .with_context(|| format!("{}: no tensor {key}", path.display()))?;
+                anyhow::ensure!(
+                    t.size() == p.size(),
+                    "{}: {key} has shape {:?}, the parameter {:?}",
+                    path.display(),
+                    t.size(),
+                    p.size()
+                );
+                *dst = t.to_kind(p.kind());
+            }
+        }
+        Ok(())
+    }
+
     /// One update with learning rate `lr` from the parameters' `.grad()`.
     pub fn step(&mut self, params: &[Tensor], lr: f64) {
         self.step += 1;

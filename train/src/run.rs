@@ -121,6 +121,19 @@ pub fn checkpoint_dir(run: &Path, iteration: u64) -> PathBuf {
     run.join("checkpoints").join(format!("iter-{iteration:06}"))
 }
 
+/// An empty temporary folder for checkpoint `iteration` of `run` (publish it with
+/// [`publish_checkpoint`]), and the folder it becomes.
+pub fn checkpoint_tmp(run: &Path, iteration: u64) -> std::io::Result<(PathBuf, PathBuf)> {
+    let tmp = run
+        .join("checkpoints")
+        .join(format!(".tmp-iter-{iteration:06}"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp)?;
+    Ok((tmp, checkpoint_dir(run, iteration)))
+}
+
 /// The newest complete checkpoint of a run (from `checkpoints/latest`).
 pub fn latest_checkpoint(run: &Path) -> anyhow::Result<Option<PathBuf>> {
     let latest = run.join("checkpoints").join("latest");
