@@ -22,6 +22,8 @@ pub struct TrainConfig {
     #[serde(default)]
     pub eval: EvalConfig,
     #[serde(default)]
+    pub imitation: ImitationConfig,
+    #[serde(default)]
     pub debug: DebugConfig,
     /// The simulator's SimConfig (bridge_py/visdyn_bridge/sim/config.py) as a table.
     #[serde(default = "empty_table")]
@@ -166,6 +168,44 @@ impl Default for EvalConfig {
             seed: 1_000_000,
         }
     }
+}
+
+/// Imitation warm start (DAgger): the first `iterations` iterations of phase 1 fly a
+/// mixture of the policy and the scripted expert (the expert's action with
+/// probability beta, annealed linearly from `beta_start` to 0) and fit the policy's
+/// mean to the expert's action on every visited observation (plus the value head
+/// to the returns); PPO takes over after. 0 iterations: pure PPO.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImitationConfig {
+    #[serde(default)]
+    pub iterations: u64,
+    #[serde(default = "half")]
+    pub beta_start: f64,
+    /// Adam learning rate of the imitation iterations (constant).
+    #[serde(default = "imitation_lr")]
+    pub learning_rate: f64,
+    /// Epochs over each batch (default: ppo.update_epochs).
+    #[serde(default)]
+    pub epochs: Option<usize>,
+}
+
+impl Default for ImitationConfig {
+    fn default() -> Self {
+        Self {
+            iterations: 0,
+            beta_start: half(),
+            learning_rate: imitation_lr(),
+            epochs: None,
+        }
+    }
+}
+
+fn half() -> f64 {
+    0.5
+}
+fn imitation_lr() -> f64 {
+    1e-3
 }
 
 /// Debug knobs (documented in docs/training.md).
@@ -461,6 +501,29 @@ impl TrainConfig {
             self.dinov2_config()
                 .validate()
                 .map_err(|e| err(&format!("model.{}", e.field), e.message))?;
+        }
+        let im = &self.imitation;
+        if !(0.0..=1.0).contains(&im.beta_start) {
+            return Err(err(
+                "imitation.beta_start",
+                format!("must be in [0, 1], got {}", im.beta_start),
+            ));
+        }
+        if im.iterations > 0 {
+            pos("imitation.learning_rate", im.learning_rate)?;
+        }
+        if im.epochs == Some(0) {
+            return Err(err("imitation.epochs", "must be >= 1"));
+        }
+        if im.iterations >= self.num_iterations() {
+            return Err(err(
+                "imitation.iterations",
+                format!(
+                    "must leave PPO iterations: the run has {} iterations, got {}",
+                    self.num_iterations(),
+                    im.iterations
+                ),
+            ));
         }
         if self.eval.every > 0 && self.eval.episodes < 1 {
             return Err(err("eval.episodes", "must be >= 1 when eval.every > 0"));

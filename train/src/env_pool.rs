@@ -25,7 +25,7 @@ use std::time::{Duration, Instant};
 use tch::{Kind, Tensor};
 
 pub const MAGIC: &[u8; 8] = b"VDSHM\0\0\x01";
-pub const VERSION: u32 = 2; // 2: episode time and mean time between gates in the record
+pub const VERSION: u32 = 3; // 2: episode time and mean time between gates; 3: the expert's action
 pub const HEADER_BYTES: usize = 4096;
 pub const RECORD_BYTES: usize = 256;
 pub const ERROR_BYTES: usize = 4096;
@@ -85,6 +85,9 @@ pub struct PoolSpec {
     pub start_timeout: Duration,
     /// Pin worker i to CPU i when there are at least N CPUs.
     pub pin_workers: bool,
+    /// The workers label every observation with the scripted expert's action
+    /// ([`EnvPool::expert_actions`]; imitation iterations). Costs the expert's time.
+    pub expert_labels: bool,
 }
 
 /// Statistics of a finished episode (from the simulator's `info["episode"]`).
@@ -497,6 +500,9 @@ impl EnvPool {
                 .stderr(stderr);
             if !spec.conditions.is_empty() {
                 cmd.arg("--conditions").arg(&cond_path);
+            }
+            if spec.expert_labels {
+                cmd.arg("--expert");
             }
             if spec.pin_workers && cpus.len() >= n {
                 cmd.arg("--pin-cpu").arg(cpus[i].to_string());
@@ -916,6 +922,33 @@ impl EnvPool {
             out.push(Some((self.shm.read::<f64>(r + 96), term, trunc, stats)));
         }
         Ok(out)
+    }
+
+    /// The scripted expert's action (m/s, world frame) for each env's current
+    /// observation, `(n, 3)` float32: the imitation label. Only for a pool started
+    /// with `expert_labels`.
+    pub fn expert_actions(&self) -> Result<Tensor, EnvError> {
+        self.check_open()?;
+        if !self.spec.expert_labels {
+            return Err(EnvError::Setup(
+                "expert_actions: the pool was started without expert_labels".into(),
+            ));
+        }
+        let n = self.num_envs();
+        let mut v = Vec::with_capacity(n * 3);
+        for i in 0..n {
+            let r = self.rec(i);
+            for k in 0..3 {
+                let a = self.shm.read::<f32>(r + 224 + 4 * k);
+                if !a.is_finite() {
+                    return Err(EnvError::Setup(format!(
+                        "expert_actions: env {i} has no finite label ({a})"
+                    )));
+                }
+                v.push(a);
+            }
+        }
+        Ok(Tensor::from_slice(&v).view([n as i64, 3]))
     }
 
     /// The current observations of every env (one copy per block).

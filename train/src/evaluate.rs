@@ -169,6 +169,7 @@ pub fn evaluate(spec: &EvalSpec<'_>) -> anyhow::Result<Vec<EpisodeRecord>> {
         step_timeout: Duration::from_secs(60),
         start_timeout: Duration::from_secs(120),
         pin_workers: false,
+        expert_labels: false,
     })?;
     let mut states: Vec<EnvState> = Vec::with_capacity(n);
     let mut policies = vec![first];

@@ -21,7 +21,7 @@ use crate::run::{
     Csv, STATE_FORMAT, STATE_VERSION,
 };
 
-pub const METRICS_COLUMNS: [&str; 19] = [
+pub const METRICS_COLUMNS: [&str; 21] = [
     "iteration",
     "global_step",
     "charts/learning_rate",
@@ -41,6 +41,8 @@ pub const METRICS_COLUMNS: [&str; 19] = [
     "time/wall_s",
     "time/rollout_s",
     "time/update_s",
+    "losses/imitation_loss",
+    "charts/expert_beta",
 ];
 /// Columns that depend on the wall clock (excluded when runs are compared).
 pub const WALL_CLOCK_COLUMNS: [&str; 5] = [
@@ -129,6 +131,7 @@ pub fn pool_spec(cfg: &TrainConfig, num_envs: usize) -> PoolSpec {
         step_timeout: Duration::from_secs_f64(cfg.env.step_timeout_s),
         start_timeout: Duration::from_secs(120),
         pin_workers: cfg.env.pin_workers,
+        expert_labels: false,
     }
 }
 
@@ -318,7 +321,11 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
     let mut eval_csv = Csv::open(&run_dir.join("eval.csv"), &EVAL_COLUMNS)?;
 
     // ---- envs ---------------------------------------------------------------
-    let mut pool = EnvPool::new(pool_spec(cfg, num_envs))?;
+    let imitation_left = cfg.imitation.iterations > iteration0;
+    let mut pool = EnvPool::new(PoolSpec {
+        expert_labels: imitation_left,
+        ..pool_spec(cfg, num_envs)
+    })?;
     let mut history = FrameHistory::new(agent.frames);
     let mut obs = match &cursors {
         None => {
@@ -371,8 +378,26 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         let it_start = Instant::now();
         tch::manual_seed(iteration_seed(cfg.run.seed, iteration));
         // ---- learning rate annealing ----------------------------------------
-        let frac = 1.0 - (iteration - 1) as f64 / num_iterations as f64;
-        let lr = if cfg.ppo.anneal_lr {
+        // imitation (DAgger) iterations first, then PPO; PPO's schedule spans its own
+        let k_im = cfg.imitation.iterations;
+        let imitating = iteration <= k_im;
+        if !imitating && pool.spec().expert_labels {
+            // the labels cost the expert's time: a pool without them from here on
+            let cursors = pool.cursors().to_vec();
+            pool.close();
+            pool = EnvPool::new(pool_spec(cfg, num_envs))?;
+            pool.restore(&cursors)?;
+        }
+        let beta = if imitating {
+            cfg.imitation.beta_start * (1.0 - (iteration - 1) as f64 / k_im as f64)
+        } else {
+            0.0
+        };
+        let frac = 1.0 - (iteration - 1 - k_im.min(iteration - 1)) as f64
+            / (num_iterations - k_im) as f64;
+        let lr = if imitating {
+            cfg.imitation.learning_rate
+        } else if cfg.ppo.anneal_lr {
             frac * cfg.ppo.learning_rate
         } else {
             cfg.ppo.learning_rate
@@ -385,6 +410,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         let mut b_prev = Vec::with_capacity(num_steps);
         let mut b_act = Vec::with_capacity(num_steps);
         let mut b_logp = Vec::with_capacity(num_steps);
+        let mut b_expert = Vec::with_capacity(if imitating { num_steps } else { 0 });
         let mut values: Vec<f32> = Vec::with_capacity(batch_size);
         let mut rewards: Vec<f32> = Vec::with_capacity(batch_size);
         let mut ends: Vec<bool> = Vec::with_capacity(batch_size);
@@ -413,7 +439,22 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             });
             values.extend(to_vec_f32(&value));
             // the unclipped sample is what PPO's ratio uses; the env gets it clipped
-            let sent = actions_of(&action.clamp(-cap as f64, cap as f64));
+            let mut sent = actions_of(&action.clamp(-cap as f64, cap as f64));
+            if imitating {
+                // DAgger: label the visited observation; fly the expert with prob. beta
+                let expert = pool.expert_actions()?;
+                let fly_expert = Vec::<f32>::try_from(&Tensor::rand([n], (Kind::Float, device)))
+                    .expect("float tensor");
+                for (i, e) in actions_of(&expert.clamp(-cap as f64, cap as f64))
+                    .into_iter()
+                    .enumerate()
+                {
+                    if (fly_expert[i] as f64) < beta {
+                        sent[i] = e;
+                    }
+                }
+                b_expert.push(expert);
+            }
             b_act.push(action);
             b_logp.push(logp);
             let out = pool.step(&sent)?;
@@ -511,7 +552,57 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         let mut grad_norm = 0.0;
         let update_threads = cfg.run.update_threads.unwrap_or(cfg.run.torch_threads);
         tch::set_num_threads(update_threads);
-        'epochs: for epoch in 0..cfg.ppo.update_epochs {
+        let mut imitation_loss = None;
+        if imitating {
+            let b_expert = flat(&b_expert);
+            let epochs = cfg.imitation.epochs.unwrap_or(cfg.ppo.update_epochs);
+            for epoch in 0..epochs {
+                let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, device));
+                for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
+                    let idx = perm.narrow(0, start_i as i64, minibatch_size as i64);
+                    let hist_mb = b_hist.as_ref().map(|h| h.index_select(0, &idx));
+                    let out = agent.forward(
+                        hist_mb.as_ref(),
+                        &b_priv.index_select(0, &idx),
+                        &b_mask.index_select(0, &idx),
+                        &b_prev.index_select(0, &idx),
+                    );
+                    let parts = imitation_loss_parts(
+                        &out.mean,
+                        &b_expert.index_select(0, &idx),
+                        &out.value,
+                        &b_ret.index_select(0, &idx),
+                        cfg.ppo.vf_coef,
+                    );
+                    let mut loss = parts.0;
+                    if cfg.debug.inject_nan_at_iteration == Some(iteration) {
+                        loss = &loss * f64::NAN;
+                    }
+                    let loss_value = loss.double_value(&[]);
+                    if !loss_value.is_finite() {
+                        let kept = latest_checkpoint(run_dir)?
+                            .map(|p| p.display().to_string())
+                            .unwrap_or_else(|| "none (no checkpoint yet)".into());
+                        anyhow::bail!(
+                            "non-finite imitation loss ({loss_value}) at iteration {iteration}, \
+                             epoch {epoch}, minibatch {mb}; the run stopped before the update; \
+                             last good checkpoint: {kept}"
+                        );
+                    }
+                    for p in &params {
+                        let mut g = p.grad();
+                        if g.defined() {
+                            let _ = g.zero_();
+                        }
+                    }
+                    loss.backward();
+                    grad_norm = clip_grad_norm(&params, cfg.ppo.max_grad_norm);
+                    adam.step(&params, lr);
+                    imitation_loss = Some(parts.1);
+                }
+            }
+        }
+        'epochs: for epoch in 0..(if imitating { 0 } else { cfg.ppo.update_epochs }) {
             let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, device));
             for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
                 let idx = perm.narrow(0, start_i as i64, minibatch_size as i64);
@@ -572,7 +663,6 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             }
         }
         tch::set_num_threads(cfg.run.torch_threads);
-        let last = last.expect("at least one minibatch");
         let ev = explained_variance(&values, &returns);
         let update_s = it_start.elapsed().as_secs_f64() - rollout_s;
 
@@ -593,11 +683,11 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             fmt_f(mean(&lens)),
             fmt_f(mean(&succ)),
             finished.len().to_string(),
-            fmt_f(Some(last.v_loss.double_value(&[]))),
-            fmt_f(Some(last.pg_loss.double_value(&[]))),
-            fmt_f(Some(last.entropy.double_value(&[]))),
-            fmt_f(Some(last.old_approx_kl.double_value(&[]))),
-            fmt_f(Some(last.approx_kl.double_value(&[]))),
+            fmt_f(last.as_ref().map(|l| l.v_loss.double_value(&[]))),
+            fmt_f(last.as_ref().map(|l| l.pg_loss.double_value(&[]))),
+            fmt_f(last.as_ref().map(|l| l.entropy.double_value(&[]))),
+            fmt_f(last.as_ref().map(|l| l.old_approx_kl.double_value(&[]))),
+            fmt_f(last.as_ref().map(|l| l.approx_kl.double_value(&[]))),
             fmt_f(mean(&clipfracs)),
             fmt_f(Some(ev)),
             fmt_f(Some(grad_norm)),
@@ -605,6 +695,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             fmt_f(Some(wall)),
             fmt_f(Some(rollout_s)),
             fmt_f(Some(update_s)),
+            fmt_f(imitation_loss),
+            fmt_f(Some(beta)),
         ])?;
         bar.set_position(global_step);
         if opts.log_every > 0 && (iteration % opts.log_every == 0 || iteration == num_iterations) {
@@ -701,6 +793,23 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         p.close();
     }
     Ok(summary)
+}
+
+/// The imitation loss of a minibatch: `(total, imitation part)`. The imitation part
+/// is the squared error of the policy's mean against the expert's action (m/s),
+/// summed over the action's components and averaged over the batch; the value head
+/// learns the returns beside it (`vf_coef * 0.5 * (v - R)^2`, as in PPO).
+pub fn imitation_loss_parts(
+    mean: &Tensor,
+    expert: &Tensor,
+    value: &Tensor,
+    returns: &Tensor,
+    vf_coef: f64,
+) -> (Tensor, f64) {
+    let bc = (mean - expert).square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+    let v = (value.view(-1) - returns).square().mean(Kind::Float) * 0.5;
+    let bc_value = bc.double_value(&[]);
+    (bc + v * vf_coef, bc_value)
 }
 
 /// A log line: above the progress bar on a terminal, plain stderr otherwise (nohup logs).

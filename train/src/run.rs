@@ -56,6 +56,21 @@ impl Csv {
         let mut file = OpenOptions::new().create(true).append(true).open(path)?;
         if file.metadata()?.len() == 0 {
             writeln!(file, "{}", header.join(","))?;
+        } else {
+            let mut first = String::new();
+            std::io::BufRead::read_line(&mut std::io::BufReader::new(File::open(path)?), &mut first)?;
+            let first = first.trim_end();
+            if first != header.join(",") {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::InvalidData,
+                    format!(
+                        "{}: its columns ({first}) are not this trainer's ({}); \
+                         a run written by another version cannot be continued",
+                        path.display(),
+                        header.join(",")
+                    ),
+                ));
+            }
         }
         Ok(Self {
             path: path.to_path_buf(),

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use common::*;
 use tch::Kind;
-use visdyn_train::env_pool::{EnvError, EnvPool};
+use visdyn_train::env_pool::{EnvError, EnvPool, PoolSpec};
 
 fn vecf(t: &tch::Tensor) -> Vec<f32> {
     Vec::<f32>::try_from(&t.to_kind(Kind::Float).contiguous().view(-1)).unwrap()
@@ -168,6 +168,57 @@ fn pool_matches_visdyn_env_seeding_autoreset_final_obs() {
     let (sa, sb) = (again.step(&acts).unwrap(), pool.step(&acts).unwrap());
     assert_eq!(sa.reward, sb.reward);
     assert!(sa.obs.privileged.equal(&sb.obs.privileged));
+}
+
+#[test]
+fn expert_labels_are_the_scripted_experts_action_on_each_observation() {
+    let sim = small_sim(0.5);
+    let (seed, n, steps) = (5u64, 2usize, 40usize);
+    let out = Command::new(python())
+        .arg(repo_root().join("train/tests/reference_env.py"))
+        .arg(sim.to_string())
+        .arg(seed.to_string())
+        .arg(n.to_string())
+        .arg(steps.to_string())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let reference: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+
+    // without labels: asking is an error, not zeros
+    let mut plain = EnvPool::new(spec(1, sim.clone())).unwrap();
+    plain.reset(seed).unwrap();
+    let e = plain.expert_actions().unwrap_err().to_string();
+    assert!(e.contains("expert_labels"), "{e}");
+    plain.close();
+
+    let mut pool = EnvPool::new(PoolSpec {
+        expert_labels: true,
+        ..spec(n, sim)
+    })
+    .unwrap();
+    pool.reset(seed).unwrap();
+    let first = pool.expert_actions().unwrap();
+    assert_eq!(first.size(), [n as i64, 3]);
+    let mut moving = 0;
+    for i in 0..n {
+        close(
+            &vecf(&first.get(i as i64)),
+            &f64s(&reference[i]["first_expert"]),
+            "first label",
+        );
+    }
+    for t in 0..steps {
+        let actions: Vec<[f32; 3]> = (0..n).map(|i| action(i, t)).collect();
+        pool.step(&actions).unwrap();
+        let labels = pool.expert_actions().unwrap();
+        for i in 0..n {
+            let got = vecf(&labels.get(i as i64));
+            close(&got, &f64s(&reference[i]["experts"][t]), "label");
+            moving += (got.iter().map(|x| x * x).sum::<f32>() > 0.25) as usize;
+        }
+    }
+    assert!(moving > steps, "the expert flies: {moving} labels above 0.5 m/s");
 }
 
 #[test]

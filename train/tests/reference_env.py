@@ -2,6 +2,9 @@
 the given actions, printing what the EnvPool must reproduce (JSON on stdout).
 
 usage: reference_env.py SIM_JSON SEED0 NUM_ENVS STEPS
+"experts": the scripted expert's action for the observation after each step (the
+next episode's first where one ended), "first_expert" for the first; the labels of
+an EnvPool started with expert_labels.
 Actions: env i at step t gets (0.5 * sin(0.1 t + i), 0.3, 0.1 * cos(0.2 t)).
 """
 
@@ -13,6 +16,7 @@ import numpy as np
 
 from visdyn_bridge.sim.config import SimConfig
 from visdyn_bridge.sim.env import VisdynEnv
+from visdyn_bridge.sim.expert import Expert
 
 
 def action(i: int, t: int) -> list[float]:
@@ -28,7 +32,9 @@ def main() -> None:
     )
     out = []
     for i in range(n):
-        env = VisdynEnv(SimConfig.from_dict(sim))
+        cfg = SimConfig.from_dict(sim)
+        env = VisdynEnv(cfg)
+        expert = Expert(cfg)
         obs, info = env.reset(seed=seed0 + i)
         rec = {
             "first_privileged": obs["privileged"].tolist(),
@@ -39,6 +45,8 @@ def main() -> None:
             "final_privileged": [],
             "next_first_privileged": [],
             "last_image_sum": 0,
+            "first_expert": expert.act(env.world.truth()).tolist(),
+            "experts": [],
         }
         for t in range(steps):
             obs, r, term, trunc, info = env.step(np.array(action(i, t), np.float32))
@@ -57,6 +65,7 @@ def main() -> None:
                 rec["final_privileged"].append(obs["privileged"].tolist())
                 obs, _ = env.reset()
                 rec["next_first_privileged"].append(obs["privileged"].tolist())
+            rec["experts"].append(expert.act(env.world.truth()).tolist())
         rec["last_image_sum"] = int(obs["image"].astype(np.int64).sum())
         rec["last_privileged"] = obs["privileged"].tolist()
         env.close()

@@ -48,7 +48,12 @@ fn resume_after_kill_9_is_bit_exact() {
     let iterations = 8;
     let tmp = tempfile::tempdir().unwrap();
     let cfg_path = tmp.path().join("cfg.toml");
-    std::fs::write(&cfg_path, smoke(iterations).to_toml()).unwrap();
+    // 3 imitation (DAgger) iterations, then PPO: the kill lands at or after
+    // iteration 2, so the resumed run crosses the switch (and its pool change)
+    let mut cfg = smoke(iterations);
+    cfg.imitation.iterations = 3;
+    cfg.imitation.beta_start = 1.0;
+    std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
     let runs = tmp.path().join("runs");
     let run = |name: &str| -> Command {
         let mut c = train_bin();
@@ -154,6 +159,53 @@ fn nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint() {
     // metrics stop at iteration 2
     let rows = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
     assert_eq!(rows.lines().count(), 1 + 2);
+}
+
+#[test]
+fn imitation_iterations_fit_the_expert_then_ppo_takes_over() {
+    common::python();
+    let mut cfg = smoke(14);
+    cfg.ppo.num_steps = 64; // batches of 128 observations
+    cfg.run.total_steps = 14 * cfg.batch_size() as u64;
+    cfg.imitation.iterations = 12;
+    cfg.imitation.beta_start = 1.0;
+    cfg.imitation.learning_rate = 1e-3;
+    cfg.eval.every = 0;
+    cfg.sim.insert("time_limit_s".into(), toml::Value::Float(4.0));
+    let tmp = tempfile::tempdir().unwrap();
+    let opts = RunOptions {
+        run_dir: tmp.path().join("im"),
+        resume: false,
+        progress: false,
+        stop: Arc::new(AtomicBool::new(false)),
+        log_every: 0,
+    };
+    phase1::train(&cfg, &opts).unwrap();
+    let text = std::fs::read_to_string(opts.run_dir.join("metrics.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let rows: Vec<Vec<String>> = lines
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    assert_eq!(rows.len(), 14);
+    let (im, beta, pg) = (
+        col("losses/imitation_loss"),
+        col("charts/expert_beta"),
+        col("losses/policy_loss"),
+    );
+    let loss: Vec<f64> = rows[..12].iter().map(|r| r[im].parse().unwrap()).collect();
+    let betas: Vec<f64> = rows.iter().map(|r| r[beta].parse().unwrap()).collect();
+    // beta anneals 1 -> 0 over the imitation iterations; PPO rows have beta 0,
+    // a policy loss and no imitation loss
+    assert_eq!(betas[0], 1.0);
+    assert!(betas.windows(2).all(|w| w[1] <= w[0]), "{betas:?}");
+    assert!(rows[12..].iter().all(|r| r[im].is_empty() && !r[pg].is_empty()));
+    assert!(rows[..12].iter().all(|r| r[pg].is_empty()));
+    // the policy learns the expert: the squared error falls well below the start
+    let first = loss[0];
+    let last = (loss[10] + loss[11]) / 2.0;
+    assert!(last < 0.5 * first, "imitation loss {loss:?}");
 }
 
 #[test]

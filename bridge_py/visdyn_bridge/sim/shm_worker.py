@@ -4,7 +4,7 @@ The Rust trainer (``train/src/env_pool.rs``, ``EnvPool``) creates a file under
 ``/dev/shm``, writes its header, and starts one worker per env::
 
     python -m visdyn_bridge.sim.shm_worker --shm /dev/shm/visdyn-pool-... --index i \
-        --config sim.json [--conditions conditions.json] [--pin-cpu c]
+        --config sim.json [--conditions conditions.json] [--pin-cpu c] [--expert]
 
 Observations, actions, rewards, flags and episode statistics are read and
 written in place; the only per-step handshake is a futex on two 32-bit
@@ -17,7 +17,7 @@ checked field by field, a mismatch is an error naming the field):
 header (4096 bytes)::
 
     0   8s   magic b"VDSHM\\0\\0\\1"
-    8   u32  version (2)
+    8   u32  version (3)
     12  u32  num_envs
     16  u32  image height, 20 u32 image width
     24  u32  privileged length ((P_max + 1) * 9), 28 u32 mask length (P_max + 1)
@@ -39,6 +39,8 @@ per env record (256 bytes, at records + i * 256)::
     148 i32 gates passed   152 i32 hits   156 i32 gate count   160 i64 seed
     168 32s condition name (NUL padded)   200 i64 actions clamped
     208 f64 episode time, s   216 f64 mean time between gates, s (NaN: no gate passed)
+    224 3f32 the scripted expert's action for the current observation (``--expert``;
+             NaN without it): the label of imitation (DAgger) iterations
 
 Reset ``(first_seed, skip)``: the episode seed stream of a ``VisdynEnv``
 reset with ``seed=first_seed``, advanced ``skip`` episodes (``skip = 0`` is
@@ -69,7 +71,7 @@ import warnings
 import numpy as np
 
 MAGIC = b"VDSHM\x00\x00\x01"
-VERSION = 2  # 2: episode time and mean time between gates in the record
+VERSION = 3  # 2: episode time and mean time between gates; 3: the expert's action
 HEADER_BYTES = 4096
 RECORD_BYTES = 256
 ERROR_BYTES = 4096
@@ -172,8 +174,17 @@ def choose_condition(episode_seed: int, names: list[str], weights: list[float]) 
 
 
 class Worker:
-    def __init__(self, buf, index: int, config, names: list[str], weights: list[float]):
+    def __init__(
+        self,
+        buf,
+        index: int,
+        config,
+        names: list[str],
+        weights: list[float],
+        expert: bool = False,
+    ):
         from .env import VisdynEnv
+        from .expert import Expert
         from .world import OUTCOMES
 
         self.outcomes = OUTCOMES
@@ -213,6 +224,9 @@ class Worker:
         self.seq_cmd = ctypes.c_uint32.from_buffer(buf, self.rec)
         self.seq_done = ctypes.c_uint32.from_buffer(buf, self.rec + 64)
         self.env = VisdynEnv(config)
+        #: The scripted expert labels every observation when asked (imitation).
+        self.expert = Expert(config) if expert else None
+        self._put("<3f", 224, *([float("nan")] * 3))
         self.seed_rng: np.random.Generator | None = None
         self.episode_index = 0
 
@@ -240,6 +254,13 @@ class Worker:
         for k, v in obs.items():
             self.obs[k][...] = v
         self._put("<qq", 112, seed, self.episode_index)
+        self._label()
+
+    def _label(self) -> None:
+        """The expert's action for the observation now in the shared arrays."""
+        if self.expert is not None:
+            a = self.expert.act(self.env.world.truth())
+            self._put("<3f", 224, float(a[0]), float(a[1]), float(a[2]))
 
     def reset(self, first_seed: int, skip: int) -> None:
         from .env import next_seed
@@ -283,6 +304,7 @@ class Worker:
         else:
             for k, v in obs.items():
                 self.obs[k][...] = v
+            self._label()
 
     def serve(self, parent_pid: int) -> None:
         self.set_status(STATUS_READY)
@@ -336,6 +358,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", help="SimConfig as JSON (file)")
     ap.add_argument("--conditions", help='JSON {"names": [...], "weights": [...]}')
     ap.add_argument("--pin-cpu", type=int, default=-1)
+    ap.add_argument(
+        "--expert", action="store_true", help="label each observation with the expert's action"
+    )
     ap.add_argument("--check-config", metavar="FILE")
     args = ap.parse_args(argv)
     if args.check_config:
@@ -364,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
             with open(args.conditions) as f:
                 c = json.load(f)
             names, weights = list(c["names"]), list(c["weights"])
-        worker = Worker(buf, args.index, config, names, weights)
+        worker = Worker(buf, args.index, config, names, weights, expert=args.expert)
         worker.serve(parent)
         return 0
     except BaseException:

@@ -45,6 +45,7 @@ pub fn spec(num_envs: usize, sim: serde_json::Value) -> PoolSpec {
         step_timeout: Duration::from_secs(30),
         start_timeout: Duration::from_secs(60),
         pin_workers: false,
+        expert_labels: false,
     }
 }
 
