@@ -125,3 +125,34 @@ def test_a_learned_agent_is_flown_by_the_rust_evaluator_and_counted_the_same_way
     assert s.gate_success_rate == sum(e.gates_passed for e in eps) / 2
     assert "nodes' logic" in s.source
     assert rows[("b1", "nominal")] == "not trained"
+
+
+def test_predicted_vs_true_tracks_are_plotted_and_their_errors_recomputed(tmp_path):
+    """The vision-only agent's dynamics module, decoded to metres: the summary's
+    errors are the CSV's, and the probe (fitted on other episodes) is accurate
+    on the true tokens, so the plotted prediction error is the module's."""
+    import math
+    import statistics
+    from pathlib import Path
+
+    from visdyn_bridge.evaluation import run_tracks
+
+    root = Path(__file__).resolve().parents[2]
+    small = {"course.num_gates": 1, "projectiles.enabled": False, "time_limit_s": 8.0}
+    agent = root / "models" / "shipped" / "reduced" / "vision"
+    summary = run_tracks("vision", agent, 1000, small, tmp_path, probe_episodes=3)
+    assert (tmp_path / "tracks_vision.png").stat().st_size > 10_000
+    rows = list(csv.DictReader((tmp_path / "tracks_vision" / "tracks.csv").open()))
+    gate = [r for r in rows if r["kind"] == "gate"]
+    assert len(gate) == summary["steps"] > 10
+    err = statistics.fmean(
+        math.dist(
+            [float(r[f"true_{a}"]) for a in "xyz"], [float(r[f"pred_{a}"]) for a in "xyz"]
+        )
+        for r in gate
+    )
+    assert math.isclose(err, summary["predicted_error_m_gate"], rel_tol=1e-4)
+    assert summary["probe_error_m_gate"] < 0.1 < summary["predicted_error_m_gate"] < 1.5
+    assert min(summary["probe_r2_gate"]) > 0.8
+    with pytest.raises(EvaluationError, match="no dynamics module"):
+        run_tracks("privileged", agent, 1000, small, tmp_path)

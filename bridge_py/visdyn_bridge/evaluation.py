@@ -476,8 +476,9 @@ def write_outputs(
     (out / "eval.json").write_text(
         json.dumps(
             {
-                "config": config,
+                "config": {k: v for k, v in config.items() if k != "tracks"},
                 "summary": [asdict(s) for s in summaries],
+                "tracks": config.get("tracks", {}),
                 "not_available": {
                     f"{v}/{c}": r for (v, c), r in rows.items() if isinstance(r, str)
                 },
@@ -556,6 +557,100 @@ def plot_trajectories(path: Path, episodes: list[Episode], conditions: Sequence[
     plt.close(fig)
 
 
+def run_tracks(
+    variant: str,
+    agent: Path,
+    seed: int,
+    overrides: dict[str, Any],
+    out_dir: Path,
+    probe_episodes: int = 5,
+) -> dict[str, Any]:
+    """``train tracks`` for an agent with a dynamics module: the tracked episode's
+    predicted vs true gate and projectile positions (decoded from tokens by a
+    linear probe fitted on ``probe_episodes`` other episodes), plotted to
+    ``tracks_<variant>.png``; returns the summary (``tracks.json``)."""
+    import subprocess
+
+    from visdyn_bridge.sim import SimConfig, with_overrides
+
+    sim = with_overrides(SimConfig(), overrides).to_dict() if overrides else {}
+    where = out_dir / f"tracks_{variant}"
+    cmd = [
+        str(train_binary()),
+        "tracks",
+        "--agent",
+        str(agent),
+        "--variant",
+        variant,
+        "--seed",
+        str(seed),
+        "--probe-episodes",
+        str(probe_episodes),
+        "--sim",
+        json.dumps(sim),
+        "--out",
+        str(where),
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise EvaluationError(f"{variant}: train tracks failed:\n{res.stderr[-2000:]}")
+    summary = json.loads((where / "tracks.json").read_text())
+    plot_tracks(out_dir / f"tracks_{variant}.png", where / "tracks.csv", summary)
+    return summary
+
+
+def plot_tracks(path: Path, tracks_csv: Path, summary: dict[str, Any]) -> None:
+    """Relative x / y / z (m, world axes, object minus drone) over time: the truth
+    as lines, the dynamics module's decoded prediction as dots, per object."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(tracks_csv.open()))
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    kinds = [("gate", "k"), ("projectile", "tab:red")]
+    for ax, axis in zip(axes, "xyz", strict=True):
+        for kind, colour in kinds:
+            mine = [r for r in rows if r["kind"] == kind]
+            truth = [(float(r["t_s"]), float(r[f"true_{axis}"])) for r in mine if r[f"true_{axis}"]]
+            pred = [(float(r["t_s"]), float(r[f"pred_{axis}"])) for r in mine if r[f"pred_{axis}"]]
+            if kind == "gate" and truth:
+                t, v = zip(*truth, strict=True)
+                ax.plot(t, v, "-", color=colour, lw=1.5, label="gate: truth")
+            elif truth:
+                t, v = zip(*truth, strict=True)
+                ax.plot(t, v, ".", color=colour, ms=3, label="projectiles: truth")
+            if pred:
+                t, v = zip(*pred, strict=True)
+                ax.plot(
+                    t,
+                    v,
+                    "x" if kind == "gate" else "o",
+                    color="tab:blue" if kind == "gate" else "tab:orange",
+                    ms=3,
+                    mfc="none",
+                    label=f"{kind}: predicted",
+                )
+        ax.set_ylabel(f"relative {axis} (m)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2, loc="upper right")
+    axes[-1].set_xlabel("time (s)")
+    err_g = summary.get("predicted_error_m_gate")
+    err_p = summary.get("predicted_error_m_projectile")
+    fig.suptitle(
+        f"{LABELS.get(summary['variant'], summary['variant'])}: predicted vs true objects, "
+        f"{summary['condition']} seed {summary['seed']} ({summary['outcome']})\nmean error "
+        f"gate {err_g:.2f} m"
+        + (f", projectiles {err_p:.2f} m" if err_p is not None else "")
+        + " (decoded by a linear probe)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 # -- the command
 
 
@@ -581,6 +676,7 @@ def evaluate(
     overrides = dict(overrides or {})
     episodes: list[Episode] = []
     rows: dict[tuple[str, str], Summary | str] = {}
+    tracks: dict[str, dict[str, Any]] = {}
     for v in variants:
         if v == "expert":
             eps = run_expert(conditions, seeds, workers, overrides)
@@ -594,6 +690,8 @@ def evaluate(
                 continue
             out.mkdir(parents=True, exist_ok=True)
             eps = run_learned(v, ckpt, conditions, seeds, workers, overrides, out)
+            if plots and v in ("vision", "b3"):
+                tracks[v] = run_tracks(v, ckpt, int(seeds[0]), overrides, out)
         episodes.extend(eps)
         for c in conditions:
             mine = [e for e in eps if e.condition == c]
@@ -608,6 +706,7 @@ def evaluate(
         "episodes_per_condition": len(seeds),
         "overrides": overrides,
         "human_dir": str(human_dir) if human_dir else None,
+        "tracks": tracks,
         "unix_s": int(time.time()),
     }
     text = write_outputs(out, episodes, rows, variants, conditions, config, plots=plots)

@@ -140,8 +140,31 @@ fn twist(a: [f32; 3], t_secs: f64) -> TwistStamped {
     }
 }
 
+/// What one env saw and did at one control step (for [`evaluate_observed`]).
+pub struct StepView<'a> {
+    pub env: usize,
+    /// The episode's seed and the step in it (0 = the first frame).
+    pub seed: i64,
+    pub step: u64,
+    /// The simulator's privileged rows and mask (the truth, whatever the variant flies on).
+    pub rows: &'a [f32],
+    pub mask: &'a [f32],
+    /// The dynamics module's estimate (tokens, presence) where the variant has one.
+    pub estimate: Option<&'a (Vec<f32>, Vec<f32>)>,
+    /// The velocity target the policy chose.
+    pub target: [f32; 3],
+}
+
 /// Flies `spec.episodes` seeded episodes (seeds first_seed..) and returns their records.
 pub fn evaluate(spec: &EvalSpec<'_>) -> anyhow::Result<Vec<EpisodeRecord>> {
+    evaluate_observed(spec, &mut |_| Ok(()))
+}
+
+/// [`evaluate`], calling `observe` at every control step of every env.
+pub fn evaluate_observed(
+    spec: &EvalSpec<'_>,
+    observe: &mut dyn FnMut(&StepView<'_>) -> anyhow::Result<()>,
+) -> anyhow::Result<Vec<EpisodeRecord>> {
     let variant = Variant::parse(spec.variant)?;
     let load_policy = || {
         LearnedPolicy::load(spec.agent, variant.source(), spec.dinov2_weights, 3.0)
@@ -240,6 +263,15 @@ pub fn evaluate(spec: &EvalSpec<'_>) -> anyhow::Result<Vec<EpisodeRecord>> {
                 cmd.linear.y as f32,
                 cmd.linear.z as f32,
             ];
+            observe(&StepView {
+                env: i,
+                seed: pool.cursors()[i].episode_seed,
+                step: st.step,
+                rows: &rows,
+                mask: &mask,
+                estimate: estimate.as_ref(),
+                target,
+            })?;
             st.prev_target = target;
             st.step += 1;
         }

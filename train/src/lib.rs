@@ -10,7 +10,8 @@
 //! - [`run`]: run folders, CSVs, atomic checkpoints;
 //! - [`phase1`]: the phase-1 PPO loop with exact resume;
 //! - [`phase2`]: the dynamics module from bags + on-policy rounds, exact resume;
-//! - [`evaluate`]: a learned agent flown directly with the nodes' own logic.
+//! - [`evaluate`]: a learned agent flown directly with the nodes' own logic;
+//! - [`tracks`]: predicted vs true object tracks of an agent's dynamics module.
 
 pub mod agent;
 pub mod config;
@@ -20,6 +21,7 @@ pub mod phase1;
 pub mod phase2;
 pub mod ppo;
 pub mod run;
+pub mod tracks;
 
 pub use config::TrainConfig;
 pub use env_pool::{EnvError, EnvPool, PoolSpec};

@@ -247,6 +247,31 @@ impl LearnedPolicy {
         self.p_max
     }
 
+    /// The policy's privileged MLP on one frame's rows: the tokens the dynamics
+    /// module learns to predict, `(P_max + 1) * d_model` values (rows of absent
+    /// slots are encoded too; the mask says which are real).
+    pub fn privileged_tokens(&self, rows: &[f32], mask: &[f32]) -> Result<Vec<f32>, String> {
+        let enc = self
+            .policy
+            .model
+            .privileged_encoder()
+            .ok_or("this policy variant has no privileged encoder")?;
+        let n = self.p_max as i64 + 1;
+        if rows.len() as i64 != n * 9 || mask.len() as i64 != n {
+            return Err(format!(
+                "privileged rows: {} values and {} mask entries, expected {} and {n}",
+                rows.len(),
+                mask.len(),
+                n * 9
+            ));
+        }
+        let f = Tensor::from_slice(rows).view([1, n, 9]);
+        let m = Tensor::from_slice(mask).view([1, n]);
+        let t = tch::no_grad(|| enc.forward(&f, &m)).map_err(|e| e.to_string())?;
+        Vec::<f32>::try_from(&t.to_kind(Kind::Float).contiguous().view([-1]))
+            .map_err(|e| e.to_string())
+    }
+
     /// A new episode: the frame history starts again.
     pub fn reset_history(&mut self) {
         self.history.clear();

@@ -102,6 +102,31 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Predicted vs true object tracks of an agent with a dynamics module (vision,
+    /// b3): tracks.csv + tracks.json in --out (positions decoded by a linear probe
+    /// fitted on probe episodes; see train/src/tracks.rs).
+    Tracks {
+        #[arg(long)]
+        agent: PathBuf,
+        /// vision or b3.
+        #[arg(long, default_value = "vision")]
+        variant: String,
+        #[arg(long, default_value = "nominal")]
+        condition: String,
+        /// The tracked episode's seed (probe episodes: seed + 1, ...).
+        #[arg(long, default_value_t = 1000)]
+        seed: u64,
+        #[arg(long, default_value_t = 5)]
+        probe_episodes: u64,
+        /// SimConfig overrides as JSON (default: the full task).
+        #[arg(long, default_value = "{}")]
+        sim: String,
+        #[arg(long)]
+        dinov2_weights: Option<PathBuf>,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Learning curves of a run to <run>/curves.png (train/plot_curves.py).
     Plot { run: PathBuf },
     /// The raw vectorized env rate: the config's EnvPool stepped with uniform random
@@ -272,6 +297,35 @@ fn main() -> anyhow::Result<()> {
             }
             visdyn_train::run::write_atomic(&out, text.as_bytes())?;
             eprintln!("evaluate: {} episodes -> {}", records.len(), out.display());
+            Ok(())
+        }
+        Cmd::Tracks {
+            agent,
+            variant,
+            condition,
+            seed,
+            probe_episodes,
+            sim,
+            dinov2_weights,
+            out,
+        } => {
+            let sim: serde_json::Value =
+                serde_json::from_str(&sim).context("--sim: not a JSON object")?;
+            anyhow::ensure!(sim.is_object(), "--sim: expected a JSON object");
+            tch::set_num_threads(1);
+            let summary = visdyn_train::tracks::tracks(
+                &visdyn_train::tracks::TracksSpec {
+                    agent: &agent,
+                    variant: &variant,
+                    condition: &condition,
+                    seed,
+                    probe_episodes,
+                    sim,
+                    dinov2_weights: dinov2_weights.as_deref(),
+                },
+                &out,
+            )?;
+            println!("{}", serde_json::to_string(&summary)?);
             Ok(())
         }
         Cmd::Phase2 {
