@@ -182,12 +182,30 @@ pub struct ImitationConfig {
     pub iterations: u64,
     #[serde(default = "half")]
     pub beta_start: f64,
-    /// Adam learning rate of the imitation iterations (constant).
+    /// Adam learning rate of the imitation iterations.
     #[serde(default = "imitation_lr")]
     pub learning_rate: f64,
+    /// Anneal it linearly to a tenth over the imitation iterations (each update sees
+    /// only the newest batch; a falling rate keeps what earlier batches taught).
+    #[serde(default = "yes")]
+    pub anneal_lr: bool,
     /// Epochs over each batch (default: ppo.update_epochs).
     #[serde(default)]
     pub epochs: Option<usize>,
+    /// `nll` (default): maximize the policy Gaussian's log-likelihood of the expert's
+    /// action, which fits the mean and sets `log_std` to the remaining error (so PPO
+    /// starts exploring at the scale of what it has not learned); `mse`: fit the mean
+    /// only, `log_std` stays at its initial value.
+    #[serde(default)]
+    pub loss: ImitationLoss,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImitationLoss {
+    #[default]
+    Nll,
+    Mse,
 }
 
 impl Default for ImitationConfig {
@@ -196,11 +214,16 @@ impl Default for ImitationConfig {
             iterations: 0,
             beta_start: half(),
             learning_rate: imitation_lr(),
+            anneal_lr: true,
             epochs: None,
+            loss: ImitationLoss::Nll,
         }
     }
 }
 
+fn yes() -> bool {
+    true
+}
 fn half() -> f64 {
     0.5
 }

@@ -395,7 +395,10 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         };
         let frac = 1.0 - (iteration - 1 - k_im.min(iteration - 1)) as f64
             / (num_iterations - k_im) as f64;
-        let lr = if imitating {
+        let lr = if imitating && cfg.imitation.anneal_lr {
+            let f = (iteration - 1) as f64 / k_im.max(1) as f64;
+            cfg.imitation.learning_rate * (1.0 - 0.9 * f)
+        } else if imitating {
             cfg.imitation.learning_rate
         } else if cfg.ppo.anneal_lr {
             frac * cfg.ppo.learning_rate
@@ -553,6 +556,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         let update_threads = cfg.run.update_threads.unwrap_or(cfg.run.torch_threads);
         tch::set_num_threads(update_threads);
         let mut imitation_loss = None;
+        let mut imitation_entropy = None;
         if imitating {
             let b_expert = flat(&b_expert);
             let epochs = cfg.imitation.epochs.unwrap_or(cfg.ppo.update_epochs);
@@ -569,10 +573,12 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                     );
                     let parts = imitation_loss_parts(
                         &out.mean,
+                        &out.log_std,
                         &b_expert.index_select(0, &idx),
                         &out.value,
                         &b_ret.index_select(0, &idx),
                         cfg.ppo.vf_coef,
+                        cfg.imitation.loss,
                     );
                     let mut loss = parts.0;
                     if cfg.debug.inject_nan_at_iteration == Some(iteration) {
@@ -599,6 +605,9 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                     grad_norm = clip_grad_norm(&params, cfg.ppo.max_grad_norm);
                     adam.step(&params, lr);
                     imitation_loss = Some(parts.1);
+                    imitation_entropy = Some(
+                        gaussian_entropy(&out.log_std).mean(Kind::Float).double_value(&[]),
+                    );
                 }
             }
         }
@@ -685,7 +694,11 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             finished.len().to_string(),
             fmt_f(last.as_ref().map(|l| l.v_loss.double_value(&[]))),
             fmt_f(last.as_ref().map(|l| l.pg_loss.double_value(&[]))),
-            fmt_f(last.as_ref().map(|l| l.entropy.double_value(&[]))),
+            fmt_f(
+                last.as_ref()
+                    .map(|l| l.entropy.double_value(&[]))
+                    .or(imitation_entropy),
+            ),
             fmt_f(last.as_ref().map(|l| l.old_approx_kl.double_value(&[]))),
             fmt_f(last.as_ref().map(|l| l.approx_kl.double_value(&[]))),
             fmt_f(mean(&clipfracs)),
@@ -795,21 +808,31 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
     Ok(summary)
 }
 
-/// The imitation loss of a minibatch: `(total, imitation part)`. The imitation part
-/// is the squared error of the policy's mean against the expert's action (m/s),
-/// summed over the action's components and averaged over the batch; the value head
-/// learns the returns beside it (`vf_coef * 0.5 * (v - R)^2`, as in PPO).
+/// The imitation loss of a minibatch: `(total, squared error)`. The policy part is
+/// the Gaussian's negative log-likelihood of the expert's action (`nll`) or the
+/// squared error of its mean (`mse`); the value head learns the returns beside it
+/// (`vf_coef * 0.5 * (v - R)^2`, as in PPO). The second value, logged as
+/// `losses/imitation_loss` either way, is the squared error of the mean against
+/// the expert's action (m/s, summed over vx, vy, vz, averaged over the batch).
 pub fn imitation_loss_parts(
     mean: &Tensor,
+    log_std: &Tensor,
     expert: &Tensor,
     value: &Tensor,
     returns: &Tensor,
     vf_coef: f64,
+    kind: crate::config::ImitationLoss,
 ) -> (Tensor, f64) {
-    let bc = (mean - expert).square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+    let se = (mean - expert).square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+    let se_value = se.double_value(&[]);
+    let policy = match kind {
+        crate::config::ImitationLoss::Mse => se,
+        crate::config::ImitationLoss::Nll => {
+            -gaussian_log_prob(expert, mean, log_std).mean(Kind::Float)
+        }
+    };
     let v = (value.view(-1) - returns).square().mean(Kind::Float) * 0.5;
-    let bc_value = bc.double_value(&[]);
-    (bc + v * vf_coef, bc_value)
+    (policy + v * vf_coef, se_value)
 }
 
 /// A log line: above the progress bar on a terminal, plain stderr otherwise (nohup logs).

@@ -202,6 +202,11 @@ fn imitation_iterations_fit_the_expert_then_ppo_takes_over() {
     assert!(betas.windows(2).all(|w| w[1] <= w[0]), "{betas:?}");
     assert!(rows[12..].iter().all(|r| r[im].is_empty() && !r[pg].is_empty()));
     assert!(rows[..12].iter().all(|r| r[pg].is_empty()));
+    // nll: log_std is fitted too (it moves off its initial -0.5 per dim, entropy
+    // 3 * (-0.5 + 0.5 + ln(2 pi) / 2) = 2.757; on 48 Adam steps by a little)
+    let ent = col("losses/entropy");
+    let e: Vec<f64> = rows[..12].iter().map(|r| r[ent].parse().unwrap()).collect();
+    assert!(e.iter().all(|x| (x - 2.7568).abs() > 1e-4), "entropy {e:?}");
     // the policy learns the expert: the squared error falls well below the start
     let first = loss[0];
     let last = (loss[10] + loss[11]) / 2.0;
