@@ -189,9 +189,15 @@ pub struct ImitationConfig {
     /// only the newest batch; a falling rate keeps what earlier batches taught).
     #[serde(default = "yes")]
     pub anneal_lr: bool,
-    /// Epochs over each batch (default: ppo.update_epochs).
+    /// Epochs over each batch (default: ppo.update_epochs); with `aggregate`, the
+    /// update draws epochs x ppo.num_minibatches minibatches from the whole data set.
     #[serde(default)]
     pub epochs: Option<usize>,
+    /// DAgger's aggregation: train on every labelled observation so far (kept in
+    /// memory and in `imitation_data.bin` of the run folder), not just the newest
+    /// batch.
+    #[serde(default = "yes")]
+    pub aggregate: bool,
     /// `nll` (default): maximize the policy Gaussian's log-likelihood of the expert's
     /// action, which fits the mean and sets `log_std` to the remaining error (so PPO
     /// starts exploring at the scale of what it has not learned); `mse`: fit the mean
@@ -216,6 +222,7 @@ impl Default for ImitationConfig {
             learning_rate: imitation_lr(),
             anneal_lr: true,
             epochs: None,
+            aggregate: true,
             loss: ImitationLoss::Nll,
         }
     }

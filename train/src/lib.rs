@@ -10,6 +10,7 @@
 //! - [`run`]: run folders, CSVs, atomic checkpoints;
 //! - [`phase1`]: the phase-1 PPO loop with exact resume;
 //! - [`phase2`]: the dynamics module from bags + on-policy rounds, exact resume;
+//! - [`imitation`]: DAgger's aggregated data set (phase 1's imitation iterations);
 //! - [`evaluate`]: a learned agent flown directly with the nodes' own logic;
 //! - [`tracks`]: predicted vs true object tracks of an agent's dynamics module.
 
@@ -17,6 +18,7 @@ pub mod agent;
 pub mod config;
 pub mod env_pool;
 pub mod evaluate;
+pub mod imitation;
 pub mod phase1;
 pub mod phase2;
 pub mod ppo;

@@ -351,6 +351,41 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
     };
     let mut eval_pool: Option<EnvPool> = None;
 
+    // ---- DAgger's aggregated data (imitation iterations still to run) ---------
+    let k_im = cfg.imitation.iterations;
+    let mut im_data = if cfg.imitation.aggregate && iteration0 < k_im {
+        let fields = crate::imitation::Fields {
+            hist: history
+                .hist
+                .as_ref()
+                .map(|h| (h.size()[1..].to_vec(), h.kind())),
+            privileged: obs.privileged.size()[1],
+            mask: obs.mask.size()[1],
+        };
+        let capacity = (k_im as usize * batch_size) as i64;
+        Some(match &resume_from {
+            Some(ck) => {
+                let state: CheckpointState =
+                    serde_json::from_slice(&std::fs::read(ck.join("state.json"))?)?;
+                let bytes = state
+                    .csv_bytes
+                    .get(crate::imitation::FILE_NAME)
+                    .copied()
+                    .unwrap_or(0);
+                crate::imitation::ImitationData::resume(
+                    run_dir,
+                    fields,
+                    capacity,
+                    batch_size as i64,
+                    bytes,
+                )?
+            }
+            None => crate::imitation::ImitationData::create(run_dir, fields, capacity)?,
+        })
+    } else {
+        None
+    };
+
     let bar = progress_bar(
         opts.progress,
         num_iterations * batch_size as u64,
@@ -379,7 +414,6 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         tch::manual_seed(iteration_seed(cfg.run.seed, iteration));
         // ---- learning rate annealing ----------------------------------------
         // imitation (DAgger) iterations first, then PPO; PPO's schedule spans its own
-        let k_im = cfg.imitation.iterations;
         let imitating = iteration <= k_im;
         if !imitating && pool.spec().expert_labels {
             // the labels cost the expert's time: a pool without them from here on
@@ -559,24 +593,37 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         let mut imitation_entropy = None;
         if imitating {
             let b_expert = flat(&b_expert);
+            if let Some(d) = im_data.as_mut() {
+                d.push(b_hist.as_ref(), &b_priv, &b_mask, &b_prev, &b_expert, &b_ret)?;
+            }
             let epochs = cfg.imitation.epochs.unwrap_or(cfg.ppo.update_epochs);
             for epoch in 0..epochs {
                 let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, device));
                 for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
-                    let idx = perm.narrow(0, start_i as i64, minibatch_size as i64);
-                    let hist_mb = b_hist.as_ref().map(|h| h.index_select(0, &idx));
-                    let out = agent.forward(
-                        hist_mb.as_ref(),
-                        &b_priv.index_select(0, &idx),
-                        &b_mask.index_select(0, &idx),
-                        &b_prev.index_select(0, &idx),
-                    );
+                    // the whole aggregated set (DAgger) or this iteration's batch
+                    let (hist_mb, priv_mb, mask_mb, prev_mb, label_mb, ret_mb) = match &im_data
+                    {
+                        Some(d) => d.sample(minibatch_size as i64),
+                        None => {
+                            let idx = perm.narrow(0, start_i as i64, minibatch_size as i64);
+                            (
+                                b_hist.as_ref().map(|h| h.index_select(0, &idx)),
+                                b_priv.index_select(0, &idx),
+                                b_mask.index_select(0, &idx),
+                                b_prev.index_select(0, &idx),
+                                b_expert.index_select(0, &idx),
+                                b_ret.index_select(0, &idx),
+                            )
+                        }
+                    };
+                    let out =
+                        agent.forward(hist_mb.as_ref(), &priv_mb, &mask_mb, &prev_mb);
                     let parts = imitation_loss_parts(
                         &out.mean,
                         &out.log_std,
-                        &b_expert.index_select(0, &idx),
+                        &label_mb,
                         &out.value,
-                        &b_ret.index_select(0, &idx),
+                        &ret_mb,
                         cfg.ppo.vf_coef,
                         cfg.imitation.loss,
                     );
@@ -773,6 +820,9 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             csv_bytes.insert("metrics.csv".to_string(), metrics.flush()?);
             csv_bytes.insert("episodes.csv".to_string(), episodes_csv.flush()?);
             csv_bytes.insert("eval.csv".to_string(), eval_csv.flush()?);
+            if let (Some(d), true) = (im_data.as_mut(), imitating) {
+                csv_bytes.insert(crate::imitation::FILE_NAME.to_string(), d.sync()?);
+            }
             let state = CheckpointState {
                 format: STATE_FORMAT.into(),
                 version: STATE_VERSION,
@@ -784,6 +834,12 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                 wall_s: wall,
             };
             save_checkpoint(cfg, run_dir, &agent, &named, &adam, &state)?;
+            if !imitating {
+                // a checkpoint after the switch exists: the imitation data is done with
+                if let Some(d) = im_data.take() {
+                    d.remove()?;
+                }
+            }
         }
         if stop && !last_iter {
             say(

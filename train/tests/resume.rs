@@ -48,10 +48,11 @@ fn resume_after_kill_9_is_bit_exact() {
     let iterations = 8;
     let tmp = tempfile::tempdir().unwrap();
     let cfg_path = tmp.path().join("cfg.toml");
-    // 3 imitation (DAgger) iterations, then PPO: the kill lands at or after
-    // iteration 2, so the resumed run crosses the switch (and its pool change)
+    // 4 imitation (DAgger) iterations, then PPO: the kill lands at or after
+    // iteration 2, so the resumed run crosses the switch (and its pool change),
+    // and when it lands during imitation, it reloads DAgger's aggregated data
     let mut cfg = smoke(iterations);
-    cfg.imitation.iterations = 3;
+    cfg.imitation.iterations = 4;
     cfg.imitation.beta_start = 1.0;
     std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
     let runs = tmp.path().join("runs");
@@ -96,6 +97,9 @@ fn resume_after_kill_9_is_bit_exact() {
         std::thread::sleep(Duration::from_millis(5));
     };
     let after_kill = latest_checkpoint(&broken).unwrap().unwrap();
+    if killed_at < 4 {
+        assert!(broken.join("imitation_data.bin").exists());
+    }
     assert!(killed_at < iterations, "the run finished before the kill");
     eprintln!("killed after checkpoint {}", after_kill.display());
     let st = train_bin()
@@ -207,6 +211,8 @@ fn imitation_iterations_fit_the_expert_then_ppo_takes_over() {
     let ent = col("losses/entropy");
     let e: Vec<f64> = rows[..12].iter().map(|r| r[ent].parse().unwrap()).collect();
     assert!(e.iter().all(|x| (x - 2.7568).abs() > 1e-4), "entropy {e:?}");
+    // DAgger's aggregated data is gone once PPO has a checkpoint of its own
+    assert!(!opts.run_dir.join("imitation_data.bin").exists());
     // the policy learns the expert: the squared error falls well below the start
     let first = loss[0];
     let last = (loss[10] + loss[11]) / 2.0;
