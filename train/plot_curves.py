@@ -22,7 +22,11 @@ def read(path: Path) -> dict[str, list[float]]:
     with path.open() as f:
         for row in csv.DictReader(f):
             for k, v in row.items():
-                cols.setdefault(k, []).append(float(v) if v not in ("", None) else float("nan"))
+                try:
+                    x = float(v) if v not in ("", None) else float("nan")
+                except ValueError:  # a text column (condition, outcome)
+                    x = float("nan")
+                cols.setdefault(k, []).append(x)
     return cols
 
 
@@ -37,26 +41,45 @@ def main() -> int:
         print(f"{args.run}/metrics.csv: no rows", file=sys.stderr)
         return 1
     step = m["global_step"]
+    nan = [float("nan")] * len(step)
     fig, ax = plt.subplots(2, 3, figsize=(13, 7))
     panels = [
-        ("charts/episodic_return", "training episodic return"),
+        ("charts/episodic_return", "episodic return"),
         ("charts/success_rate", "success rate"),
+        (None, "projectile hits per episode"),
+        ("losses/imitation_loss", "imitation: squared error to the expert (m/s)^2"),
         ("losses/value_loss", "value loss"),
-        ("losses/policy_loss", "policy loss"),
-        ("losses/approx_kl", "approx KL"),
-        ("losses/explained_variance", "explained variance"),
+        ("losses/entropy", "policy entropy"),
     ]
     for a, (key, title) in zip(ax.flat, panels, strict=True):
-        a.plot(step, m[key], lw=0.8, label="train")
-        a.set_title(title)
+        if key is not None:
+            a.plot(step, m.get(key, nan), lw=0.8, label="train")
+        a.set_title(title, fontsize=10)
         a.set_xlabel("env steps")
         a.grid(alpha=0.3)
+    # training episodes' hits, averaged per iteration's worth of episodes
+    eps = read(args.run / "episodes.csv")
+    if eps and eps.get("hits"):
+        k = 20
+        xs, ys = eps["global_step"], eps["hits"]
+        sm = [sum(ys[max(0, i - k + 1) : i + 1]) / len(ys[max(0, i - k + 1) : i + 1]) for i in range(len(ys))]
+        ax[0, 2].plot(xs, sm, lw=0.8, label=f"train (last {k} episodes)")
     if e:
         ax[0, 0].plot(e["global_step"], e["return_mean"], "o-", ms=3, label="eval (mean action)")
         ax[0, 1].plot(e["global_step"], e["success_rate"], "o-", ms=3, label="eval (mean action)")
         ax[0, 1].set_ylim(-0.05, 1.05)
-    ax[0, 0].legend()
-    ax[0, 1].legend()
+        if "hits_mean" in e:
+            ax[0, 2].plot(e["global_step"], e["hits_mean"], "o-", ms=3, label="eval (mean action)")
+    # the imitation (DAgger) -> PPO switch
+    beta = m.get("charts/expert_beta", [])
+    im = [s for s, b in zip(step, m.get("losses/imitation_loss", nan), strict=False) if b == b]
+    if im and beta:
+        for a in ax.flat:
+            a.axvline(max(im), color="grey", ls="--", lw=0.8)
+        ax[0, 1].text(max(im), 0.02, " PPO from here", fontsize=7, color="grey")
+    for a in (ax[0, 0], ax[0, 1], ax[0, 2]):
+        if a.get_legend_handles_labels()[0]:
+            a.legend(fontsize=7)
     fig.suptitle(f"{args.run.name}")
     fig.tight_layout()
     out = args.out or args.run / "curves.png"
