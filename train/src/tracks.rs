@@ -264,19 +264,24 @@ pub fn tracks(spec: &TracksSpec<'_>, out_dir: &Path) -> anyhow::Result<TracksSum
             fmt(Some(pred))
         )?;
         // projectiles: greedy matching by decoded distance
-        let Some(pp) = &proj_probe else { continue };
+        // (without a projectile probe, too few samples: the truth alone is written)
         let truths: Vec<usize> = (0..gate).filter(|&k| s.mask[k] > 0.5).collect();
-        let mut preds: Vec<(usize, [f32; 3])> = (0..gate)
-            .filter(|&k| s.presence[k] > 0.5)
-            .map(|k| (k, pp.apply(slot(&s.pred_tokens, k, d))))
-            .collect();
+        let mut preds: Vec<(usize, [f32; 3])> = match &proj_probe {
+            Some(pp) => (0..gate)
+                .filter(|&k| s.presence[k] > 0.5)
+                .map(|k| (k, pp.apply(slot(&s.pred_tokens, k, d))))
+                .collect(),
+            None => Vec::new(),
+        };
         for &k in &truths {
             true_slots += 1;
             let truth = pos(&s.rows, k);
-            let probe = pp.apply(slot(&s.true_tokens, k, d));
-            p_true.push(truth);
-            p_probe.push(probe);
-            p_probe_err.push(dist(truth, probe));
+            let probe = proj_probe.as_ref().map(|pp| pp.apply(slot(&s.true_tokens, k, d)));
+            if let Some(probe) = probe {
+                p_true.push(truth);
+                p_probe.push(probe);
+                p_probe_err.push(dist(truth, probe));
+            }
             let best = preds
                 .iter()
                 .enumerate()
@@ -292,7 +297,7 @@ pub fn tracks(spec: &TracksSpec<'_>, out_dir: &Path) -> anyhow::Result<TracksSum
                 "{},{t_s},{k},projectile,1,{},{},{},{},{}",
                 s.step,
                 fmt(Some(truth)),
-                fmt(Some(probe)),
+                fmt(probe),
                 m.map_or(String::new(), |(j, _)| j.to_string()),
                 m.map_or(String::new(), |(j, _)| s.presence[j].to_string()),
                 fmt(m.map(|(_, p)| p))
