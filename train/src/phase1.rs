@@ -773,7 +773,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         // ---- periodic evaluation (fixed seeds, mean action) --------------------
         let stop = opts.stop.load(Ordering::SeqCst);
         let last_iter = iteration == num_iterations;
-        if cfg.eval.every > 0 && (iteration % cfg.eval.every == 0 || last_iter) {
+        let switch_iter = k_im > 0 && iteration == k_im; // the last imitation iteration
+        if cfg.eval.every > 0 && (iteration % cfg.eval.every == 0 || last_iter || switch_iter) {
             let t0 = Instant::now();
             if eval_pool.is_none() {
                 let k = (cfg.eval.episodes as usize).min(num_envs).max(1);
@@ -815,7 +816,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         // ---- checkpoint ---------------------------------------------------------
         summary.iterations = iteration;
         summary.global_step = global_step;
-        if iteration % cfg.run.checkpoint_every == 0 || last_iter || stop {
+        if iteration % cfg.run.checkpoint_every == 0 || last_iter || stop || switch_iter {
             let mut csv_bytes = std::collections::BTreeMap::new();
             csv_bytes.insert("metrics.csv".to_string(), metrics.flush()?);
             csv_bytes.insert("episodes.csv".to_string(), episodes_csv.flush()?);
@@ -834,6 +835,10 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                 wall_s: wall,
             };
             save_checkpoint(cfg, run_dir, &agent, &named, &adam, &state)?;
+            if switch_iter {
+                // the imitation's result, kept beside the rolling checkpoints
+                keep_copy(run_dir, iteration, IMITATION_FINAL)?;
+            }
             if !imitating {
                 // a checkpoint after the switch exists: the imitation data is done with
                 if let Some(d) = im_data.take() {
@@ -914,6 +919,26 @@ fn progress_bar(show: bool, total: u64, pos: u64) -> indicatif::ProgressBar {
     );
     bar.set_position(pos);
     bar
+}
+
+/// `checkpoints/imitation-final/`: the checkpoint at the end of the imitation
+/// iterations (never pruned, never `latest`).
+pub const IMITATION_FINAL: &str = "imitation-final";
+
+fn keep_copy(run_dir: &Path, iteration: u64, name: &str) -> anyhow::Result<()> {
+    let dir = run_dir.join("checkpoints");
+    let src = dir.join(format!("iter-{iteration:06}"));
+    let tmp = dir.join(format!(".tmp-{name}"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    for entry in std::fs::read_dir(&src)? {
+        let p = entry?.path();
+        std::fs::copy(&p, tmp.join(p.file_name().expect("file")))?;
+    }
+    let dst = dir.join(name);
+    let _ = std::fs::remove_dir_all(&dst);
+    std::fs::rename(&tmp, &dst)?;
+    Ok(())
 }
 
 /// Writes the checkpoint of `state.iteration` atomically (see [`crate::run`]).

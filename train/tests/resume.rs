@@ -213,6 +213,12 @@ fn imitation_iterations_fit_the_expert_then_ppo_takes_over() {
     assert!(e.iter().all(|x| (x - 2.7568).abs() > 1e-4), "entropy {e:?}");
     // DAgger's aggregated data is gone once PPO has a checkpoint of its own
     assert!(!opts.run_dir.join("imitation_data.bin").exists());
+    // the imitation's result is kept beside the rolling checkpoints, and evaluated
+    let kept = opts.run_dir.join("checkpoints/imitation-final");
+    let st: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(kept.join("state.json")).unwrap()).unwrap();
+    assert_eq!(st["iteration"], 12);
+    assert!(kept.join("policy.safetensors").exists());
     // the policy learns the expert: the squared error falls well below the start
     let first = loss[0];
     let last = (loss[10] + loss[11]) / 2.0;
