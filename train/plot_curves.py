@@ -62,7 +62,10 @@ def main() -> int:
     if eps and eps.get("hits"):
         k = 20
         xs, ys = eps["global_step"], eps["hits"]
-        sm = [sum(ys[max(0, i - k + 1) : i + 1]) / len(ys[max(0, i - k + 1) : i + 1]) for i in range(len(ys))]
+        sm = [
+            sum(ys[max(0, i - k + 1) : i + 1]) / len(ys[max(0, i - k + 1) : i + 1])
+            for i in range(len(ys))
+        ]
         ax[0, 2].plot(xs, sm, lw=0.8, label=f"train (last {k} episodes)")
     if e:
         ax[0, 0].plot(e["global_step"], e["return_mean"], "o-", ms=3, label="eval (mean action)")

@@ -146,9 +146,7 @@ def test_predicted_vs_true_tracks_are_plotted_and_their_errors_recomputed(tmp_pa
     gate = [r for r in rows if r["kind"] == "gate"]
     assert len(gate) == summary["steps"] > 10
     err = statistics.fmean(
-        math.dist(
-            [float(r[f"true_{a}"]) for a in "xyz"], [float(r[f"pred_{a}"]) for a in "xyz"]
-        )
+        math.dist([float(r[f"true_{a}"]) for a in "xyz"], [float(r[f"pred_{a}"]) for a in "xyz"])
         for r in gate
     )
     assert math.isclose(err, summary["predicted_error_m_gate"], rel_tol=1e-4)
@@ -156,3 +154,32 @@ def test_predicted_vs_true_tracks_are_plotted_and_their_errors_recomputed(tmp_pa
     assert min(summary["probe_r2_gate"]) > 0.8
     with pytest.raises(EvaluationError, match="no dynamics module"):
         run_tracks("privileged", agent, 1000, small, tmp_path)
+
+
+def test_reuse_takes_cached_flights_only_for_the_same_key(tmp_path, monkeypatch):
+    """--reuse: a second run with the same weights, seeds, conditions and
+    overrides takes the episodes from the cache (the expert is not flown
+    again); other seeds or overrides fly anew."""
+    import visdyn_bridge.evaluation as ev
+
+    small = {"course.num_gates": 1, "projectiles.enabled": False, "time_limit_s": 4.0}
+    out = tmp_path / "out"
+    first, rows1, _ = ev.evaluate(["expert"], ["nominal"], [7, 8], out, workers=1,
+                                  overrides=small, plots=False, reuse=True)  # fmt: skip
+    flown = []
+    real = ev.run_expert
+
+    def counting(*a, **k):
+        flown.append(a[1])
+        return real(*a, **k)
+
+    monkeypatch.setattr(ev, "run_expert", counting)
+    again, rows2, _ = ev.evaluate(["expert"], ["nominal"], [7, 8], out, workers=1,
+                                  overrides=small, plots=False, reuse=True)  # fmt: skip
+    assert flown == [] and again == first
+    assert rows2[("expert", "nominal")] == rows1[("expert", "nominal")]
+    ev.evaluate(["expert"], ["nominal"], [7, 9], out, workers=1, overrides=small,
+                plots=False, reuse=True)  # fmt: skip
+    ev.evaluate(["expert"], ["nominal"], [7, 8], out, workers=1,
+                overrides={**small, "time_limit_s": 3.0}, plots=False, reuse=True)  # fmt: skip
+    assert flown == [[7, 9], [7, 8]]

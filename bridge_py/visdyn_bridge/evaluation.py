@@ -664,7 +664,11 @@ def evaluate(
     weights_dir: Path | None = None,
     overrides: dict[str, Any] | None = None,
     plots: bool = True,
+    reuse: bool = False,
 ) -> tuple[list[Episode], dict[tuple[str, str], Summary | str], str]:
+    """Flies (or, with ``reuse``, takes from ``out/.cache`` what an earlier run
+    flew for the same weights, seeds, conditions and overrides) and writes the
+    outputs."""
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise EvaluationError(f"unknown variants {unknown}; known: {list(VARIANTS)}")
@@ -677,9 +681,23 @@ def evaluate(
     episodes: list[Episode] = []
     rows: dict[tuple[str, str], Summary | str] = {}
     tracks: dict[str, dict[str, Any]] = {}
+
+    def key(v: str, agent: Path | None) -> dict[str, Any]:
+        return {
+            "variant": v,
+            "fingerprint": fingerprint(v, agent),
+            "conditions": list(conditions),
+            "seeds": [int(x) for x in seeds],
+            "overrides": overrides,
+        }
+
     for v in variants:
         if v == "expert":
-            eps = run_expert(conditions, seeds, workers, overrides)
+            k = key(v, None)
+            eps = cached_episodes(out, v, k) if reuse else None
+            if eps is None:
+                eps = run_expert(conditions, seeds, workers, overrides)
+                store_episodes(out, v, k, eps)
         elif v == "human":
             eps = read_human_runs(human_dir or Path("runs/human"), SimConfig().course.num_gates)
         else:
@@ -689,7 +707,11 @@ def evaluate(
                     rows[(v, c)] = "not trained"
                 continue
             out.mkdir(parents=True, exist_ok=True)
-            eps = run_learned(v, ckpt, conditions, seeds, workers, overrides, out)
+            k = key(v, ckpt)
+            eps = cached_episodes(out, v, k) if reuse else None
+            if eps is None:
+                eps = run_learned(v, ckpt, conditions, seeds, workers, overrides, out)
+                store_episodes(out, v, k, eps)
             if plots and v in ("vision", "b3"):
                 tracks[v] = run_tracks(v, ckpt, int(seeds[0]), overrides, out)
         episodes.extend(eps)
@@ -711,6 +733,49 @@ def evaluate(
     }
     text = write_outputs(out, episodes, rows, variants, conditions, config, plots=plots)
     return episodes, rows, text
+
+
+def fingerprint(variant: str, agent: Path | None) -> str:
+    """What a variant's episodes depend on besides seeds, conditions and overrides:
+    the agent folder's files (learned variants; the ``train`` binary's sources are
+    the repository's) or the expert's source, as a sha256."""
+    import hashlib
+
+    h = hashlib.sha256(variant.encode())
+    if agent is not None:
+        files = sorted(p for p in agent.iterdir() if p.suffix in (".safetensors", ".json"))
+    else:
+        files = [Path(__file__).resolve().parent / "sim" / "expert.py"]
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def cached_episodes(out: Path, variant: str, key: dict[str, Any]) -> list[Episode] | None:
+    """The episodes a previous run with ``--reuse`` flew for exactly this key
+    (variant, fingerprint, conditions, seeds, overrides), else None."""
+    path = out / ".cache" / f"{variant}.json"
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if data.get("key") != key:
+        return None
+    eps = []
+    for e in data["episodes"]:
+        e["path_xy"] = [tuple(p) for p in e.get("path_xy", [])]
+        e["gates_xyyaw"] = [tuple(g) for g in e.get("gates_xyyaw", [])]
+        eps.append(Episode(**e))
+    return eps
+
+
+def store_episodes(out: Path, variant: str, key: dict[str, Any], eps: list[Episode]) -> None:
+    d = out / ".cache"
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f".{variant}.json.tmp"
+    tmp.write_text(json.dumps({"key": key, "episodes": [asdict(e) for e in eps]}))
+    tmp.replace(d / f"{variant}.json")
 
 
 def _overrides(items: Iterable[str]) -> dict[str, Any]:
@@ -735,6 +800,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weights", type=Path, default=Path("models/shipped"))
     ap.add_argument("--set", action="append", default=[], help="SimConfig override key=json")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="take a variant's episodes from OUT/.cache when an earlier run flew the same"
+        " weights, seeds, conditions and overrides (the flights are deterministic)",
+    )
     args = ap.parse_args(argv)
     try:
         if args.episodes < 1:
@@ -751,6 +822,7 @@ def main(argv: list[str] | None = None) -> int:
             weights_dir=args.weights,
             overrides=_overrides(args.set),
             plots=not args.no_plots,
+            reuse=args.reuse,
         )
     except EvaluationError as e:
         print(f"evaluation: {e}", file=sys.stderr)

@@ -213,10 +213,7 @@ impl ImitationData {
     /// A minibatch of `size` samples drawn uniformly (torch's generator, so seeded):
     /// (hist, privileged, mask, prev, label, return).
     #[allow(clippy::type_complexity)]
-    pub fn sample(
-        &self,
-        size: i64,
-    ) -> (Option<Tensor>, Tensor, Tensor, Tensor, Tensor, Tensor) {
+    pub fn sample(&self, size: i64) -> (Option<Tensor>, Tensor, Tensor, Tensor, Tensor, Tensor) {
         let idx = Tensor::randint(self.len, [size], (Kind::Int64, Device::Cpu));
         let pick = |t: &Tensor| t.narrow(0, 0, self.len).index_select(0, &idx);
         (

@@ -427,8 +427,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         } else {
             0.0
         };
-        let frac = 1.0 - (iteration - 1 - k_im.min(iteration - 1)) as f64
-            / (num_iterations - k_im) as f64;
+        let frac =
+            1.0 - (iteration - 1 - k_im.min(iteration - 1)) as f64 / (num_iterations - k_im) as f64;
         let lr = if imitating && cfg.imitation.anneal_lr {
             let f = (iteration - 1) as f64 / k_im.max(1) as f64;
             cfg.imitation.learning_rate * (1.0 - 0.9 * f)
@@ -594,15 +594,21 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         if imitating {
             let b_expert = flat(&b_expert);
             if let Some(d) = im_data.as_mut() {
-                d.push(b_hist.as_ref(), &b_priv, &b_mask, &b_prev, &b_expert, &b_ret)?;
+                d.push(
+                    b_hist.as_ref(),
+                    &b_priv,
+                    &b_mask,
+                    &b_prev,
+                    &b_expert,
+                    &b_ret,
+                )?;
             }
             let epochs = cfg.imitation.epochs.unwrap_or(cfg.ppo.update_epochs);
             for epoch in 0..epochs {
                 let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, device));
                 for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
                     // the whole aggregated set (DAgger) or this iteration's batch
-                    let (hist_mb, priv_mb, mask_mb, prev_mb, label_mb, ret_mb) = match &im_data
-                    {
+                    let (hist_mb, priv_mb, mask_mb, prev_mb, label_mb, ret_mb) = match &im_data {
                         Some(d) => d.sample(minibatch_size as i64),
                         None => {
                             let idx = perm.narrow(0, start_i as i64, minibatch_size as i64);
@@ -616,8 +622,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                             )
                         }
                     };
-                    let out =
-                        agent.forward(hist_mb.as_ref(), &priv_mb, &mask_mb, &prev_mb);
+                    let out = agent.forward(hist_mb.as_ref(), &priv_mb, &mask_mb, &prev_mb);
                     let parts = imitation_loss_parts(
                         &out.mean,
                         &out.log_std,
@@ -653,7 +658,9 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                     adam.step(&params, lr);
                     imitation_loss = Some(parts.1);
                     imitation_entropy = Some(
-                        gaussian_entropy(&out.log_std).mean(Kind::Float).double_value(&[]),
+                        gaussian_entropy(&out.log_std)
+                            .mean(Kind::Float)
+                            .double_value(&[]),
                     );
                 }
             }
@@ -884,7 +891,10 @@ pub fn imitation_loss_parts(
     vf_coef: f64,
     kind: crate::config::ImitationLoss,
 ) -> (Tensor, f64) {
-    let se = (mean - expert).square().sum_dim_intlist(-1, false, Kind::Float).mean(Kind::Float);
+    let se = (mean - expert)
+        .square()
+        .sum_dim_intlist(-1, false, Kind::Float)
+        .mean(Kind::Float);
     let se_value = se.double_value(&[]);
     let policy = match kind {
         crate::config::ImitationLoss::Mse => se,

@@ -58,7 +58,10 @@ impl Csv {
             writeln!(file, "{}", header.join(","))?;
         } else {
             let mut first = String::new();
-            std::io::BufRead::read_line(&mut std::io::BufReader::new(File::open(path)?), &mut first)?;
+            std::io::BufRead::read_line(
+                &mut std::io::BufReader::new(File::open(path)?),
+                &mut first,
+            )?;
             let first = first.trim_end();
             if first != header.join(",") {
                 return Err(std::io::Error::new(

@@ -144,13 +144,20 @@ fn r2(truth: &[[f32; 3]], pred: &[[f32; 3]]) -> [f64; 3] {
     }
     for (ax, o) in out.iter_mut().enumerate() {
         let mean = truth.iter().map(|p| f64::from(p[ax])).sum::<f64>() / truth.len() as f64;
-        let ss_tot: f64 = truth.iter().map(|p| (f64::from(p[ax]) - mean).powi(2)).sum();
+        let ss_tot: f64 = truth
+            .iter()
+            .map(|p| (f64::from(p[ax]) - mean).powi(2))
+            .sum();
         let ss_res: f64 = truth
             .iter()
             .zip(pred)
             .map(|(p, q)| f64::from(p[ax] - q[ax]).powi(2))
             .sum();
-        *o = if ss_tot > 0.0 { 1.0 - ss_res / ss_tot } else { f64::NAN };
+        *o = if ss_tot > 0.0 {
+            1.0 - ss_res / ss_tot
+        } else {
+            f64::NAN
+        };
     }
     out
 }
@@ -167,10 +174,18 @@ pub fn tracks(spec: &TracksSpec<'_>, out_dir: &Path) -> anyhow::Result<TracksSum
         "tracks: variant {:?} has no dynamics module (vision or b3)",
         spec.variant
     );
-    anyhow::ensure!(spec.probe_episodes >= 1, "tracks: probe_episodes must be >= 1");
+    anyhow::ensure!(
+        spec.probe_episodes >= 1,
+        "tracks: probe_episodes must be >= 1"
+    );
     // the policy's privileged MLP makes the true tokens
-    let encoder = LearnedPolicy::load(spec.agent, ObjectSource::Predicted, spec.dinov2_weights, 3.0)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", spec.agent.display()))?;
+    let encoder = LearnedPolicy::load(
+        spec.agent,
+        ObjectSource::Predicted,
+        spec.dinov2_weights,
+        3.0,
+    )
+    .map_err(|e| anyhow::anyhow!("{}: {e}", spec.agent.display()))?;
     let rows_n = encoder.p_max() + 1;
     let gate = rows_n - 1; // slots 0..P_max are projectiles, P_max the gate
     let eval = |first_seed: u64, episodes: u64| EvalSpec {
@@ -189,7 +204,9 @@ pub fn tracks(spec: &TracksSpec<'_>, out_dir: &Path) -> anyhow::Result<TracksSum
     evaluate_observed(
         &eval(spec.seed + 1, spec.probe_episodes),
         &mut |v: &StepView<'_>| {
-            let t = encoder.privileged_tokens(v.rows, v.mask).map_err(anyhow::Error::msg)?;
+            let t = encoder
+                .privileged_tokens(v.rows, v.mask)
+                .map_err(anyhow::Error::msg)?;
             let d = t.len() / rows_n;
             gx.push(slot(&t, gate, d).to_vec());
             gy.push(pos(v.rows, gate));
@@ -218,13 +235,18 @@ pub fn tracks(spec: &TracksSpec<'_>, out_dir: &Path) -> anyhow::Result<TracksSum
             step: v.step,
             rows: v.rows.to_vec(),
             mask: v.mask.to_vec(),
-            true_tokens: encoder.privileged_tokens(v.rows, v.mask).map_err(anyhow::Error::msg)?,
+            true_tokens: encoder
+                .privileged_tokens(v.rows, v.mask)
+                .map_err(anyhow::Error::msg)?,
             pred_tokens: pred,
             presence,
         });
         Ok(())
     })?;
-    let outcome = records.first().map(|r| r.outcome.clone()).unwrap_or_default();
+    let outcome = records
+        .first()
+        .map(|r| r.outcome.clone())
+        .unwrap_or_default();
 
     std::fs::create_dir_all(out_dir)?;
     let mut csv = std::io::BufWriter::new(std::fs::File::create(out_dir.join("tracks.csv"))?);
@@ -276,7 +298,9 @@ pub fn tracks(spec: &TracksSpec<'_>, out_dir: &Path) -> anyhow::Result<TracksSum
         for &k in &truths {
             true_slots += 1;
             let truth = pos(&s.rows, k);
-            let probe = proj_probe.as_ref().map(|pp| pp.apply(slot(&s.true_tokens, k, d)));
+            let probe = proj_probe
+                .as_ref()
+                .map(|pp| pp.apply(slot(&s.true_tokens, k, d)));
             if let Some(probe) = probe {
                 p_true.push(truth);
                 p_probe.push(probe);

@@ -80,9 +80,18 @@ fn impossible_values_name_the_key() {
     let e = error_of(&base().replace("[env]\n", "[env]\nconditions = [\"windy\"]\n"));
     assert!(e.contains("env.conditions"), "{e}");
     for (table, key) in [
-        ("[imitation]\niterations = 2\nbeta_start = 1.5\n", "imitation.beta_start"),
-        ("[imitation]\niterations = 2\nlearning_rate = -1.0\n", "imitation.learning_rate"),
-        ("[imitation]\niterations = 2\nepochs = 0\n", "imitation.epochs"),
+        (
+            "[imitation]\niterations = 2\nbeta_start = 1.5\n",
+            "imitation.beta_start",
+        ),
+        (
+            "[imitation]\niterations = 2\nlearning_rate = -1.0\n",
+            "imitation.learning_rate",
+        ),
+        (
+            "[imitation]\niterations = 2\nepochs = 0\n",
+            "imitation.epochs",
+        ),
         // 64 steps / 32 per batch = 2 iterations: imitation must leave PPO some
         ("[imitation]\niterations = 2\n", "imitation.iterations"),
         ("[imitation]\niteratons = 2\n", "iteratons"),

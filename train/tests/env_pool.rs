@@ -182,7 +182,11 @@ fn expert_labels_are_the_scripted_experts_action_on_each_observation() {
         .arg(steps.to_string())
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let reference: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
 
     // without labels: asking is an error, not zeros
@@ -218,7 +222,10 @@ fn expert_labels_are_the_scripted_experts_action_on_each_observation() {
             moving += (got.iter().map(|x| x * x).sum::<f32>() > 0.25) as usize;
         }
     }
-    assert!(moving > steps, "the expert flies: {moving} labels above 0.5 m/s");
+    assert!(
+        moving > steps,
+        "the expert flies: {moving} labels above 0.5 m/s"
+    );
 }
 
 #[test]

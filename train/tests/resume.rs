@@ -175,7 +175,8 @@ fn imitation_iterations_fit_the_expert_then_ppo_takes_over() {
     cfg.imitation.beta_start = 1.0;
     cfg.imitation.learning_rate = 1e-3;
     cfg.eval.every = 0;
-    cfg.sim.insert("time_limit_s".into(), toml::Value::Float(4.0));
+    cfg.sim
+        .insert("time_limit_s".into(), toml::Value::Float(4.0));
     let tmp = tempfile::tempdir().unwrap();
     let opts = RunOptions {
         run_dir: tmp.path().join("im"),
@@ -204,7 +205,9 @@ fn imitation_iterations_fit_the_expert_then_ppo_takes_over() {
     // a policy loss and no imitation loss
     assert_eq!(betas[0], 1.0);
     assert!(betas.windows(2).all(|w| w[1] <= w[0]), "{betas:?}");
-    assert!(rows[12..].iter().all(|r| r[im].is_empty() && !r[pg].is_empty()));
+    assert!(rows[12..]
+        .iter()
+        .all(|r| r[im].is_empty() && !r[pg].is_empty()));
     assert!(rows[..12].iter().all(|r| r[pg].is_empty()));
     // nll: log_std is fitted too (it moves off its initial -0.5 per dim, entropy
     // 3 * (-0.5 + 0.5 + ln(2 pi) / 2) = 2.757; on 48 Adam steps by a little)
