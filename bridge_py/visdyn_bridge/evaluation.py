@@ -246,6 +246,22 @@ def train_binary() -> Path:
     raise EvaluationError(f"no train binary under {target}: cargo build -p visdyn-train --bins")
 
 
+def _sim_dict(overrides: dict[str, Any]) -> dict[str, Any]:
+    """The SimConfig with the overrides as plain data (``{}``: the full task)."""
+    from visdyn_bridge.sim import SimConfig, with_overrides
+
+    return with_overrides(SimConfig(), overrides).to_dict() if overrides else {}
+
+
+def _run_train(cmd: list[str], what: str) -> None:
+    """Runs the ``train`` binary; a failure is an EvaluationError with its stderr."""
+    import subprocess
+
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise EvaluationError(f"{what} failed:\n{res.stderr[-2000:]}")
+
+
 def run_learned(
     variant: str,
     agent: Path,
@@ -256,11 +272,7 @@ def run_learned(
     out_dir: Path,
 ) -> list[Episode]:
     """A learned agent folder flown by ``train evaluate`` (one run per condition)."""
-    import subprocess
-
-    from visdyn_bridge.sim import SimConfig, with_overrides
-
-    sim = with_overrides(SimConfig(), overrides).to_dict() if overrides else {}
+    sim = _sim_dict(overrides)
     eps: list[Episode] = []
     for c in conditions:
         path = out_dir / f".{variant}_{c}.jsonl"
@@ -284,9 +296,7 @@ def run_learned(
             "--out",
             str(path),
         ]
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0:
-            raise EvaluationError(f"{variant} / {c}: train evaluate failed:\n{res.stderr[-2000:]}")
+        _run_train(cmd, f"{variant} / {c}: train evaluate")
         for line in path.read_text().splitlines():
             rec = json.loads(line)
             tbg = rec.get("mean_time_between_gates_s")
@@ -569,11 +579,7 @@ def run_tracks(
     predicted vs true gate and projectile positions (decoded from tokens by a
     linear probe fitted on ``probe_episodes`` other episodes), plotted to
     ``tracks_<variant>.png``; returns the summary (``tracks.json``)."""
-    import subprocess
-
-    from visdyn_bridge.sim import SimConfig, with_overrides
-
-    sim = with_overrides(SimConfig(), overrides).to_dict() if overrides else {}
+    sim = _sim_dict(overrides)
     where = out_dir / f"tracks_{variant}"
     cmd = [
         str(train_binary()),
@@ -591,9 +597,7 @@ def run_tracks(
         "--out",
         str(where),
     ]
-    res = subprocess.run(cmd, capture_output=True, text=True)
-    if res.returncode != 0:
-        raise EvaluationError(f"{variant}: train tracks failed:\n{res.stderr[-2000:]}")
+    _run_train(cmd, f"{variant}: train tracks")
     summary = json.loads((where / "tracks.json").read_text())
     plot_tracks(out_dir / f"tracks_{variant}.png", where / "tracks.csv", summary)
     return summary

@@ -32,12 +32,9 @@ fn f64s(v: &serde_json::Value) -> Vec<f64> {
         .collect()
 }
 
-#[test]
-fn pool_matches_visdyn_env_seeding_autoreset_final_obs() {
-    let sim = small_sim(0.5); // 15-step episodes: several autoresets in 40 steps
-    let (seed, n, steps) = (11u64, 2usize, 40usize);
-    let py = python();
-    let out = Command::new(&py)
+/// What tests/reference_env.py (a plain VisdynEnv per seed + the expert) records.
+fn reference_run(sim: &serde_json::Value, seed: u64, n: usize, steps: usize) -> serde_json::Value {
+    let out = Command::new(python())
         .arg(repo_root().join("train/tests/reference_env.py"))
         .arg(sim.to_string())
         .arg(seed.to_string())
@@ -50,7 +47,14 @@ fn pool_matches_visdyn_env_seeding_autoreset_final_obs() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let reference: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn pool_matches_visdyn_env_seeding_autoreset_final_obs() {
+    let sim = small_sim(0.5); // 15-step episodes: several autoresets in 40 steps
+    let (seed, n, steps) = (11u64, 2usize, 40usize);
+    let reference = reference_run(&sim, seed, n, steps);
 
     let mut pool = EnvPool::new(spec(n, sim)).unwrap();
     let obs = pool.reset(seed).unwrap();
@@ -174,20 +178,7 @@ fn pool_matches_visdyn_env_seeding_autoreset_final_obs() {
 fn expert_labels_are_the_scripted_experts_action_on_each_observation() {
     let sim = small_sim(0.5);
     let (seed, n, steps) = (5u64, 2usize, 40usize);
-    let out = Command::new(python())
-        .arg(repo_root().join("train/tests/reference_env.py"))
-        .arg(sim.to_string())
-        .arg(seed.to_string())
-        .arg(n.to_string())
-        .arg(steps.to_string())
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let reference: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let reference = reference_run(&sim, seed, n, steps);
 
     // without labels: asking is an error, not zeros
     let mut plain = EnvPool::new(spec(1, sim.clone())).unwrap();

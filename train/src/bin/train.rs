@@ -258,6 +258,14 @@ fn run_phase2(
     Ok(())
 }
 
+/// `--sim`: SimConfig overrides as a JSON object, checked by the simulator itself.
+fn parse_sim(text: &str) -> anyhow::Result<serde_json::Value> {
+    let sim: serde_json::Value = serde_json::from_str(text).context("--sim: not a JSON object")?;
+    anyhow::ensure!(sim.is_object(), "--sim: expected a JSON object");
+    visdyn_train::env_pool::check_sim_config(&visdyn_train::env_pool::default_python(), &sim)?;
+    Ok(sim)
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
@@ -272,13 +280,7 @@ fn main() -> anyhow::Result<()> {
             dinov2_weights,
             out,
         } => {
-            let sim: serde_json::Value =
-                serde_json::from_str(&sim).context("--sim: not a JSON object")?;
-            anyhow::ensure!(sim.is_object(), "--sim: expected a JSON object");
-            visdyn_train::env_pool::check_sim_config(
-                &visdyn_train::env_pool::default_python(),
-                &sim,
-            )?;
+            let sim = parse_sim(&sim)?;
             tch::set_num_threads(1);
             let records = visdyn_train::evaluate::evaluate(&visdyn_train::evaluate::EvalSpec {
                 agent: &agent,
@@ -309,9 +311,7 @@ fn main() -> anyhow::Result<()> {
             dinov2_weights,
             out,
         } => {
-            let sim: serde_json::Value =
-                serde_json::from_str(&sim).context("--sim: not a JSON object")?;
-            anyhow::ensure!(sim.is_object(), "--sim: expected a JSON object");
+            let sim = parse_sim(&sim)?;
             tch::set_num_threads(1);
             let summary = visdyn_train::tracks::tracks(
                 &visdyn_train::tracks::TracksSpec {
