@@ -102,7 +102,7 @@ impl ImitationData {
         let mut data = Self::with_file(path.clone(), file.try_clone()?, fields, capacity);
         let per_chunk = data.sample_bytes() * batch as u64;
         anyhow::ensure!(
-            bytes % per_chunk == 0,
+            bytes.is_multiple_of(per_chunk),
             "{}: {bytes} bytes is not a whole number of {per_chunk}-byte chunks",
             path.display()
         );

@@ -121,7 +121,7 @@ impl Probe {
     }
 }
 
-fn slot<'a>(v: &'a [f32], k: usize, width: usize) -> &'a [f32] {
+fn slot(v: &[f32], k: usize, width: usize) -> &[f32] {
     &v[k * width..(k + 1) * width]
 }
 
