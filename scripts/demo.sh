@@ -7,12 +7,14 @@
 # records the flight as a ROS 2 mcap bag and writes an animated GIF of the
 # onboard view beside the top-down trajectory (runs/demo/).
 #
-# The policy: the shipped vision-only agent (the phase-1 policy on the
+# The policy: a shipped vision-only agent (the phase-1 policy on the
 # dynamics module's predictions; no privileged input reaches the policy):
-# models/shipped/vision on the full task when it is there, else
 # models/shipped/reduced/vision on the reduced task it was trained for (one
-# gate, no projectiles), else the scripted expert; the screen says which.
-# VISDYN_DEMO_POLICY=expert forces the expert on the full task. Everything stays on loopback, in a network namespace of
+# gate, no projectiles), the one that flies; VISDYN_DEMO_TASK=full flies
+# models/shipped/vision on the full task instead (its dynamics module is not
+# trained far enough yet: it crashes or is hit); without weights the
+# scripted expert; the screen says which. VISDYN_DEMO_POLICY=expert forces
+# the expert on the full task. Everything stays on loopback, in a network namespace of
 # its own where possible.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -31,13 +33,13 @@ vision=(objects:=predicted dynamics_model:=learned policy:=learned)
 if [ "${VISDYN_DEMO_POLICY:-auto}" = expert ]; then
   policy_args=(policy:=scripted_expert)
   what="the scripted expert (VISDYN_DEMO_POLICY=expert)"
-elif [ -f models/shipped/vision/dynamics.safetensors ]; then
+elif [ "${VISDYN_DEMO_TASK:-reduced}" = full ] && [ -f models/shipped/vision/dynamics.safetensors ]; then
   policy_args=("${vision[@]}" checkpoint:=models/shipped/vision)
-  what="the shipped vision-only policy (models/shipped/vision), full task"
+  what="the shipped vision-only agent of the full task (models/shipped/vision; its dynamics module is not trained far enough to fly: 0% episode success in the README's table)"
 elif [ -f models/shipped/reduced/vision/dynamics.safetensors ]; then
   policy_args=("${vision[@]}" checkpoint:=models/shipped/reduced/vision
     gates:=1 projectiles:=false time_limit_s:=8.0)
-  what="the shipped vision-only policy of the reduced task (models/shipped/reduced/vision: one gate, no projectiles; the full-task models are still training)"
+  what="the shipped vision-only agent of the reduced task (models/shipped/reduced/vision: one gate, no projectiles; the full-task one does not fly yet, VISDYN_DEMO_TASK=full shows it)"
 else
   policy_args=(policy:=scripted_expert)
   what="the scripted expert (no shipped vision-only weights)"
