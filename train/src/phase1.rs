@@ -297,6 +297,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
     let mut global_step = 0u64;
     let mut wall_before = 0.0;
     let mut cursors = None;
+    let mut imitation_bytes = 0u64;
     if let Some(ck) = &resume_from {
         let state: CheckpointState = serde_json::from_slice(&std::fs::read(ck.join("state.json"))?)
             .with_context(|| format!("{}/state.json", ck.display()))?;
@@ -314,6 +315,11 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         for (name, len) in &state.csv_bytes {
             Csv::truncate(&run_dir.join(name), *len)?;
         }
+        imitation_bytes = state
+            .csv_bytes
+            .get(crate::imitation::FILE_NAME)
+            .copied()
+            .unwrap_or(0);
         cursors = Some(state.env_cursors);
     }
     let mut metrics = Csv::open(&run_dir.join("metrics.csv"), &METRICS_COLUMNS)?;
@@ -364,22 +370,13 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         };
         let capacity = (k_im as usize * batch_size) as i64;
         Some(match &resume_from {
-            Some(ck) => {
-                let state: CheckpointState =
-                    serde_json::from_slice(&std::fs::read(ck.join("state.json"))?)?;
-                let bytes = state
-                    .csv_bytes
-                    .get(crate::imitation::FILE_NAME)
-                    .copied()
-                    .unwrap_or(0);
-                crate::imitation::ImitationData::resume(
-                    run_dir,
-                    fields,
-                    capacity,
-                    batch_size as i64,
-                    bytes,
-                )?
-            }
+            Some(_) => crate::imitation::ImitationData::resume(
+                run_dir,
+                fields,
+                capacity,
+                batch_size as i64,
+                imitation_bytes,
+            )?,
             None => crate::imitation::ImitationData::create(run_dir, fields, capacity)?,
         })
     } else {
@@ -647,15 +644,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                              last good checkpoint: {kept}"
                         );
                     }
-                    for p in &params {
-                        let mut g = p.grad();
-                        if g.defined() {
-                            let _ = g.zero_();
-                        }
-                    }
-                    loss.backward();
-                    grad_norm = clip_grad_norm(&params, cfg.ppo.max_grad_norm);
-                    adam.step(&params, lr);
+                    grad_norm =
+                        optimizer_step(&params, &mut adam, &loss, cfg.ppo.max_grad_norm, lr);
                     imitation_loss = Some(parts.1);
                     imitation_entropy = Some(
                         gaussian_entropy(&out.log_std)
@@ -706,15 +696,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                         parts.entropy.double_value(&[])
                     );
                 }
-                for p in &params {
-                    let mut g = p.grad();
-                    if g.defined() {
-                        let _ = g.zero_();
-                    }
-                }
-                parts.loss.backward();
-                grad_norm = clip_grad_norm(&params, cfg.ppo.max_grad_norm);
-                adam.step(&params, lr);
+                grad_norm =
+                    optimizer_step(&params, &mut adam, &parts.loss, cfg.ppo.max_grad_norm, lr);
                 clipfracs.push(parts.clipfrac.double_value(&[]));
                 let kl = parts.approx_kl.double_value(&[]);
                 last = Some(parts);
@@ -874,6 +857,27 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         p.close();
     }
     Ok(summary)
+}
+
+/// One update of both phase-1 losses: zero the gradients, backpropagate, clip the
+/// gradient norm, step Adam; returns the norm before clipping.
+fn optimizer_step(
+    params: &[Tensor],
+    adam: &mut Adam,
+    loss: &Tensor,
+    max_norm: f64,
+    lr: f64,
+) -> f64 {
+    for p in params {
+        let mut g = p.grad();
+        if g.defined() {
+            let _ = g.zero_();
+        }
+    }
+    loss.backward();
+    let norm = clip_grad_norm(params, max_norm);
+    adam.step(params, lr);
+    norm
 }
 
 /// The imitation loss of a minibatch: `(total, squared error)`. The policy part is
