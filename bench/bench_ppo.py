@@ -11,8 +11,13 @@ In the same run, interleaved, ``BENCH_REPS`` (default 3) repetitions of:
   (``train env-rate``), the ceiling the trainer can reach;
 * SB3: stable-baselines3 PPO, ``CnnPolicy``, the same env wrapped to
   image-only observations (64x64), ``SubprocVecEnv`` with the same number of
-  envs, the same n_steps / batch size / epochs / learning rate, torch threads
-  as ours; env steps / wall time of ``learn()`` (start-up excluded).
+  envs, the same n_steps / batch size / epochs / learning rate; run with 1
+  torch thread and with one per core (torch's default), and the faster of
+  the two medians is the reference; env steps / wall time of ``learn()``
+  (start-up excluded).
+
+Ours runs rollouts with ``run.torch_threads`` (the env workers need the other
+core) and the update with ``run.update_threads`` (the workers are idle then).
 
 Prints human lines, then ONE JSON line (also ``bench/results/ppo.json``):
 medians, ``overhead_vs_raw_env = 1 - steps_per_s / raw_env_steps_per_s``,
@@ -176,11 +181,12 @@ def main() -> int:
         "gae_lambda": ppo["gae_lambda"],
         "clip": ppo["clip_coef"],
         "seed": run["seed"],
-        "threads": run["torch_threads"],
         "total_steps": run["total_steps"],
     }
+    sb3_threads = sorted({1, os.cpu_count() or 1})
     load_start = os.getloadavg()
-    per = {"ours": [], "raw": [], "sb3": [], "ours_rollout": [], "ours_update_s": []}
+    per = {"ours": [], "raw": [], "ours_rollout": [], "ours_update_s": []}
+    per.update({f"sb3_threads{t}": [] for t in sb3_threads})
     with tempfile.TemporaryDirectory() as runs:
         for r in range(reps):
             per["raw"].append(raw(exe, run["total_steps"] // env["num_envs"]))
@@ -188,20 +194,25 @@ def main() -> int:
             per["ours"].append(total)
             per["ours_rollout"].append(rollout)
             per["ours_update_s"].append(update)
-            per["sb3"].append(sb3(sb3_cfg))
+            for t in sb3_threads:
+                per[f"sb3_threads{t}"].append(sb3({**sb3_cfg, "threads": t}))
+            sb3_line = ", ".join(f"{t} thr {per[f'sb3_threads{t}'][-1]:.1f}" for t in sb3_threads)
             print(
                 f"rep {r + 1}/{reps}: ours {per['ours'][-1]:.1f} steps/s, raw env "
-                f"{per['raw'][-1]:.1f} steps/s, SB3 {per['sb3'][-1]:.1f} steps/s "
+                f"{per['raw'][-1]:.1f} steps/s, SB3 {sb3_line} steps/s "
                 f"(load {os.getloadavg()[0]:.2f})",
                 flush=True,
             )
     load_end = os.getloadavg()
     med = {k: statistics.median(v) for k, v in per.items()}
+    best_t = max(sb3_threads, key=lambda t: med[f"sb3_threads{t}"])
+    med["sb3"] = med[f"sb3_threads{best_t}"]
     result = {
         "steps_per_s": round(med["ours"], 2),
         "raw_env_steps_per_s": round(med["raw"], 2),
         "overhead_vs_raw_env": round(1.0 - med["ours"] / med["raw"], 4),
         "sb3_steps_per_s": round(med["sb3"], 2),
+        "sb3_torch_threads": best_t,
         "ratio_vs_sb3": round(med["ours"] / med["sb3"], 3),
         # where the trainer's time goes: env steps/s while collecting (EnvPool +
         # batch-2 policy inference) and seconds per PPO update (4 epochs x 4 x 128)
@@ -223,6 +234,7 @@ def main() -> int:
             "epochs": ppo["update_epochs"],
             "env_steps_per_rep": run["total_steps"],
             "torch_threads": run["torch_threads"],
+            "update_threads": run.get("update_threads", run["torch_threads"]),
         },
         "targets": {"overhead_vs_raw_env_max": 0.25, "ratio_vs_sb3_min": 3.0},
         "wall_s": round(time.time() - t_start, 1),

@@ -142,6 +142,12 @@ pub struct DynamicsSection {
     /// patch encoder trained with the module (B3 has no image encoder of its own).
     #[serde(default = "policy_encoder")]
     pub encoder: String,
+    /// Warm start: the trainable weights (`dynamics.*`, and `dynamics_encoder.*`
+    /// when trainable) of this phase-2 checkpoint folder, or run folder (its
+    /// latest), instead of a fresh init. Shapes must match; the optimizer starts
+    /// fresh. Ignored on `--resume` (the run's own checkpoint wins).
+    #[serde(default)]
+    pub init: Option<PathBuf>,
 }
 
 impl Default for DynamicsSection {
@@ -164,6 +170,22 @@ pub struct OptimConfig {
     pub max_grad_norm: f64,
     #[serde(default = "adam_eps")]
     pub adam_eps: f64,
+    /// Anneal the learning rate linearly over the rounds, from `learning_rate`
+    /// at round 1 to a tenth of it at `run.rounds` (a function of the round, so
+    /// `--resume` keeps it; `--rounds` on resume stretches what is left).
+    #[serde(default)]
+    pub anneal_lr: bool,
+}
+
+impl OptimConfig {
+    /// The learning rate of `round` (1-based) of a run of `rounds`.
+    pub fn learning_rate_at(&self, round: u64, rounds: u64) -> f64 {
+        if !self.anneal_lr || rounds <= 1 {
+            return self.learning_rate;
+        }
+        let frac = (round.saturating_sub(1)) as f64 / (rounds - 1) as f64;
+        self.learning_rate * (1.0 - 0.9 * frac.min(1.0))
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -298,6 +320,14 @@ impl Phase2Config {
         }
         if o.updates_per_round < 1 {
             return Err(err("optim.updates_per_round", "must be >= 1"));
+        }
+        if let Some(init) = &self.dynamics.init {
+            if !init.exists() {
+                return Err(err(
+                    "dynamics.init",
+                    format!("{} does not exist", init.display()),
+                ));
+            }
         }
         if !["policy", "trainable"].contains(&self.dynamics.encoder.as_str()) {
             return Err(err(
@@ -1118,6 +1148,14 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
             "{} already holds a run; use --resume or another --name",
             run_dir.display()
         );
+        if let Some(init) = &cfg.dynamics.init {
+            let ck = match latest_checkpoint(init)? {
+                Some(ck) => ck,
+                None => init.clone(),
+            };
+            load_params(&named, &ck.join("trainable.safetensors"))
+                .with_context(|| format!("dynamics.init = {}", init.display()))?;
+        }
         std::fs::create_dir_all(run_dir.join("checkpoints"))?;
         for f in ["metrics.csv", "eval.csv"] {
             let _ = std::fs::remove_file(run_dir.join(f));
@@ -1179,7 +1217,7 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
         let collect_s = round_start.elapsed().as_secs_f64();
         let data = Windows::cat(&[&offline, &onpolicy]).context("no training windows")?;
         // ---- updates -------------------------------------------------------
-        let lr = cfg.optim.learning_rate;
+        let lr = cfg.optim.learning_rate_at(round, cfg.run.rounds);
         let mut loss_sum = 0.0;
         let mut grad_sum = 0.0;
         for u in 0..cfg.optim.updates_per_round {
@@ -1407,6 +1445,7 @@ mod tests {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
         for name in [
             "phase2_vision.toml",
+            "phase2_vision_ft.toml",
             "phase2_b3.toml",
             "phase2_reduced.toml",
         ] {

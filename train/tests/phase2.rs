@@ -197,3 +197,75 @@ fn phase2_refuses_a_policy_without_object_tokens_before_any_work() {
     let err = phase2::train(&config(&ck, 1), &opts(&tmp.path().join("r"), false)).unwrap_err();
     assert!(err.to_string().contains("no object tokens"), "{err}");
 }
+
+#[test]
+fn dynamics_init_warm_starts_from_a_phase2_run_and_anneal_lr_lowers_the_rate_per_round() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let ck1 = phase1_folder(tmp.path());
+    let mut base = config(&ck1, 1);
+    base.eval.episodes = 0;
+    base.data.onpolicy_steps = 0;
+    let a = tmp.path().join("a");
+    phase2::train(&base, &opts(&a, false)).unwrap();
+    let read = |run: &Path| -> std::collections::HashMap<String, tch::Tensor> {
+        let ck = latest_checkpoint(run).unwrap().unwrap();
+        tch::Tensor::read_safetensors(ck.join("trainable.safetensors"))
+            .unwrap()
+            .into_iter()
+            .collect()
+    };
+    let wa = read(&a);
+    let max_diff = |x: &std::collections::HashMap<String, tch::Tensor>,
+                    y: &std::collections::HashMap<String, tch::Tensor>| {
+        x.iter()
+            .map(|(k, t)| (t - &y[k]).abs().max().double_value(&[]))
+            .fold(0.0, f64::max)
+    };
+
+    // warm start with a vanishing learning rate: the weights stay a's; annealed
+    // over 2 rounds the rate goes from lr to lr / 10
+    let mut warm = config(&ck1, 2);
+    warm.eval.episodes = 0;
+    warm.data.onpolicy_steps = 0;
+    warm.run.seed = 99;
+    warm.optim.learning_rate = 1e-12;
+    warm.optim.anneal_lr = true;
+    warm.dynamics.init = Some(a.clone());
+    let c = tmp.path().join("c");
+    phase2::train(&warm, &opts(&c, false)).unwrap();
+    let d = max_diff(&read(&c), &wa);
+    assert!(d < 1e-6, "warm-started weights moved by {d}");
+    let text = std::fs::read_to_string(c.join("metrics.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let k = header
+        .iter()
+        .position(|h| *h == "charts/learning_rate")
+        .unwrap();
+    let lrs: Vec<f64> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(k).unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(lrs.len(), 2);
+    assert!(
+        (lrs[0] - 1e-12).abs() < 1e-20 && (lrs[1] - 1e-13).abs() < 1e-20,
+        "{lrs:?}"
+    );
+
+    // the same run without init starts elsewhere
+    warm.dynamics.init = None;
+    let e = tmp.path().join("e");
+    phase2::train(&warm, &opts(&e, false)).unwrap();
+    assert!(
+        max_diff(&read(&e), &wa) > 1e-3,
+        "a fresh init equals a's weights"
+    );
+
+    // an init of another shape is refused, naming the key
+    let mut bad = warm.clone();
+    bad.dynamics.init = Some(a.clone());
+    bad.dynamics.d_model = 32;
+    let err = phase2::train(&bad, &opts(&tmp.path().join("f"), false)).unwrap_err();
+    assert!(format!("{err:#}").contains("dynamics.init"), "{err:#}");
+}
