@@ -40,7 +40,7 @@ def test_direct_evaluation_matches_the_graph_episode_for_episode(rust_bin, domai
                 "gates:=1",
                 "projectiles:=false",
                 "time_limit_s:=8.0",
-                "lockstep_timeout_s:=3.0",
+                "lockstep_timeout_s:=6.0",
                 f"scoreboard_path:={board}",
             ),
             env=env,

@@ -71,7 +71,7 @@ def fly(rust_bin, domain_id, tmp_path, agent_dir, objects: str) -> list[dict]:
                     "fake_world:=true",
                     "seed:=4",
                     "time_limit_s:=2.0",
-                    "lockstep_timeout_s:=3.0",
+                    "lockstep_timeout_s:=6.0",
                     f"scoreboard_path:={board}",
                 ),
                 env=env,

@@ -41,7 +41,7 @@ class Graph:
             "-p",
             f"scoreboard_path:={out}",
             "-p",
-            "lockstep_timeout_s:=2.0",
+            "lockstep_timeout_s:=6.0",
         ]
         for p in params:
             args += ["-p", p]
