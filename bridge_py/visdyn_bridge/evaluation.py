@@ -513,7 +513,7 @@ def plot_bars(
 
     by = {(s.variant, s.condition): s for s in summaries}
     shown = [v for v in variants if any((v, c) in by for c in conditions)]
-    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(conditions) * max(1, len(shown)) / 2), 4))
+    fig, ax = plt.subplots(figsize=(max(6, 0.5 * len(conditions) * max(1, len(shown))) + 3, 4))
     width = 0.8 / max(1, len(shown))
     for i, v in enumerate(shown):
         xs, ys, err = [], [], [[], []]
@@ -530,7 +530,8 @@ def plot_bars(
     ax.set_xticklabels(conditions)
     ax.set_ylabel("gates passed (%)")
     ax.set_ylim(0, 105)
-    ax.legend(fontsize=8, loc="lower left")
+    # beside the axes: inside, it hides the bars of the first condition
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("gate success rate per variant and condition (95% CI)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
