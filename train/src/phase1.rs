@@ -635,9 +635,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                     }
                     let loss_value = loss.double_value(&[]);
                     if !loss_value.is_finite() {
-                        let kept = latest_checkpoint(run_dir)?
-                            .map(|p| p.display().to_string())
-                            .unwrap_or_else(|| "none (no checkpoint yet)".into());
+                        let kept = last_good_checkpoint(run_dir)?;
                         anyhow::bail!(
                             "non-finite imitation loss ({loss_value}) at iteration {iteration}, \
                              epoch {epoch}, minibatch {mb}; the run stopped before the update; \
@@ -684,9 +682,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                 }
                 let loss_value = parts.loss.double_value(&[]);
                 if !loss_value.is_finite() {
-                    let kept = latest_checkpoint(run_dir)?
-                        .map(|p| p.display().to_string())
-                        .unwrap_or_else(|| "none (no checkpoint yet)".into());
+                    let kept = last_good_checkpoint(run_dir)?;
                     anyhow::bail!(
                         "non-finite loss ({loss_value}) at iteration {iteration}, epoch {epoch}, \
                          minibatch {mb} (policy {}, value {}, entropy {}); the run stopped before \
@@ -857,6 +853,13 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         p.close();
     }
     Ok(summary)
+}
+
+/// What a NaN-stop message names as kept: the run's latest checkpoint, if any.
+fn last_good_checkpoint(run_dir: &Path) -> anyhow::Result<String> {
+    Ok(latest_checkpoint(run_dir)?
+        .map(|p| p.display().to_string())
+        .unwrap_or_else(|| "none (no checkpoint yet)".into()))
 }
 
 /// One update of both phase-1 losses: zero the gradients, backpropagate, clip the
