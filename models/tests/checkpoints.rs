@@ -31,21 +31,34 @@ fn copy_fixture(stem: &str, dir: &Path, name: &str) {
     }
 }
 
-fn full_policy_output(policy: &Policy) -> Tensor {
-    tch::manual_seed(7);
+/// Random inputs of the full policy, drawn once: libtorch's RNG is one per
+/// process and the tests of a binary run in parallel, so drawing them again
+/// for a second model would race with the other tests' draws.
+struct FullInputs {
+    features: Tensor,
+    mask: Tensor,
+    img: Tensor,
+    pa: Tensor,
+}
+
+fn full_inputs(c: &PolicyConfig) -> FullInputs {
     let o = (Kind::Float, Device::Cpu);
-    let c = policy.config();
-    let features = Tensor::randn([2, c.privileged.rows(), c.privileged.row_features], o);
-    let mask = Tensor::ones([2, c.privileged.rows()], o);
-    let img = Tensor::randn([2, 1, 5, c.image_dim], o);
-    let pa = Tensor::randn([2, c.action_dim], o);
+    FullInputs {
+        features: Tensor::randn([2, c.privileged.rows(), c.privileged.row_features], o),
+        mask: Tensor::ones([2, c.privileged.rows()], o),
+        img: Tensor::randn([2, 1, 5, c.image_dim], o),
+        pa: Tensor::randn([2, c.action_dim], o),
+    }
+}
+
+fn full_policy_output(policy: &Policy, x: &FullInputs) -> Tensor {
     let out = policy
         .forward(&PolicyInput {
-            prev_action: &pa,
-            image_tokens: Some(&img),
+            prev_action: &x.pa,
+            image_tokens: Some(&x.img),
             objects: Some(ObjectTokens::Privileged {
-                features: &features,
-                mask: &mask,
+                features: &x.features,
+                mask: &x.mask,
             }),
         })
         .unwrap();
@@ -63,10 +76,11 @@ fn a_saved_policy_loads_back_with_identical_outputs_and_config() {
     let back =
         Checkpoint::<Policy>::load(&path.with_extension("safetensors"), Device::Cpu).unwrap();
     assert_eq!(back.model.config(), ck.model.config());
+    let x = full_inputs(ck.model.config());
     assert_eq!(
         max_abs_diff(
-            &full_policy_output(&ck.model),
-            &full_policy_output(&back.model)
+            &full_policy_output(&ck.model, &x),
+            &full_policy_output(&back.model, &x)
         ),
         0.0
     );
