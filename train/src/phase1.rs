@@ -13,7 +13,7 @@ use crate::agent::{Agent, Encoder, FrameHistory};
 use crate::config::TrainConfig;
 use crate::env_pool::{check_sim_config, default_python, EnvPool, EpisodeStats, PoolSpec};
 use crate::ppo::{
-    clip_grad_norm, explained_variance, gae, gaussian_entropy, gaussian_log_prob, ppo_loss, Adam,
+    explained_variance, gae, gaussian_entropy, gaussian_log_prob, optimizer_step, ppo_loss, Adam,
     LossCoefs,
 };
 use crate::run::{
@@ -860,27 +860,6 @@ fn last_good_checkpoint(run_dir: &Path) -> anyhow::Result<String> {
     Ok(latest_checkpoint(run_dir)?
         .map(|p| p.display().to_string())
         .unwrap_or_else(|| "none (no checkpoint yet)".into()))
-}
-
-/// One update of both phase-1 losses: zero the gradients, backpropagate, clip the
-/// gradient norm, step Adam; returns the norm before clipping.
-fn optimizer_step(
-    params: &[Tensor],
-    adam: &mut Adam,
-    loss: &Tensor,
-    max_norm: f64,
-    lr: f64,
-) -> f64 {
-    for p in params {
-        let mut g = p.grad();
-        if g.defined() {
-            let _ = g.zero_();
-        }
-    }
-    loss.backward();
-    let norm = clip_grad_norm(params, max_norm);
-    adam.step(params, lr);
-    norm
 }
 
 /// The imitation loss of a minibatch: `(total, squared error)`. The policy part is

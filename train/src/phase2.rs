@@ -47,7 +47,7 @@ use crate::agent::{Agent, Encoder};
 use crate::config::{ConfigError, DebugConfig, EnvConfig, TrainConfig};
 use crate::env_pool::{check_sim_config, EnvPool};
 use crate::phase1::{iteration_seed, load_weights, pool_spec, speed_cap, RunOptions};
-use crate::ppo::{clip_grad_norm, Adam};
+use crate::ppo::{optimizer_step, Adam};
 use crate::run::{checkpoint_tmp, fmt_f, latest_checkpoint, publish_checkpoint, write_atomic, Csv};
 
 /// The phase-2 config (TOML, `train/configs/phase2_*.toml`).
@@ -1241,15 +1241,7 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
                     run_dir.join("checkpoints").display()
                 );
             }
-            for p in &params {
-                let mut g = p.grad();
-                if g.defined() {
-                    let _ = g.zero_();
-                }
-            }
-            loss.backward();
-            grad_sum += clip_grad_norm(&params, cfg.optim.max_grad_norm);
-            adam.step(&params, lr);
+            grad_sum += optimizer_step(&params, &mut adam, &loss, cfg.optim.max_grad_norm, lr);
             loss_sum += value;
             updates += 1;
         }
@@ -1482,5 +1474,13 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("policy.checkpoint"), "{e}");
+        let e = Phase2Config::from_toml(
+            &format!("{base}[dynamics]\ninit = \"/nonexistent/run\"\n"),
+            "t",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("dynamics.init"), "{e}");
+        let e = Phase2Config::from_toml(&format!("{base}anneal_lr = \"yes\"\n"), "t").unwrap_err();
+        assert!(e.to_string().contains("anneal_lr"), "{e}");
     }
 }

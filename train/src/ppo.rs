@@ -280,6 +280,28 @@ impl Adam {
     }
 }
 
+/// One optimizer update (phase 1's imitation and PPO losses, phase 2's module):
+/// zero the gradients, backpropagate, clip the gradient norm, step Adam; returns
+/// the norm before clipping.
+pub fn optimizer_step(
+    params: &[Tensor],
+    adam: &mut Adam,
+    loss: &Tensor,
+    max_norm: f64,
+    lr: f64,
+) -> f64 {
+    for p in params {
+        let mut g = p.grad();
+        if g.defined() {
+            let _ = g.zero_();
+        }
+    }
+    loss.backward();
+    let norm = clip_grad_norm(params, max_norm);
+    adam.step(params, lr);
+    norm
+}
+
 /// Scales the gradients so their global L2 norm is at most `max_norm` (as
 /// `torch.nn.utils.clip_grad_norm_`); returns the norm before clipping.
 pub fn clip_grad_norm(params: &[Tensor], max_norm: f64) -> f64 {
