@@ -297,7 +297,16 @@ def run_learned(
             str(path),
         ]
         _run_train(cmd, f"{variant} / {c}: train evaluate")
-        for line in path.read_text().splitlines():
+        eps.extend(read_learned_records(variant, path))
+        path.unlink()
+    return eps
+
+
+def read_learned_records(variant: str, path: Path) -> list[Episode]:
+    """The episodes of one ``train evaluate --out`` file (JSON lines)."""
+    eps: list[Episode] = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        try:
             rec = json.loads(line)
             tbg = rec.get("mean_time_between_gates_s")
             eps.append(
@@ -314,7 +323,8 @@ def run_learned(
                     source=rec["source"],
                 )
             )
-        path.unlink()
+        except (ValueError, KeyError, TypeError) as e:
+            raise EvaluationError(f"{path}:{lineno}: not an episode record ({e})") from e
     return eps
 
 

@@ -113,6 +113,118 @@ pub struct EvalSpec<'a> {
     /// The SimConfig as data (`{}`: the full task's defaults).
     pub sim: serde_json::Value,
     pub dinov2_weights: Option<&'a Path>,
+    /// Ablation: object slots given the truth or hidden ([`Ablation::none`]: as the variant flies).
+    pub ablation: Ablation,
+}
+
+/// The object slots of the policy's input: the `P_max` projectile slots and the
+/// target-gate slot (the last row).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Slots {
+    Gate,
+    Projectiles,
+}
+
+impl Slots {
+    pub fn parse(name: &str) -> anyhow::Result<Self> {
+        Ok(match name {
+            "gate" => Self::Gate,
+            "projectiles" => Self::Projectiles,
+            other => anyhow::bail!("slots {other:?}: expected gate or projectiles"),
+        })
+    }
+
+    fn contains(self, row: usize, p_max: usize) -> bool {
+        match self {
+            Self::Gate => row == p_max,
+            Self::Projectiles => row < p_max,
+        }
+    }
+}
+
+/// A diagnostic ablation of the object tokens (not a variant of the method):
+/// which part of the dynamics module's estimate limits the vision-only agent.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Ablation {
+    /// Predicted variants (vision, b3): these slots get the true tokens (the
+    /// policy's privileged MLP on the simulator's rows) and the true mask
+    /// instead of the module's estimate.
+    pub oracle: Option<Slots>,
+    /// Any variant with object tokens: these slots are masked absent.
+    pub hide: Option<Slots>,
+}
+
+impl Ablation {
+    pub fn none() -> Self {
+        Self::default()
+    }
+
+    /// The record's tag: "" without an ablation, else e.g. "oracle=gate".
+    pub fn tag(&self) -> String {
+        let name = |s: Slots| match s {
+            Slots::Gate => "gate",
+            Slots::Projectiles => "projectiles",
+        };
+        let mut parts = Vec::new();
+        if let Some(s) = self.oracle {
+            parts.push(format!("oracle={}", name(s)));
+        }
+        if let Some(s) = self.hide {
+            parts.push(format!("hide={}", name(s)));
+        }
+        parts.join(",")
+    }
+
+    fn check(&self, variant: Variant, uses_objects: bool) -> anyhow::Result<()> {
+        if self.oracle.is_some() && !variant.uses_dynamics() {
+            anyhow::bail!("an oracle ablation needs a variant with a dynamics module (vision, b3)");
+        }
+        if self.hide.is_some() && !uses_objects {
+            anyhow::bail!(
+                "a hide ablation needs a policy with object tokens (privileged, vision, b3)"
+            );
+        }
+        if self.oracle.is_some() && self.oracle == self.hide {
+            anyhow::bail!("the same slots cannot be both oracle and hidden");
+        }
+        Ok(())
+    }
+
+    /// Applies the ablation to one frame's privileged `mask` (privileged variant)
+    /// or estimate `(tokens, presence)` (predicted variants; `truth` = the true
+    /// tokens), in place.
+    fn apply(
+        &self,
+        p_max: usize,
+        d_model: usize,
+        mask: &mut [f32],
+        estimate: Option<&mut (Vec<f32>, Vec<f32>)>,
+        truth: Option<&[f32]>,
+    ) {
+        match estimate {
+            Some((tokens, presence)) => {
+                for row in 0..=p_max {
+                    if let (Some(s), Some(t)) = (self.oracle, truth) {
+                        if s.contains(row, p_max) {
+                            let r = row * d_model..(row + 1) * d_model;
+                            tokens[r.clone()].copy_from_slice(&t[r]);
+                            presence[row] = mask[row];
+                        }
+                    }
+                    if self.hide.is_some_and(|s| s.contains(row, p_max)) {
+                        presence[row] = 0.0;
+                    }
+                }
+            }
+            None => {
+                for (row, m) in mask.iter_mut().enumerate() {
+                    if self.hide.is_some_and(|s| s.contains(row, p_max)) {
+                        *m = 0.0;
+                    }
+                }
+            }
+        }
+    }
 }
 
 struct EnvState {
@@ -172,6 +284,7 @@ pub fn evaluate_observed(
     };
     let first = load_policy()?;
     let p_max = first.p_max();
+    spec.ablation.check(variant, first.uses_objects())?;
     let dynamics = if variant.uses_dynamics() {
         Some(
             LearnedDynamics::load(spec.agent, spec.dinov2_weights)
@@ -230,8 +343,9 @@ pub fn evaluate_observed(
             }
             let image = Vec::<u8>::try_from(&obs.image.get(i as i64).contiguous().view(-1))?;
             let rows = Vec::<f32>::try_from(&obs.privileged.get(i as i64).contiguous())?;
-            let mask = Vec::<f32>::try_from(&obs.mask.get(i as i64).contiguous())?;
-            let estimate = match &dynamics {
+            let true_mask = Vec::<f32>::try_from(&obs.mask.get(i as i64).contiguous())?;
+            let mut mask = true_mask.clone();
+            let mut estimate = match &dynamics {
                 Some(d) => {
                     let tokens = d.encode(&image, h, w).map_err(anyhow::Error::msg)?;
                     st.window.push((tokens, st.prev_target));
@@ -242,6 +356,24 @@ pub fn evaluate_observed(
                 }
                 None => None,
             };
+            if spec.ablation != Ablation::none() {
+                let truth = match spec.ablation.oracle {
+                    Some(_) => Some(
+                        st.policy
+                            .privileged_tokens(&rows, &true_mask)
+                            .map_err(anyhow::Error::msg)?,
+                    ),
+                    None => None,
+                };
+                let d_model = truth.as_ref().map_or(0, |t| t.len() / (p_max + 1));
+                spec.ablation.apply(
+                    p_max,
+                    d_model,
+                    &mut mask,
+                    estimate.as_mut(),
+                    truth.as_deref(),
+                );
+            }
             let target = st
                 .policy
                 .act_frame(&Frame {
@@ -268,7 +400,7 @@ pub fn evaluate_observed(
                 seed: pool.cursors()[i].episode_seed,
                 step: st.step,
                 rows: &rows,
-                mask: &mask,
+                mask: &true_mask,
                 estimate: estimate.as_ref(),
                 target,
             })?;
@@ -278,7 +410,12 @@ pub fn evaluate_observed(
         let res = pool.step_active(&active, &commands)?;
         for (i, r) in res.into_iter().enumerate() {
             if let Some((_, _, _, Some(stats))) = r {
-                records.push(EpisodeRecord::new(spec.variant, &stats));
+                let mut record = EpisodeRecord::new(spec.variant, &stats);
+                let tag = spec.ablation.tag();
+                if !tag.is_empty() {
+                    record.source = format!("{} [ablation: {tag}]", record.source);
+                }
+                records.push(record);
                 let st = &mut states[i];
                 st.policy.reset_history();
                 st.safety.reset();
@@ -297,4 +434,86 @@ pub fn evaluate_observed(
     pool.close();
     records.sort_by_key(|r| r.seed);
     Ok(records)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const P: usize = 2; // projectile slots 0, 1; the gate is slot 2
+    const D: usize = 3;
+
+    fn estimate() -> (Vec<f32>, Vec<f32>) {
+        (
+            (0..(P + 1) * D).map(|v| v as f32).collect(),
+            vec![0.9, 0.2, 0.8],
+        )
+    }
+
+    #[test]
+    fn oracle_gate_replaces_only_the_gate_slot() {
+        let a = Ablation {
+            oracle: Some(Slots::Gate),
+            hide: None,
+        };
+        let truth: Vec<f32> = (0..(P + 1) * D).map(|v| -(v as f32)).collect();
+        let mut mask = vec![1.0, 0.0, 1.0];
+        let mut est = estimate();
+        a.apply(P, D, &mut mask, Some(&mut est), Some(&truth));
+        assert_eq!(&est.0[..P * D], &estimate().0[..P * D]);
+        assert_eq!(&est.0[P * D..], &truth[P * D..]);
+        assert_eq!(est.1, vec![0.9, 0.2, 1.0]);
+        assert_eq!(mask, vec![1.0, 0.0, 1.0], "the truth mask is not changed");
+    }
+
+    #[test]
+    fn oracle_projectiles_takes_their_tokens_and_mask() {
+        let a = Ablation {
+            oracle: Some(Slots::Projectiles),
+            hide: Some(Slots::Gate),
+        };
+        let truth: Vec<f32> = vec![7.0; (P + 1) * D];
+        let mut mask = vec![0.0, 1.0, 1.0];
+        let mut est = estimate();
+        a.apply(P, D, &mut mask, Some(&mut est), Some(&truth));
+        assert_eq!(&est.0[..P * D], &truth[..P * D]);
+        assert_eq!(&est.0[P * D..], &estimate().0[P * D..]);
+        assert_eq!(est.1, vec![0.0, 1.0, 0.0], "projectiles true, gate hidden");
+        assert_eq!(a.tag(), "oracle=projectiles,hide=gate");
+    }
+
+    #[test]
+    fn hide_on_the_privileged_mask() {
+        let a = Ablation {
+            oracle: None,
+            hide: Some(Slots::Projectiles),
+        };
+        let mut mask = vec![1.0, 1.0, 1.0];
+        a.apply(P, D, &mut mask, None, None);
+        assert_eq!(mask, vec![0.0, 0.0, 1.0]);
+        assert_eq!(Ablation::none().tag(), "");
+    }
+
+    #[test]
+    fn ablations_that_do_not_fit_the_variant_are_refused() {
+        let oracle = Ablation {
+            oracle: Some(Slots::Gate),
+            hide: None,
+        };
+        let err = oracle.check(Variant::Privileged, true).unwrap_err();
+        assert!(err.to_string().contains("dynamics module"), "{err}");
+        assert!(oracle.check(Variant::Vision, true).is_ok());
+        let hide = Ablation {
+            oracle: None,
+            hide: Some(Slots::Gate),
+        };
+        assert!(hide.check(Variant::Images, false).is_err());
+        let both = Ablation {
+            oracle: Some(Slots::Gate),
+            hide: Some(Slots::Gate),
+        };
+        assert!(both.check(Variant::Vision, true).is_err());
+        assert!(Slots::parse("gates").is_err());
+        assert_eq!(Slots::parse("projectiles").unwrap(), Slots::Projectiles);
+    }
 }

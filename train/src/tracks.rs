@@ -197,6 +197,7 @@ pub fn tracks(spec: &TracksSpec<'_>, out_dir: &Path) -> anyhow::Result<TracksSum
         num_envs: 1,
         sim: spec.sim.clone(),
         dinov2_weights: spec.dinov2_weights,
+        ablation: crate::evaluate::Ablation::none(),
     };
 
     // ---- probe data: the agent's own flights, true tokens -> true positions

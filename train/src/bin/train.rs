@@ -98,6 +98,14 @@ enum Cmd {
         /// DINOv2 weights, for agents trained on DINOv2 features.
         #[arg(long)]
         dinov2_weights: Option<PathBuf>,
+        /// Diagnostic ablation (vision, b3): give these object slots (gate or
+        /// projectiles) the true tokens instead of the module's estimate.
+        #[arg(long)]
+        oracle: Option<String>,
+        /// Diagnostic ablation (privileged, vision, b3): mask these object slots
+        /// (gate or projectiles) absent.
+        #[arg(long)]
+        hide: Option<String>,
         /// The JSON-lines file to write.
         #[arg(long)]
         out: PathBuf,
@@ -278,9 +286,20 @@ fn main() -> anyhow::Result<()> {
             num_envs,
             sim,
             dinov2_weights,
+            oracle,
+            hide,
             out,
         } => {
             let sim = parse_sim(&sim)?;
+            let slots = |s: Option<String>| {
+                s.as_deref()
+                    .map(visdyn_train::evaluate::Slots::parse)
+                    .transpose()
+            };
+            let ablation = visdyn_train::evaluate::Ablation {
+                oracle: slots(oracle)?,
+                hide: slots(hide)?,
+            };
             tch::set_num_threads(1);
             let records = visdyn_train::evaluate::evaluate(&visdyn_train::evaluate::EvalSpec {
                 agent: &agent,
@@ -291,6 +310,7 @@ fn main() -> anyhow::Result<()> {
                 num_envs,
                 sim,
                 dinov2_weights: dinov2_weights.as_deref(),
+                ablation,
             })?;
             let mut text = String::new();
             for r in &records {
