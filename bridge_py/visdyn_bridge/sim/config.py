@@ -161,6 +161,15 @@ class ControlConfig(_Config):
     yaw_mode: str = "face_gate"
     #: Slew-rate limit of the yaw set-point, rad/s.
     yaw_rate_max_rps: float = 2.5
+    #: Frame of the action and of the privileged rows. "world": ENU (x east,
+    #: y north). "heading": the drone's yaw frame (x forward along the body's
+    #: heading, y left, z up: FLU without roll and pitch): the action is
+    #: rotated by the drone's measured yaw into ENU before the velocity loop,
+    #: and the rows' relative positions and velocities are rotated by minus
+    #: the yaw, the gate yaw taken relative to it. Only the heading frame is
+    #: observable from the body-fixed camera (docs/training.md, "Why the
+    #: vision-only agent fails").
+    command_frame: str = "world"
 
     def _check(self, path: str) -> None:
         _in_range(f"{path}.speed_cap_mps", self.speed_cap_mps, 0.1, 8.3)
@@ -168,6 +177,7 @@ class ControlConfig(_Config):
             _positive_int(f"{path}.attitude_hz", self.attitude_hz)
         _choice(f"{path}.yaw_mode", self.yaw_mode, ("face_gate", "fixed"))
         _positive(f"{path}.yaw_rate_max_rps", self.yaw_rate_max_rps)
+        _choice(f"{path}.command_frame", self.command_frame, ("world", "heading"))
 
 
 @dataclass(frozen=True)

@@ -74,6 +74,10 @@ class Expert:
         n = _norm(v)
         if n > self.cap:
             v = (v[0] * self.cap / n, v[1] * self.cap / n, v[2] * self.cap / n)
+        if self.config.control.command_frame == "heading":
+            # the world's action frame: ENU -> the drone's yaw frame
+            cy, sy = math.cos(truth.drone_yaw), math.sin(truth.drone_yaw)
+            v = (cy * v[0] + sy * v[1], -sy * v[0] + cy * v[1], v[2])
         return np.array(v, dtype=np.float32)
 
     # ------------------------------------------------------------------

@@ -265,7 +265,9 @@ class World:
 
     def step(self, action) -> StepResult:
         """Fly one control period with the velocity target ``action``
-        (vx, vy, vz) m/s, world frame; clamped (see control.clamp_velocity)."""
+        (vx, vy, vz) m/s, in ``control.command_frame`` (world ENU by default;
+        "heading": rotated by the drone's yaw into ENU here); clamped (see
+        control.clamp_velocity) in that frame."""
         if not self._episode_active:
             raise RuntimeError("World.step: no episode running; call reset(seed) first")
         cfg = self.config
@@ -287,7 +289,11 @@ class World:
 
         # ---- physics sub-steps
         prev_pos = self.pos
-        target_vel = (vx, vy, vz)
+        if cfg.control.command_frame == "heading":
+            cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+            target_vel = (cy * vx - sy * vy, sy * vx + cy * vy, vz)
+        else:
+            target_vel = (vx, vy, vz)
         drag = cfg.drone.drag
         gnd = cfg.drone.ground_effect
         att_dt = self.attitude_every * self.physics_dt_s
@@ -551,36 +557,36 @@ class World:
         pos, vel = self.pos, self.vel
         px, py, pz = pos
         vx, vy, vz = vel
+        heading = self.config.control.command_frame == "heading"
+        if heading:  # rows in the yaw frame: rotate ENU vectors by -yaw
+            cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+
+            def rot(x: float, y: float) -> tuple[float, float]:
+                return (cy * x + sy * y, -sy * x + cy * y)
+
         P = self.p_max
         row = [0.0] * ((P + 1) * TOKEN_WIDTH)
         mask = [0.0] * (P + 1)
         for i, pr in enumerate(self._projectiles_by_distance()[:P]):
             rx, ry, rz = pr.pos[0] - px, pr.pos[1] - py, pr.pos[2] - pz
+            wx, wy = pr.vel[0] - vx, pr.vel[1] - vy
+            dist = math.sqrt(rx * rx + ry * ry + rz * rz)
+            if heading:
+                rx, ry = rot(rx, ry)
+                wx, wy = rot(wx, wy)
             o = i * TOKEN_WIDTH
-            row[o : o + 7] = (
-                rx,
-                ry,
-                rz,
-                pr.vel[0] - vx,
-                pr.vel[1] - vy,
-                pr.vel[2] - vz,
-                math.sqrt(rx * rx + ry * ry + rz * rz),
-            )
+            row[o : o + 7] = (rx, ry, rz, wx, wy, pr.vel[2] - vz, dist)
             mask[i] = 1.0
         g = self.gates[min(self.target, len(self.gates) - 1)]
         gx, gy, gz = g.centre[0] - px, g.centre[1] - py, g.centre[2] - pz
+        dist = math.sqrt(gx * gx + gy * gy + gz * gz)
+        ux, uy, gyaw = -vx, -vy, g.yaw
+        if heading:
+            gx, gy = rot(gx, gy)
+            ux, uy = rot(ux, uy)
+            gyaw = g.yaw - self.yaw
         o = P * TOKEN_WIDTH
-        row[o : o + 9] = (
-            gx,
-            gy,
-            gz,
-            -vx,
-            -vy,
-            -vz,
-            math.sqrt(gx * gx + gy * gy + gz * gz),
-            math.cos(g.yaw),
-            math.sin(g.yaw),
-        )
+        row[o : o + 9] = (gx, gy, gz, ux, uy, -vz, dist, math.cos(gyaw), math.sin(gyaw))
         mask[P] = 1.0
         return Observation(
             image=self._render(),
