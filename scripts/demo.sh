@@ -44,6 +44,12 @@ else
   policy_args=(policy:=scripted_expert)
   what="the scripted expert (no shipped vision-only weights)"
 fi
+# the frame the graph flies /cmd_vel in: the learned policy's own
+frame=world
+for a in "${policy_args[@]}"; do
+  case $a in checkpoint:=*) frame=$(python scripts/policy_frame.py "${a#checkpoint:=}") ;; esac
+done
+policy_args+=(command_frame:="$frame")
 echo "==> demo: visdyn_sim.launch.yaml, PyBullet, lockstep, seed $seed, $episodes episode(s)"
 echo "    policy: $what"
 ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-42} scripts/isolated.sh python -m visdyn_bridge.launch \

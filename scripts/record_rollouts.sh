@@ -9,6 +9,8 @@
 #       gates:=1 projectiles:=false time_limit_s:=8.0
 #
 # CHECKPOINT: a phase-1 checkpoint folder or run folder (its latest checkpoint).
+# The graph flies /cmd_vel in the policy's frame (policy.json "frame": world,
+# or heading; command_frame:=...).
 # Bags: OUT_DIR/<condition>_seed<SEED>/ with EPISODES episodes, seeds SEED...
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -26,6 +28,7 @@ scripts/setup.sh >/dev/null
 source scripts/env.sh
 cargo build --workspace --bins --locked --quiet
 mkdir -p "$out"
+frame=$(python scripts/policy_frame.py "$ck")
 IFS=, read -r -a conds <<<"$conditions"
 for c in "${conds[@]}"; do
   bag="$out/${c}_seed${seed}"
@@ -33,7 +36,7 @@ for c in "${conds[@]}"; do
   echo "==> $bag: $episodes episodes of $ck under $c"
   ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-43} scripts/isolated.sh python -m visdyn_bridge.launch \
     ros_ws/src/visdyn_bringup/launch/visdyn_sim.launch.yaml \
-    policy:=learned checkpoint:="$ck" objects:=privileged \
+    policy:=learned checkpoint:="$ck" objects:=privileged command_frame:="$frame" \
     seed:="$seed" episodes:="$episodes" condition:="$c" record:=true bag:="$bag" \
     scoreboard_path:="$bag.scoreboard.json" "${extra[@]}" | grep -E "^success|^\[launch\] done"
 done

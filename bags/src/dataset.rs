@@ -51,6 +51,9 @@ pub struct DatasetOptions {
     /// Also yield windows from an episode's first N-1 frames, the missing
     /// older frames zero (images, actions); `frames_valid` says how many are real.
     pub pad_start: bool,
+    /// The frame of `privileged` (the policy's action frame; the messages are
+    /// world-frame, [`privileged::privileged_rows_in`] rotates them).
+    pub frame: privileged::RowFrame,
 }
 
 impl Default for DatasetOptions {
@@ -59,6 +62,7 @@ impl Default for DatasetOptions {
             window_len: 4,
             max_projectiles: 3,
             pad_start: false,
+            frame: privileged::RowFrame::World,
         }
     }
 }
@@ -78,7 +82,7 @@ pub struct Window {
     /// The action taken for the newest frame (the label), when recorded.
     pub action_taken: Option<[f32; 3]>,
     /// `(P_max + 1) * 9`: the newest frame's privileged rows
-    /// (projectiles nearest first, then the gate; docs/models.md).
+    /// (projectiles nearest first, then the gate; docs/models.md), in `DatasetOptions::frame`.
     pub privileged: Vec<f32>,
     /// `P_max + 1`: 1 for a present row.
     pub mask: Vec<f32>,
@@ -281,10 +285,9 @@ impl WindowBuilder {
         }
         self.stats.frames += 1;
         let frame_secs = stamp as f64 * 1e-9;
-        let truth = self
-            .truth
-            .for_frame(frame_secs)
-            .map(|(p, g)| privileged::privileged_rows(p, g, self.options.max_projectiles));
+        let truth = self.truth.for_frame(frame_secs).map(|(p, g)| {
+            privileged::privileged_rows_in(p, g, self.options.max_projectiles, self.options.frame)
+        });
         self.pending = Some(Pending {
             stamp_nanos: stamp,
             image: img.data,

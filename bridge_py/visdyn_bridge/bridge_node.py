@@ -74,6 +74,10 @@ DEFAULTS: dict[str, Any] = {
     "max_projectiles": 3,
     "projectiles": True,  # false: no throws (the reduced task)
     "time_limit_s": 20.0,
+    #: The frame /cmd_vel is flown in: "world" (ENU) or "heading" (the drone's
+    #: yaw frame, the sim's control.command_frame); the policy node checks its
+    #: policy against the same launch argument.
+    "command_frame": "world",
     "fake_world": False,
     "scoreboard_path": "",
     "latency_path": "",
@@ -460,11 +464,18 @@ def make_world(params: dict[str, Any]) -> WorldLike:
             height=params["camera_height"],
             p_max=params["max_projectiles"],
         )
-    from visdyn_bridge.sim.config import CameraConfig, CourseConfig, ProjectileConfig, SimConfig
+    from visdyn_bridge.sim.config import (
+        CameraConfig,
+        ControlConfig,
+        CourseConfig,
+        ProjectileConfig,
+        SimConfig,
+    )
     from visdyn_bridge.sim.world import World
 
     cfg = SimConfig(
         time_limit_s=params["time_limit_s"],
+        control=ControlConfig(command_frame=params["command_frame"]),
         camera=CameraConfig(width=params["camera_width"], height=params["camera_height"]),
         course=CourseConfig(num_gates=params["gates"]),
         projectiles=ProjectileConfig(
@@ -485,6 +496,11 @@ def main(argv: list[str] | None = None) -> int:
         if params["transport"] not in ("cyclonedds", "rclpy"):
             raise RosArgsError(
                 f"parameter transport: expected cyclonedds or rclpy, got {params['transport']!r}"
+            )
+        if params["command_frame"] not in ("world", "heading"):
+            raise RosArgsError(
+                "parameter command_frame: expected world or heading,"
+                f" got {params['command_frame']!r}"
             )
         if params["mode"] not in ("lockstep", "realtime"):
             raise RosArgsError(

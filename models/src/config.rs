@@ -278,11 +278,50 @@ impl PolicyVariant {
     }
 }
 
+/// The frame of the policy's action and of its privileged rows (the
+/// simulator's `control.command_frame`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CommandFrame {
+    /// World ENU (x east, y north, z up).
+    #[default]
+    World,
+    /// The drone's yaw frame: x forward along the heading, y left, z up (FLU
+    /// without roll and pitch); what the body-fixed camera observes.
+    Heading,
+}
+
+impl CommandFrame {
+    /// The name in configs (`world`, `heading`), also the `frame_id` the policy
+    /// node stamps its velocity target with.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::World => "world",
+            Self::Heading => "heading",
+        }
+    }
+
+    pub fn parse(name: &str) -> Result<Self, ConfigError> {
+        match name {
+            "world" => Ok(Self::World),
+            "heading" => Ok(Self::Heading),
+            other => Err(ConfigError::new(
+                "command_frame",
+                format!("expected world or heading, got {other:?}"),
+            )),
+        }
+    }
+}
+
 /// The transformer policy.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
     pub variant: PolicyVariant,
+    /// The frame of the action (vx, vy, vz) and of the privileged rows; checkpoints
+    /// without it are world-frame ones.
+    #[serde(default)]
+    pub frame: CommandFrame,
     /// Images in the input of variant B2 (the others use one or none).
     pub history_frames: i64,
     /// Width of the incoming image tokens (the vision encoder's dim).
@@ -292,7 +331,7 @@ pub struct PolicyConfig {
     pub num_heads: i64,
     /// MLP hidden width = mlp_ratio * d_model.
     pub mlp_ratio: i64,
-    /// Action width: (vx, vy, vz), m/s, world ENU.
+    /// Action width: (vx, vy, vz), m/s, in `frame`.
     pub action_dim: i64,
     /// Initial log standard deviation of the Gaussian (state-independent parameter).
     pub log_std_init: f64,
@@ -304,6 +343,7 @@ impl Default for PolicyConfig {
     fn default() -> Self {
         Self {
             variant: PolicyVariant::Full,
+            frame: CommandFrame::World,
             history_frames: 4,
             image_dim: 64,
             d_model: 64,

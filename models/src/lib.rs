@@ -24,8 +24,8 @@ pub mod privileged;
 
 pub use checkpoint::{Checkpoint, Model};
 pub use config::{
-    Dinov2Config, DynamicsConfig, Ordering, PatchEncoderConfig, PolicyConfig, PolicyVariant,
-    PrivilegedConfig,
+    CommandFrame, Dinov2Config, DynamicsConfig, Ordering, PatchEncoderConfig, PolicyConfig,
+    PolicyVariant, PrivilegedConfig,
 };
 pub use dinov2::Dinov2;
 pub use dynamics::{Dynamics, DynamicsOutput};

@@ -12,6 +12,12 @@
 //!
 //! One function for everything that builds these rows from messages: the
 //! dynamics node's pass-through, the bag dataset reader, the replay evaluation.
+//!
+//! The messages carry world-frame (ENU) vectors; [`privileged_rows_in`] with
+//! [`RowFrame::Heading`] gives the rows of a heading-frame policy (the
+//! simulator's `control.command_frame = "heading"`): positions and velocities
+//! rotated by minus the drone's yaw, which the gate message fixes (the gate's
+//! yaw minus `relative_yaw`), and the gate yaw taken relative to the heading.
 
 use crate::{geometry_msgs, visdyn_msgs};
 
@@ -42,6 +48,42 @@ fn row(
 /// Yaw (rad) of a quaternion, about +z.
 pub fn yaw_of(q: &geometry_msgs::Quaternion) -> f64 {
     (2.0 * (q.w * q.z + q.x * q.y)).atan2(1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+}
+
+/// The frame of the rows: the policy's action frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum RowFrame {
+    /// World ENU, as the messages carry them.
+    #[default]
+    World,
+    /// The drone's yaw frame (x along the heading, y left, z up).
+    Heading,
+}
+
+/// [`privileged_rows`] in `frame`.
+pub fn privileged_rows_in(
+    projectiles: &visdyn_msgs::ProjectileArray,
+    gate: &visdyn_msgs::Gate,
+    max_projectiles: usize,
+    frame: RowFrame,
+) -> PrivilegedRows {
+    let mut out = privileged_rows(projectiles, gate, max_projectiles);
+    if frame == RowFrame::Heading {
+        let yaw = yaw_of(&gate.pose.orientation) - gate.relative_yaw;
+        let (s, c) = yaw.sin_cos();
+        for r in out.rows.chunks_exact_mut(ROW_FEATURES) {
+            for (a, b) in [(0, 1), (3, 4)] {
+                let (x, y) = (f64::from(r[a]), f64::from(r[b]));
+                r[a] = (c * x + s * y) as f32;
+                r[b] = (-s * x + c * y) as f32;
+            }
+        }
+        let n = out.rows.len();
+        let g = &mut out.rows[n - ROW_FEATURES..];
+        g[7] = gate.relative_yaw.cos() as f32;
+        g[8] = gate.relative_yaw.sin() as f32;
+    }
+    out
 }
 
 /// The rows of one step's truth, with `max_projectiles` (P_max) projectile
@@ -79,4 +121,69 @@ pub fn privileged_rows(
     ));
     mask.push(1.0);
     PrivilegedRows { rows, mask }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::f64::consts::FRAC_PI_2;
+
+    fn v(x: f64, y: f64, z: f64) -> geometry_msgs::Vector3 {
+        geometry_msgs::Vector3 { x, y, z }
+    }
+
+    /// The drone at yaw +90 deg (facing world +y); the gate 3 m north of it,
+    /// facing north-east (yaw 45 deg); one projectile 1 m east coming from the east.
+    fn scene() -> (visdyn_msgs::ProjectileArray, visdyn_msgs::Gate) {
+        let gate_yaw = FRAC_PI_2 / 2.0;
+        let gate = visdyn_msgs::Gate {
+            pose: geometry_msgs::Pose {
+                orientation: geometry_msgs::Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: (gate_yaw / 2.0).sin(),
+                    w: (gate_yaw / 2.0).cos(),
+                },
+                ..Default::default()
+            },
+            relative_position: v(0.0, 3.0, 0.5),
+            relative_velocity: v(0.0, -2.0, 0.0),
+            relative_yaw: gate_yaw - FRAC_PI_2,
+            distance: 3.04,
+            ..Default::default()
+        };
+        let p = visdyn_msgs::Projectile {
+            relative_position: v(1.0, 0.0, 0.0),
+            relative_velocity: v(-4.0, 0.0, 1.0),
+            distance: 1.0,
+            ..Default::default()
+        };
+        let arr = visdyn_msgs::ProjectileArray {
+            max_projectiles: 2,
+            projectiles: vec![p],
+            ..Default::default()
+        };
+        (arr, gate)
+    }
+
+    #[test]
+    fn heading_rows_are_the_world_rows_seen_from_the_drone() {
+        let (arr, gate) = scene();
+        let world = privileged_rows_in(&arr, &gate, 2, RowFrame::World);
+        assert_eq!(world, privileged_rows(&arr, &gate, 2));
+        let h = privileged_rows_in(&arr, &gate, 2, RowFrame::Heading);
+        assert_eq!(h.mask, vec![1.0, 0.0, 1.0]);
+        let row = |r: &PrivilegedRows, i: usize| r.rows[i * 9..(i + 1) * 9].to_vec();
+        let close = |a: Vec<f32>, b: [f32; 9]| {
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() < 1e-6, "{a:?} vs {b:?}");
+            }
+        };
+        // the gate straight ahead, the drone flying forward, the gate turned 45 deg right
+        let s = std::f32::consts::FRAC_1_SQRT_2;
+        close(row(&h, 2), [3.0, 0.0, 0.5, -2.0, 0.0, 0.0, 3.04, s, -s]);
+        // the projectile on the right (east = -y for a drone facing north), coming at it
+        close(row(&h, 0), [0.0, -1.0, 0.0, 0.0, 4.0, 1.0, 1.0, 0.0, 0.0]);
+        close(row(&h, 1), [0.0; 9]);
+    }
 }

@@ -10,7 +10,7 @@
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use visdyn_models::{Dinov2Config, PatchEncoderConfig, PolicyConfig, PolicyVariant};
+use visdyn_models::{CommandFrame, Dinov2Config, PatchEncoderConfig, PolicyConfig, PolicyVariant};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -341,7 +341,20 @@ impl TrainConfig {
             None => self.patch_config().dim,
         };
         p.privileged.p_max = self.p_max() as i64;
+        p.frame = self.command_frame();
         p
+    }
+
+    /// The sim config's `control.command_frame` (default world; the workers
+    /// refuse any other name before a run starts).
+    pub fn command_frame(&self) -> CommandFrame {
+        match self
+            .sim_get(&["control", "command_frame"])
+            .and_then(|v| v.as_str())
+        {
+            Some("heading") => CommandFrame::Heading,
+            _ => CommandFrame::World,
+        }
     }
 
     pub fn patch_config(&self) -> PatchEncoderConfig {

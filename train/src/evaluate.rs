@@ -227,6 +227,34 @@ impl Ablation {
     }
 }
 
+/// `sim` (a SimConfig as data) with `control.command_frame` = the policy's
+/// frame, so that its actions and rows mean what they meant in training; a
+/// `sim` that names another frame is refused.
+pub fn sim_in_frame(
+    sim: &serde_json::Value,
+    frame: visdyn_models::CommandFrame,
+) -> anyhow::Result<serde_json::Value> {
+    let mut out = sim.clone();
+    let root = out
+        .as_object_mut()
+        .ok_or_else(|| anyhow::anyhow!("the sim config must be a JSON object, got {sim}"))?;
+    let control = root
+        .entry("control")
+        .or_insert_with(|| serde_json::json!({}))
+        .as_object_mut()
+        .ok_or_else(|| anyhow::anyhow!("sim.control must be an object"))?;
+    match control.get("command_frame").and_then(|v| v.as_str()) {
+        Some(f) if f != frame.name() => anyhow::bail!(
+            "sim.control.command_frame = {f:?}, but the policy acts in the {} frame",
+            frame.name()
+        ),
+        _ => {
+            control.insert("command_frame".into(), frame.name().into());
+        }
+    }
+    Ok(out)
+}
+
 struct EnvState {
     policy: LearnedPolicy,
     safety: CmdVelSafety,
@@ -285,6 +313,7 @@ pub fn evaluate_observed(
     let first = load_policy()?;
     let p_max = first.p_max();
     spec.ablation.check(variant, first.uses_objects())?;
+    let sim = sim_in_frame(&spec.sim, first.frame())?;
     let dynamics = if variant.uses_dynamics() {
         Some(
             LearnedDynamics::load(spec.agent, spec.dinov2_weights)
@@ -296,7 +325,7 @@ pub fn evaluate_observed(
     let n = spec.num_envs.max(1).min(spec.episodes.max(1) as usize);
     let mut pool = EnvPool::new(PoolSpec {
         num_envs: n,
-        sim_config: spec.sim.clone(),
+        sim_config: sim,
         height: 64,
         width: 64,
         p_max,
@@ -492,6 +521,21 @@ mod tests {
         a.apply(P, D, &mut mask, None, None);
         assert_eq!(mask, vec![0.0, 0.0, 1.0]);
         assert_eq!(Ablation::none().tag(), "");
+    }
+
+    #[test]
+    fn the_sim_flies_in_the_policys_frame() {
+        use visdyn_models::CommandFrame;
+        let s = sim_in_frame(&serde_json::json!({}), CommandFrame::Heading).unwrap();
+        assert_eq!(s["control"]["command_frame"], "heading");
+        let given = serde_json::json!({"control": {"yaw_mode": "face_gate"}, "seed": 1});
+        let s = sim_in_frame(&given, CommandFrame::World).unwrap();
+        assert_eq!(s["control"]["command_frame"], "world");
+        assert_eq!(s["control"]["yaw_mode"], "face_gate");
+        let clash = serde_json::json!({"control": {"command_frame": "world"}});
+        let e = sim_in_frame(&clash, CommandFrame::Heading).unwrap_err();
+        assert!(e.to_string().contains("command_frame"), "{e}");
+        assert!(sim_in_frame(&serde_json::json!([1]), CommandFrame::World).is_err());
     }
 
     #[test]

@@ -732,6 +732,11 @@ fn offline_windows(
             window_len: n,
             max_projectiles: p_max,
             pad_start: true,
+            // the labels in the frozen policy's frame
+            frame: match model.agent.policy.model.config().frame {
+                visdyn_models::CommandFrame::World => visdyn_msgs::privileged::RowFrame::World,
+                visdyn_models::CommandFrame::Heading => visdyn_msgs::privileged::RowFrame::Heading,
+            },
         },
     );
     let mut rng = SplitMix64(cfg.run.seed ^ 0x0FF1_1E5E);
@@ -1438,6 +1443,7 @@ mod tests {
         for name in [
             "phase2_vision.toml",
             "phase2_vision_ft.toml",
+            "phase2_vision_heading.toml",
             "phase2_b3.toml",
             "phase2_reduced.toml",
         ] {

@@ -2,6 +2,7 @@
 
 mod common;
 
+use visdyn_models::CommandFrame;
 use visdyn_train::phase1::check_config;
 use visdyn_train::TrainConfig;
 
@@ -39,6 +40,19 @@ fn every_committed_config_is_valid() {
         }
     }
     assert!(n >= 6, "{n} configs");
+}
+
+#[test]
+fn the_policy_acts_in_the_sim_configs_command_frame() {
+    let heading = TrainConfig::load(
+        &common::repo_root().join("train/configs/phase1_privileged_heading.toml"),
+    )
+    .unwrap();
+    assert_eq!(heading.policy_config().frame, CommandFrame::Heading);
+    let world =
+        TrainConfig::load(&common::repo_root().join("train/configs/phase1_privileged.toml"))
+            .unwrap();
+    assert_eq!(world.policy_config().frame, CommandFrame::World);
 }
 
 #[test]

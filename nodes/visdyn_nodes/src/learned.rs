@@ -30,10 +30,10 @@ use std::path::{Path, PathBuf};
 use tch::{nn, Device, Kind, Tensor};
 use visdyn_models::checkpoint::paths;
 use visdyn_models::{
-    images_from_rgb8, Checkpoint, Dinov2, Dinov2Config, Dynamics, ObjectTokens, PatchEncoder,
-    Policy as PolicyModel, PolicyInput as ModelInput, PolicyVariant,
+    images_from_rgb8, Checkpoint, CommandFrame, Dinov2, Dinov2Config, Dynamics, ObjectTokens,
+    PatchEncoder, Policy as PolicyModel, PolicyInput as ModelInput, PolicyVariant,
 };
-use visdyn_msgs::privileged::privileged_rows;
+use visdyn_msgs::privileged::{privileged_rows_in, RowFrame};
 
 use crate::dynamics::{DynamicsError, DynamicsInput, DynamicsModel, Estimate};
 use crate::policy::{Policy, PolicyError, PolicyInput};
@@ -237,6 +237,20 @@ impl LearnedPolicy {
         self.source
     }
 
+    /// The frame of its action and of its privileged rows (the policy
+    /// checkpoint's `frame`; world for checkpoints older than it).
+    pub fn frame(&self) -> CommandFrame {
+        self.policy.model.config().frame
+    }
+
+    /// The rows' frame for [`privileged_rows_in`].
+    pub fn row_frame(&self) -> RowFrame {
+        match self.frame() {
+            CommandFrame::World => RowFrame::World,
+            CommandFrame::Heading => RowFrame::Heading,
+        }
+    }
+
     /// Whether the variant takes object tokens at all (B1, B2 do not).
     pub fn uses_objects(&self) -> bool {
         self.policy.model.config().uses_objects()
@@ -364,6 +378,10 @@ impl Policy for LearnedPolicy {
         self.name
     }
 
+    fn frame(&self) -> &'static str {
+        LearnedPolicy::frame(self).name()
+    }
+
     fn needs_truth(&self) -> bool {
         self.uses_objects() && self.source == ObjectSource::Privileged
     }
@@ -390,7 +408,9 @@ impl Policy for LearnedPolicy {
             )));
         }
         let rows = match (self.needs_truth(), input.projectiles, input.gate) {
-            (true, Some(p), Some(g)) => Some(privileged_rows(p, g, self.p_max)),
+            (true, Some(p), Some(g)) => {
+                Some(privileged_rows_in(p, g, self.p_max, self.row_frame()))
+            }
             (true, _, _) => {
                 return Err(PolicyError::MissingInput {
                     policy: name,

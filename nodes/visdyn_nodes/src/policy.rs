@@ -64,8 +64,13 @@ pub enum PolicyError {
 pub trait Policy {
     /// A short name for logs and results.
     fn name(&self) -> &'static str;
-    /// The velocity target (world frame, m/s).
+    /// The velocity target (m/s, in [`Policy::frame`]).
     fn act(&mut self, input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError>;
+    /// The frame of the velocity target (its `frame_id`): `world` (ENU) or
+    /// `heading` (the drone's yaw frame, the sim's `control.command_frame`).
+    fn frame(&self) -> &'static str {
+        "world"
+    }
     /// Whether a frame waits for its privileged truth (same stamp) before acting.
     fn needs_truth(&self) -> bool {
         true
@@ -81,6 +86,10 @@ pub trait Policy {
 impl Policy for Box<dyn Policy> {
     fn name(&self) -> &'static str {
         self.as_ref().name()
+    }
+
+    fn frame(&self) -> &'static str {
+        self.as_ref().frame()
     }
 
     fn act(&mut self, input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError> {
@@ -360,7 +369,7 @@ impl<P: Policy> PolicyNode<P> {
         Some(Ok(geometry_msgs::TwistStamped {
             header: std_msgs::Header {
                 stamp: img.header.stamp.clone(),
-                frame_id: "world".into(),
+                frame_id: self.policy.frame().into(),
             },
             twist: geometry_msgs::Twist {
                 linear: geometry_msgs::Vector3 {

@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 
 use tch::Device;
 use visdyn_models::{
-    Checkpoint, Dynamics, DynamicsConfig, PatchEncoder, PatchEncoderConfig, Policy, PolicyConfig,
-    PolicyVariant,
+    Checkpoint, CommandFrame, Dynamics, DynamicsConfig, PatchEncoder, PatchEncoderConfig, Policy,
+    PolicyConfig, PolicyVariant,
 };
 use visdyn_msgs::{
     builtin_interfaces::Time, geometry_msgs, msg, sensor_msgs, std_msgs, RosMessage,
@@ -25,8 +25,15 @@ fn folder(name: &str) -> PathBuf {
 }
 
 fn write_agent(dir: &Path, variant: PolicyVariant, with_dynamics: bool) {
+    write_agent_in(dir, variant, with_dynamics, CommandFrame::World)
+}
+
+fn write_agent_in(dir: &Path, variant: PolicyVariant, with_dynamics: bool, frame: CommandFrame) {
     tch::manual_seed(7);
-    let pc = PolicyConfig::for_variant(variant);
+    let pc = PolicyConfig {
+        frame,
+        ..PolicyConfig::for_variant(variant)
+    };
     Checkpoint::<Policy>::new(&pc, Device::Cpu)
         .unwrap()
         .save(&dir.join("policy"))
@@ -156,6 +163,53 @@ fn the_privileged_policy_acts_within_the_cap_and_the_same_through_messages_and_a
         again.map(f64::from),
         "the node runs exactly the array path"
     );
+}
+
+#[test]
+fn a_heading_frame_policy_takes_heading_rows_from_the_messages_and_says_its_frame() {
+    let dir = folder("heading");
+    write_agent_in(&dir, PolicyVariant::Full, false, CommandFrame::Heading);
+    let a = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0).unwrap();
+    assert_eq!(a.frame(), CommandFrame::Heading);
+    let (arr, mut gate) = truth(1);
+    gate.relative_yaw = 0.7; // a drone yaw other than the gate's
+    let rows = visdyn_msgs::privileged::privileged_rows_in(
+        &arr,
+        &gate,
+        3,
+        visdyn_msgs::privileged::RowFrame::Heading,
+    );
+    assert_ne!(
+        rows,
+        visdyn_msgs::privileged::privileged_rows(&arr, &gate, 3)
+    );
+    let mut b = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0).unwrap();
+    let direct = b
+        .act_frame(&Frame {
+            image: &image(1, 64).data,
+            height: 64,
+            width: 64,
+            privileged: Some((&rows.rows, &rows.mask)),
+            predicted: None,
+            prev_action: [0.0; 3],
+        })
+        .unwrap();
+    let mut node = PolicyNode::new(a, 0.5);
+    node.on_projectiles(arr);
+    node.on_gate(gate);
+    node.on_image(image(1, 64), 0.0);
+    let t = node.poll(0.0).unwrap().unwrap();
+    assert_eq!(t.header.frame_id, "heading");
+    assert_eq!(
+        [t.twist.linear.x, t.twist.linear.y, t.twist.linear.z],
+        direct.map(f64::from),
+        "the node rotates the message rows into the heading frame"
+    );
+    // a world-frame agent still says world
+    let w = folder("heading-world");
+    write_agent(&w, PolicyVariant::Full, false);
+    let a = LearnedPolicy::load(&w, ObjectSource::Privileged, None, 3.0).unwrap();
+    assert_eq!(visdyn_nodes::policy::Policy::frame(&a), "world");
 }
 
 #[test]

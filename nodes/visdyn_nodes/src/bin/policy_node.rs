@@ -10,7 +10,10 @@
 //! safetensors file when the policy was trained on DINOv2 features),
 //! `speed_cap_mps` (the learned policy's output clamp, 3.0, as in training),
 //! `match_timeout_secs` (how long a frame waits for its truth or estimate,
-//! wall time, default 0.25 s), `use_sim_time`.
+//! wall time, default 0.25 s), `command_frame` (the frame the drone flies
+//! `/cmd_vel` in, the bridge's parameter of the same name: `world`, the
+//! default, or `heading`; a policy that acts in another frame is refused at
+//! start; `hover` flies in either), `use_sim_time`.
 
 use std::path::PathBuf;
 
@@ -28,6 +31,7 @@ const PARAMS: &[&str] = &[
     "objects",
     "dinov2_weights",
     "speed_cap_mps",
+    "command_frame",
 ];
 
 fn main() -> Result<()> {
@@ -62,6 +66,19 @@ fn main() -> Result<()> {
             "parameter policy: {other:?} is not available (available: scripted_expert, hover, learned)"
         ),
     };
+    let frame: String = rt.args.param("command_frame", "world".to_string())?;
+    if frame != "world" && frame != "heading" {
+        bail!("parameter command_frame: {frame:?} (expected world or heading)");
+    }
+    if policy_name != "hover" && policy.frame() != frame {
+        bail!(
+            "parameter command_frame: {frame:?}, but policy {} acts in the {} frame \
+             (launch with command_frame:={})",
+            policy.name(),
+            policy.frame(),
+            policy.frame()
+        );
+    }
     let mut node = PolicyNode::new(policy, match_timeout);
     let images = rt.subscription::<sensor_msgs::Image>(&topics::CAMERA_IMAGE)?;
     let projectiles = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;

@@ -22,6 +22,9 @@ launch:
 - arg: {name: gates, default: "5"}
 - arg: {name: time_limit_s, default: "20.0"}
 - arg: {name: projectiles, default: "true"}
+# The frame /cmd_vel is flown in (the policy's: world, or heading for
+# policies trained with sim.control.command_frame = "heading").
+- arg: {name: command_frame, default: "world"}
 
 - node:
     pkg: visdyn_bags
@@ -66,6 +69,7 @@ launch:
     - {name: policy, value: "$(var policy)"}
     - {name: checkpoint, value: "$(var checkpoint)"}
     - {name: objects, value: "$(var objects)"}
+    - {name: command_frame, value: "$(var command_frame)"}
 
 # When the bridge ends (its episodes are flown), the whole graph ends.
 - node:
@@ -85,3 +89,4 @@ launch:
     - {name: gates, value: "$(var gates)"}
     - {name: time_limit_s, value: "$(var time_limit_s)"}
     - {name: projectiles, value: "$(var projectiles)"}
+    - {name: command_frame, value: "$(var command_frame)"}
