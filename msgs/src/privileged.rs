@@ -60,30 +60,53 @@ pub enum RowFrame {
     Heading,
 }
 
-/// [`privileged_rows`] in `frame`.
+/// [`privileged_rows`] in `frame`. The heading rotation works on the
+/// messages' f64 values and rounds once, with the arithmetic the simulator
+/// uses for its own heading-frame rows (`World._observation`), so that the
+/// graph and the direct path feed a policy the same f32 rows.
 pub fn privileged_rows_in(
     projectiles: &visdyn_msgs::ProjectileArray,
     gate: &visdyn_msgs::Gate,
     max_projectiles: usize,
     frame: RowFrame,
 ) -> PrivilegedRows {
-    let mut out = privileged_rows(projectiles, gate, max_projectiles);
-    if frame == RowFrame::Heading {
-        let yaw = yaw_of(&gate.pose.orientation) - gate.relative_yaw;
-        let (s, c) = yaw.sin_cos();
-        for r in out.rows.chunks_exact_mut(ROW_FEATURES) {
-            for (a, b) in [(0, 1), (3, 4)] {
-                let (x, y) = (f64::from(r[a]), f64::from(r[b]));
-                r[a] = (c * x + s * y) as f32;
-                r[b] = (-s * x + c * y) as f32;
+    if frame == RowFrame::World {
+        return privileged_rows(projectiles, gate, max_projectiles);
+    }
+    let yaw = yaw_of(&gate.pose.orientation) - gate.relative_yaw;
+    let (c, s) = (yaw.cos(), yaw.sin());
+    let turn = |v: &geometry_msgs::Vector3| geometry_msgs::Vector3 {
+        x: c * v.x + s * v.y,
+        y: -s * v.x + c * v.y,
+        z: v.z,
+    };
+    let mut rows = Vec::with_capacity((max_projectiles + 1) * ROW_FEATURES);
+    let mut mask = Vec::with_capacity(max_projectiles + 1);
+    for i in 0..max_projectiles {
+        match projectiles.projectiles.get(i) {
+            Some(p) => {
+                rows.extend(row(
+                    &turn(&p.relative_position),
+                    &turn(&p.relative_velocity),
+                    p.distance,
+                    [0.0, 0.0],
+                ));
+                mask.push(1.0);
+            }
+            None => {
+                rows.extend([0.0f32; ROW_FEATURES]);
+                mask.push(0.0);
             }
         }
-        let n = out.rows.len();
-        let g = &mut out.rows[n - ROW_FEATURES..];
-        g[7] = gate.relative_yaw.cos() as f32;
-        g[8] = gate.relative_yaw.sin() as f32;
     }
-    out
+    rows.extend(row(
+        &turn(&gate.relative_position),
+        &turn(&gate.relative_velocity),
+        gate.distance,
+        [gate.relative_yaw.cos(), gate.relative_yaw.sin()],
+    ));
+    mask.push(1.0);
+    PrivilegedRows { rows, mask }
 }
 
 /// The rows of one step's truth, with `max_projectiles` (P_max) projectile

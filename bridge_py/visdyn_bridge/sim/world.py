@@ -557,9 +557,18 @@ class World:
         pos, vel = self.pos, self.vel
         px, py, pz = pos
         vx, vy, vz = vel
+        g = self.gates[min(self.target, len(self.gates) - 1)]
         heading = self.config.control.command_frame == "heading"
-        if heading:  # rows in the yaw frame: rotate ENU vectors by -yaw
-            cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+        if heading:
+            # The rows in the heading frame (ENU vectors rotated by minus the
+            # yaw), with the arithmetic of visdyn_msgs::privileged_rows_in on the
+            # bridge's messages: the yaw is the gate quaternion's yaw minus the
+            # wrapped relative yaw (= self.yaw to ~1e-16), so that the graph and
+            # the direct evaluation feed a policy bit-identical rows.
+            rel_yaw = _wrap(g.yaw - self.yaw)
+            qx, qy, qz, qw = g.quaternion
+            yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)) - rel_yaw
+            cy, sy = math.cos(yaw), math.sin(yaw)
 
             def rot(x: float, y: float) -> tuple[float, float]:
                 return (cy * x + sy * y, -sy * x + cy * y)
@@ -577,16 +586,16 @@ class World:
             o = i * TOKEN_WIDTH
             row[o : o + 7] = (rx, ry, rz, wx, wy, pr.vel[2] - vz, dist)
             mask[i] = 1.0
-        g = self.gates[min(self.target, len(self.gates) - 1)]
         gx, gy, gz = g.centre[0] - px, g.centre[1] - py, g.centre[2] - pz
         dist = math.sqrt(gx * gx + gy * gy + gz * gz)
-        ux, uy, gyaw = -vx, -vy, g.yaw
+        ux, uy = -vx, -vy
+        gc, gs = math.cos(g.yaw), math.sin(g.yaw)
         if heading:
             gx, gy = rot(gx, gy)
             ux, uy = rot(ux, uy)
-            gyaw = g.yaw - self.yaw
+            gc, gs = math.cos(rel_yaw), math.sin(rel_yaw)
         o = P * TOKEN_WIDTH
-        row[o : o + 9] = (gx, gy, gz, ux, uy, -vz, dist, math.cos(gyaw), math.sin(gyaw))
+        row[o : o + 9] = (gx, gy, gz, ux, uy, -vz, dist, gc, gs)
         mask[P] = 1.0
         return Observation(
             image=self._render(),

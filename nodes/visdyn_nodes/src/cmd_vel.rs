@@ -220,10 +220,13 @@ impl CmdVelSafety {
             self.stats.hover_ticks += 1;
         }
         let limited = self.clamp_speed(wanted);
+        let period = 1.0 / self.config.rate_hz;
         let dt = match self.last_tick_secs {
-            // Never allow more than one period of change.
-            Some(prev) => (now_secs - prev).min(1.0 / self.config.rate_hz),
-            None => 1.0 / self.config.rate_hz,
+            // Never more than one period of change; a tick within a microsecond
+            // of a period after the last is one period (stamps are rounded to
+            // ns, so the same step reads 1/30 s +- 1 ns from different clocks).
+            Some(prev) if now_secs - prev < period - 1e-6 => now_secs - prev,
+            _ => period,
         };
         let command = self.limit_accel(limited, dt);
         if command != wanted {

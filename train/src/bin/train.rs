@@ -106,6 +106,10 @@ enum Cmd {
         /// (gate or projectiles) absent.
         #[arg(long)]
         hide: Option<String>,
+        /// Also write every control step (seed, step, velocity target, privileged
+        /// rows) as JSON lines here: for comparing with a graph flight's bag.
+        #[arg(long)]
+        trace: Option<PathBuf>,
         /// The JSON-lines file to write.
         #[arg(long)]
         out: PathBuf,
@@ -288,6 +292,7 @@ fn main() -> anyhow::Result<()> {
             dinov2_weights,
             oracle,
             hide,
+            trace,
             out,
         } => {
             let sim = parse_sim(&sim)?;
@@ -301,17 +306,37 @@ fn main() -> anyhow::Result<()> {
                 hide: slots(hide)?,
             };
             tch::set_num_threads(1);
-            let records = visdyn_train::evaluate::evaluate(&visdyn_train::evaluate::EvalSpec {
-                agent: &agent,
-                variant: &variant,
-                condition: &condition,
-                first_seed: seed0,
-                episodes,
-                num_envs,
-                sim,
-                dinov2_weights: dinov2_weights.as_deref(),
-                ablation,
-            })?;
+            let mut steps = String::new();
+            let mut observe = |v: &visdyn_train::evaluate::StepView<'_>| -> anyhow::Result<()> {
+                if trace.is_some() {
+                    steps.push_str(&serde_json::to_string(&serde_json::json!({
+                        "seed": v.seed,
+                        "step": v.step,
+                        "target": v.target,
+                        "rows": v.rows,
+                        "mask": v.mask,
+                    }))?);
+                    steps.push('\n');
+                }
+                Ok(())
+            };
+            let records = visdyn_train::evaluate::evaluate_observed(
+                &visdyn_train::evaluate::EvalSpec {
+                    agent: &agent,
+                    variant: &variant,
+                    condition: &condition,
+                    first_seed: seed0,
+                    episodes,
+                    num_envs,
+                    sim,
+                    dinov2_weights: dinov2_weights.as_deref(),
+                    ablation,
+                },
+                &mut observe,
+            )?;
+            if let Some(path) = &trace {
+                visdyn_train::run::write_atomic(path, steps.as_bytes())?;
+            }
             let mut text = String::new();
             for r in &records {
                 text.push_str(&serde_json::to_string(r)?);
