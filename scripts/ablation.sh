@@ -2,16 +2,20 @@
 # Diagnostic ablations of the object tokens (train evaluate --oracle / --hide)
 # on the evaluation table's seeds: which part of the dynamics module's
 # estimate limits the vision-only agent. Usage:
-#   scripts/ablation.sh [OUT_DIR] [CONDITION] [EPISODES] [SEED0]
-# Writes OUT_DIR/<name>.jsonl per row and OUT_DIR/summary.csv + summary.md
-# (python -m visdyn_bridge.ablation).
+#   scripts/ablation.sh [WEIGHTS] [OUT_DIR] [CONDITION] [EPISODES] [SEED0]
+#   scripts/ablation.sh models/world results/ablation/world     # the world-frame agents
+#   scripts/ablation.sh models/shipped results/ablation/heading # the shipped ones
+# WEIGHTS holds privileged/ and vision/ agent folders. Writes
+# OUT_DIR/<condition>-<row>.jsonl per row (kept when there: delete to refly)
+# and OUT_DIR/summary.csv + summary.md (python -m visdyn_bridge.ablation).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
-out=${1:-results/ablation}
-condition=${2:-nominal}
-episodes=${3:-100}
-seed0=${4:-1000}
+weights=${1:-models/shipped}
+out=${2:-results/ablation/heading}
+condition=${3:-nominal}
+episodes=${4:-100}
+seed0=${5:-1000}
 mkdir -p "$out"
 cargo build --release --locked -p visdyn-train --bin train >/dev/null
 exe="$CARGO_TARGET_DIR/release/train"
@@ -28,10 +32,11 @@ row() { # name agent variant [flags...]
     --out "$out/$condition-$name.jsonl.tmp"
   mv "$out/$condition-$name.jsonl.tmp" "$out/$condition-$name.jsonl"
 }
-row privileged models/shipped/privileged privileged
-row privileged-hide-projectiles models/shipped/privileged privileged --hide projectiles
-row vision models/shipped/vision vision
-row vision-oracle-gate models/shipped/vision vision --oracle gate
-row vision-oracle-projectiles models/shipped/vision vision --oracle projectiles
-row vision-oracle-gate-hide-projectiles models/shipped/vision vision --oracle gate --hide projectiles
-row vision-hide-projectiles models/shipped/vision vision --hide projectiles
+row privileged "$weights/privileged" privileged
+row privileged-hide-projectiles "$weights/privileged" privileged --hide projectiles
+row vision "$weights/vision" vision
+row vision-oracle-gate "$weights/vision" vision --oracle gate
+row vision-oracle-projectiles "$weights/vision" vision --oracle projectiles
+row vision-oracle-gate-hide-projectiles "$weights/vision" vision --oracle gate --hide projectiles
+row vision-hide-projectiles "$weights/vision" vision --hide projectiles
+python -m visdyn_bridge.ablation "$out" --reference "$condition-vision"

@@ -610,12 +610,21 @@ def run_tracks(
     ]
     _run_train(cmd, f"{variant}: train tracks")
     summary = json.loads((where / "tracks.json").read_text())
+    summary["frame"] = policy_frame(agent)
     plot_tracks(out_dir / f"tracks_{variant}.png", where / "tracks.csv", summary)
     return summary
 
 
+def policy_frame(agent: Path) -> str:
+    """The frame of an agent's action and rows: ``world`` or ``heading``
+    (``policy.json`` ``config.frame``; world for checkpoints that predate it)."""
+    cfg = json.loads((agent / "policy.json").read_text())["config"]
+    return str(cfg.get("frame", "world"))
+
+
 def plot_tracks(path: Path, tracks_csv: Path, summary: dict[str, Any]) -> None:
-    """Relative x / y / z (m, world axes, object minus drone) over time: the truth
+    """Relative x / y / z (m, in the policy's frame: world or heading axes,
+    object minus drone) over time: the truth
     as lines, the dynamics module's decoded prediction as dots, per object."""
     import matplotlib
 
@@ -647,7 +656,7 @@ def plot_tracks(path: Path, tracks_csv: Path, summary: dict[str, Any]) -> None:
                     mfc="none",
                     label=f"{kind}: predicted",
                 )
-        ax.set_ylabel(f"relative {axis} (m)")
+        ax.set_ylabel(f"relative {axis} (m, {summary.get('frame', 'world')})")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, ncol=2, loc="upper right")
     axes[-1].set_xlabel("time (s)")

@@ -85,7 +85,7 @@ pub struct EpisodeRecord {
 }
 
 impl EpisodeRecord {
-    fn new(variant: &str, e: &EpisodeStats) -> Self {
+    fn new(variant: &str, e: &EpisodeStats, frame: visdyn_models::CommandFrame) -> Self {
         Self {
             variant: variant.into(),
             condition: e.condition.clone(),
@@ -96,7 +96,10 @@ impl EpisodeRecord {
             hits: e.hits,
             time_s: e.time_s,
             mean_time_between_gates_s: e.mean_time_between_gates_s,
-            source: "direct: the nodes' logic (learned models + cmd_vel safety) on EnvPool".into(),
+            source: format!(
+                "direct: the nodes' logic (learned models + cmd_vel safety) on EnvPool, {} frame",
+                frame.name()
+            ),
         }
     }
 }
@@ -313,7 +316,8 @@ pub fn evaluate_observed(
     let first = load_policy()?;
     let p_max = first.p_max();
     spec.ablation.check(variant, first.uses_objects())?;
-    let sim = sim_in_frame(&spec.sim, first.frame())?;
+    let frame = first.frame();
+    let sim = sim_in_frame(&spec.sim, frame)?;
     let dynamics = if variant.uses_dynamics() {
         Some(
             LearnedDynamics::load(spec.agent, spec.dinov2_weights)
@@ -439,7 +443,7 @@ pub fn evaluate_observed(
         let res = pool.step_active(&active, &commands)?;
         for (i, r) in res.into_iter().enumerate() {
             if let Some((_, _, _, Some(stats))) = r {
-                let mut record = EpisodeRecord::new(spec.variant, &stats);
+                let mut record = EpisodeRecord::new(spec.variant, &stats, frame);
                 let tag = spec.ablation.tag();
                 if !tag.is_empty() {
                     record.source = format!("{} [ablation: {tag}]", record.source);
