@@ -10,9 +10,10 @@
 # The policy: a shipped vision-only agent (the phase-1 policy on the
 # dynamics module's predictions; no privileged input reaches the policy):
 # models/shipped/reduced/vision on the reduced task it was trained for (one
-# gate, no projectiles), the one that flies; VISDYN_DEMO_TASK=full flies
-# models/shipped/vision on the full task instead (its dynamics module is not
-# trained far enough yet: it crashes or is hit); without weights the
+# gate, no projectiles), the one that flies every time; VISDYN_DEMO_TASK=full
+# flies models/shipped/vision on the full task instead (in the heading frame,
+# read from its policy.json; it passes 63% of the gates at nominal, so some
+# seeds end in a crash or a hit); without weights the
 # scripted expert; the screen says which. VISDYN_DEMO_POLICY=expert forces
 # the expert on the full task. Everything stays on loopback, in a network namespace of
 # its own where possible.
@@ -35,11 +36,11 @@ if [ "${VISDYN_DEMO_POLICY:-auto}" = expert ]; then
   what="the scripted expert (VISDYN_DEMO_POLICY=expert)"
 elif [ "${VISDYN_DEMO_TASK:-reduced}" = full ] && [ -f models/shipped/vision/dynamics.safetensors ]; then
   policy_args=("${vision[@]}" checkpoint:=models/shipped/vision)
-  what="the shipped vision-only agent of the full task (models/shipped/vision; its dynamics module is not trained far enough to fly: 0% episode success in the README's table)"
+  what="the shipped vision-only agent of the full task (models/shipped/vision, heading frame; 63% of the gates and 43% of the episodes at nominal in the README's table)"
 elif [ -f models/shipped/reduced/vision/dynamics.safetensors ]; then
   policy_args=("${vision[@]}" checkpoint:=models/shipped/reduced/vision
     gates:=1 projectiles:=false time_limit_s:=8.0)
-  what="the shipped vision-only agent of the reduced task (models/shipped/reduced/vision: one gate, no projectiles; the full-task one does not fly yet, VISDYN_DEMO_TASK=full shows it)"
+  what="the shipped vision-only agent of the reduced task (models/shipped/reduced/vision: one gate, no projectiles; VISDYN_DEMO_TASK=full flies the full-task one)"
 else
   policy_args=(policy:=scripted_expert)
   what="the scripted expert (no shipped vision-only weights)"
