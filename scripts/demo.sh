@@ -9,12 +9,11 @@
 #
 # The policy: a shipped vision-only agent (the phase-1 policy on the
 # dynamics module's predictions; no privileged input reaches the policy):
-# models/shipped/reduced/vision on the reduced task it was trained for (one
-# gate, no projectiles), the one that flies every time; VISDYN_DEMO_TASK=full
-# flies models/shipped/vision on the full task instead (in the heading frame,
-# read from its policy.json; it passes 63% of the gates at nominal, so some
-# seeds end in a crash or a hit); without weights the
-# scripted expert; the screen says which. VISDYN_DEMO_POLICY=expert forces
+# models/shipped/vision on the full task (5 gates, projectiles; in the
+# heading frame, read from its policy.json; it passes 63% of the gates at
+# nominal, seed 3 all five), or with VISDYN_DEMO_TASK=reduced
+# models/shipped/reduced/vision on the reduced task (one gate, no
+# projectiles); without weights the scripted expert; the screen says which. VISDYN_DEMO_POLICY=expert forces
 # the expert on the full task. Everything stays on loopback, in a network namespace of
 # its own where possible.
 set -euo pipefail
@@ -34,13 +33,13 @@ vision=(objects:=predicted dynamics_model:=learned policy:=learned)
 if [ "${VISDYN_DEMO_POLICY:-auto}" = expert ]; then
   policy_args=(policy:=scripted_expert)
   what="the scripted expert (VISDYN_DEMO_POLICY=expert)"
-elif [ "${VISDYN_DEMO_TASK:-reduced}" = full ] && [ -f models/shipped/vision/dynamics.safetensors ]; then
+elif [ "${VISDYN_DEMO_TASK:-full}" = full ] && [ -f models/shipped/vision/dynamics.safetensors ]; then
   policy_args=("${vision[@]}" checkpoint:=models/shipped/vision)
   what="the shipped vision-only agent of the full task (models/shipped/vision, heading frame; 63% of the gates and 43% of the episodes at nominal in the README's table)"
 elif [ -f models/shipped/reduced/vision/dynamics.safetensors ]; then
   policy_args=("${vision[@]}" checkpoint:=models/shipped/reduced/vision
     gates:=1 projectiles:=false time_limit_s:=8.0)
-  what="the shipped vision-only agent of the reduced task (models/shipped/reduced/vision: one gate, no projectiles; VISDYN_DEMO_TASK=full flies the full-task one)"
+  what="the shipped vision-only agent of the reduced task (models/shipped/reduced/vision: one gate, no projectiles)"
 else
   policy_args=(policy:=scripted_expert)
   what="the scripted expert (no shipped vision-only weights)"
