@@ -307,9 +307,13 @@ class Worker:
             self._label()
 
     def serve(self, parent_pid: int) -> None:
-        self.set_status(STATUS_READY)
+        # The command sequence number is taken before READY is published: the
+        # trainer sends its first command once it sees READY, and a command
+        # that came in between would otherwise be counted as done unrun (a
+        # reset skipped: stale observation, no expert label).
         last = self.seq_cmd.value
         self.seq_done.value = last
+        self.set_status(STATUS_READY)
         futex_wake(self.seq_done_addr)
         while True:
             seq = self.seq_cmd.value
