@@ -5,23 +5,23 @@ predate it), for the launch argument ``command_frame:=``.
     python scripts/policy_frame.py models/shipped/vision
 """
 
-import json
 import sys
 from pathlib import Path
+
+from visdyn_bridge.evaluation import policy_frame
 
 
 def main() -> int:
     if len(sys.argv) != 2:
         print(__doc__, file=sys.stderr)
         return 2
-    path = Path(sys.argv[1]) / "policy.json"
     try:
-        frame = json.loads(path.read_text())["config"].get("frame", "world")
+        frame = policy_frame(Path(sys.argv[1]))
     except (OSError, ValueError, KeyError) as e:
-        print(f"policy_frame: {path}: {e}", file=sys.stderr)
+        print(f"policy_frame: {sys.argv[1]}/policy.json: {e}", file=sys.stderr)
         return 2
     if frame not in ("world", "heading"):
-        print(f"policy_frame: {path}: frame {frame!r}", file=sys.stderr)
+        print(f"policy_frame: {sys.argv[1]}/policy.json: frame {frame!r}", file=sys.stderr)
         return 2
     print(frame)
     return 0

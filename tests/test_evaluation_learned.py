@@ -124,3 +124,12 @@ def test_a_policy_in_another_frame_than_the_drone_is_refused_at_start(rust_bin, 
     )
     assert res.returncode != 0
     assert "command_frame" in res.stderr and "heading" in res.stderr, res.stderr[-1000:]
+
+
+def test_the_bridge_refuses_an_unknown_command_frame(domain_id):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
+    res = subprocess.run(
+        bridge_cmd("command_frame:=body"), env=env, capture_output=True, text=True, timeout=60
+    )
+    assert res.returncode != 0
+    assert "parameter command_frame" in res.stderr and "'body'" in res.stderr, res.stderr[-1000:]

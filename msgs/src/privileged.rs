@@ -70,16 +70,41 @@ pub fn privileged_rows_in(
     max_projectiles: usize,
     frame: RowFrame,
 ) -> PrivilegedRows {
-    if frame == RowFrame::World {
-        return privileged_rows(projectiles, gate, max_projectiles);
+    match frame {
+        RowFrame::World => privileged_rows(projectiles, gate, max_projectiles),
+        RowFrame::Heading => {
+            let yaw = yaw_of(&gate.pose.orientation) - gate.relative_yaw;
+            let (c, s) = (yaw.cos(), yaw.sin());
+            let turn = |v: &geometry_msgs::Vector3| geometry_msgs::Vector3 {
+                x: c * v.x + s * v.y,
+                y: -s * v.x + c * v.y,
+                z: v.z,
+            };
+            rows_with(projectiles, gate, max_projectiles, turn, gate.relative_yaw)
+        }
     }
-    let yaw = yaw_of(&gate.pose.orientation) - gate.relative_yaw;
-    let (c, s) = (yaw.cos(), yaw.sin());
-    let turn = |v: &geometry_msgs::Vector3| geometry_msgs::Vector3 {
-        x: c * v.x + s * v.y,
-        y: -s * v.x + c * v.y,
-        z: v.z,
-    };
+}
+
+/// The rows of one step's truth, with `max_projectiles` (P_max) projectile
+/// rows: projectiles beyond P_max are left out.
+pub fn privileged_rows(
+    projectiles: &visdyn_msgs::ProjectileArray,
+    gate: &visdyn_msgs::Gate,
+    max_projectiles: usize,
+) -> PrivilegedRows {
+    let gate_yaw = yaw_of(&gate.pose.orientation);
+    rows_with(projectiles, gate, max_projectiles, |v| v.clone(), gate_yaw)
+}
+
+/// The rows with every message vector passed through `turn` (the frame) and
+/// the gate's yaw columns from `gate_yaw`.
+fn rows_with(
+    projectiles: &visdyn_msgs::ProjectileArray,
+    gate: &visdyn_msgs::Gate,
+    max_projectiles: usize,
+    turn: impl Fn(&geometry_msgs::Vector3) -> geometry_msgs::Vector3,
+    gate_yaw: f64,
+) -> PrivilegedRows {
     let mut rows = Vec::with_capacity((max_projectiles + 1) * ROW_FEATURES);
     let mut mask = Vec::with_capacity(max_projectiles + 1);
     for i in 0..max_projectiles {
@@ -103,44 +128,7 @@ pub fn privileged_rows_in(
         &turn(&gate.relative_position),
         &turn(&gate.relative_velocity),
         gate.distance,
-        [gate.relative_yaw.cos(), gate.relative_yaw.sin()],
-    ));
-    mask.push(1.0);
-    PrivilegedRows { rows, mask }
-}
-
-/// The rows of one step's truth, with `max_projectiles` (P_max) projectile
-/// rows: projectiles beyond P_max are left out.
-pub fn privileged_rows(
-    projectiles: &visdyn_msgs::ProjectileArray,
-    gate: &visdyn_msgs::Gate,
-    max_projectiles: usize,
-) -> PrivilegedRows {
-    let mut rows = Vec::with_capacity((max_projectiles + 1) * ROW_FEATURES);
-    let mut mask = Vec::with_capacity(max_projectiles + 1);
-    for i in 0..max_projectiles {
-        match projectiles.projectiles.get(i) {
-            Some(p) => {
-                rows.extend(row(
-                    &p.relative_position,
-                    &p.relative_velocity,
-                    p.distance,
-                    [0.0, 0.0],
-                ));
-                mask.push(1.0);
-            }
-            None => {
-                rows.extend([0.0f32; ROW_FEATURES]);
-                mask.push(0.0);
-            }
-        }
-    }
-    let yaw = yaw_of(&gate.pose.orientation);
-    rows.extend(row(
-        &gate.relative_position,
-        &gate.relative_velocity,
-        gate.distance,
-        [yaw.cos(), yaw.sin()],
+        [gate_yaw.cos(), gate_yaw.sin()],
     ));
     mask.push(1.0);
     PrivilegedRows { rows, mask }

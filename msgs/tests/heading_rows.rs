@@ -17,6 +17,11 @@ fn vec3(v: &Value) -> Vector3 {
     }
 }
 
+fn f32s(v: &Value) -> Vec<f32> {
+    let a: Vec<f64> = serde_json::from_value(v.clone()).unwrap();
+    a.into_iter().map(|x| x as f32).collect()
+}
+
 #[test]
 fn heading_rows_from_messages_match_the_simulator_bit_for_bit() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -63,18 +68,7 @@ fn heading_rows_from_messages_match_the_simulator_bit_for_bit() {
             ..Default::default()
         };
         let rows = privileged_rows_in(&arr, &gate, p_max, RowFrame::Heading);
-        let want: Vec<f32> = f["rows"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap() as f32)
-            .collect();
-        let mask: Vec<f32> = f["mask"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap() as f32)
-            .collect();
+        let (want, mask) = (f32s(&f["rows"]), f32s(&f["mask"]));
         assert_eq!(rows.mask, mask, "frame {k}: mask");
         for (i, (a, b)) in rows.rows.iter().zip(&want).enumerate() {
             assert_eq!(

@@ -733,10 +733,7 @@ fn offline_windows(
             max_projectiles: p_max,
             pad_start: true,
             // the labels in the frozen policy's frame
-            frame: match model.agent.policy.model.config().frame {
-                visdyn_models::CommandFrame::World => visdyn_msgs::privileged::RowFrame::World,
-                visdyn_models::CommandFrame::Heading => visdyn_msgs::privileged::RowFrame::Heading,
-            },
+            frame: visdyn_nodes::learned::row_frame(model.agent.policy.model.config().frame),
         },
     );
     let mut rng = SplitMix64(cfg.run.seed ^ 0x0FF1_1E5E);

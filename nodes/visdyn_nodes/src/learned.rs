@@ -162,6 +162,14 @@ pub struct Frame<'a> {
     pub prev_action: [f32; 3],
 }
 
+/// The rows' frame ([`privileged_rows_in`]) of a policy acting in `frame`.
+pub fn row_frame(frame: CommandFrame) -> RowFrame {
+    match frame {
+        CommandFrame::World => RowFrame::World,
+        CommandFrame::Heading => RowFrame::Heading,
+    }
+}
+
 /// The transformer policy of a checkpoint folder, acting deterministically
 /// (the Gaussian's mean, clamped to the speed cap as in training).
 pub struct LearnedPolicy {
@@ -245,10 +253,7 @@ impl LearnedPolicy {
 
     /// The rows' frame for [`privileged_rows_in`].
     pub fn row_frame(&self) -> RowFrame {
-        match self.frame() {
-            CommandFrame::World => RowFrame::World,
-            CommandFrame::Heading => RowFrame::Heading,
-        }
+        row_frame(self.frame())
     }
 
     /// Whether the variant takes object tokens at all (B1, B2 do not).

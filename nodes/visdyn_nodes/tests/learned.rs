@@ -116,6 +116,24 @@ fn truth(sec: i32) -> (msg::ProjectileArray, msg::Gate) {
     (arr, g)
 }
 
+/// The policy's target for frame 1's image and `rows`, previous action 0 (what a
+/// fresh node acts on).
+fn act_on_rows(
+    policy: &mut LearnedPolicy,
+    rows: &visdyn_msgs::privileged::PrivilegedRows,
+) -> [f32; 3] {
+    policy
+        .act_frame(&Frame {
+            image: &image(1, 64).data,
+            height: 64,
+            width: 64,
+            privileged: Some((&rows.rows, &rows.mask)),
+            predicted: None,
+            prev_action: [0.0; 3],
+        })
+        .unwrap()
+}
+
 #[test]
 fn the_privileged_policy_acts_within_the_cap_and_the_same_through_messages_and_arrays() {
     let dir = folder("privileged");
@@ -148,16 +166,7 @@ fn the_privileged_policy_acts_within_the_cap_and_the_same_through_messages_and_a
     let mut b = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 0.05).unwrap();
     let (arr, gate) = truth(1);
     let rows = visdyn_msgs::privileged::privileged_rows(&arr, &gate, 3);
-    let again = b
-        .act_frame(&Frame {
-            image: &image(1, 64).data,
-            height: 64,
-            width: 64,
-            privileged: Some((&rows.rows, &rows.mask)),
-            predicted: None,
-            prev_action: [0.0; 3],
-        })
-        .unwrap();
+    let again = act_on_rows(&mut b, &rows);
     assert_eq!(
         [t.twist.linear.x, t.twist.linear.y, t.twist.linear.z],
         again.map(f64::from),
@@ -184,16 +193,7 @@ fn a_heading_frame_policy_takes_heading_rows_from_the_messages_and_says_its_fram
         visdyn_msgs::privileged::privileged_rows(&arr, &gate, 3)
     );
     let mut b = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0).unwrap();
-    let direct = b
-        .act_frame(&Frame {
-            image: &image(1, 64).data,
-            height: 64,
-            width: 64,
-            privileged: Some((&rows.rows, &rows.mask)),
-            predicted: None,
-            prev_action: [0.0; 3],
-        })
-        .unwrap();
+    let direct = act_on_rows(&mut b, &rows);
     let mut node = PolicyNode::new(a, 0.5);
     node.on_projectiles(arr);
     node.on_gate(gate);
