@@ -204,6 +204,11 @@ pub struct ImitationConfig {
     /// only, `log_std` stays at its initial value.
     #[serde(default)]
     pub loss: ImitationLoss,
+    /// Weight of the expert's dodge steps in the imitation loss (the rest weigh 1):
+    /// dodges are a few percent of the steps, and the ones a hit follows from.
+    /// 1 (default): the plain mean.
+    #[serde(default = "one_f")]
+    pub dodge_weight: f64,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -224,6 +229,7 @@ impl Default for ImitationConfig {
             epochs: None,
             aggregate: true,
             loss: ImitationLoss::Nll,
+            dodge_weight: one_f(),
         }
     }
 }
@@ -554,6 +560,12 @@ impl TrainConfig {
         }
         if im.iterations > 0 {
             pos("imitation.learning_rate", im.learning_rate)?;
+        }
+        if !(im.dodge_weight.is_finite() && im.dodge_weight > 0.0) {
+            return Err(err(
+                "imitation.dodge_weight",
+                format!("must be a finite number > 0, got {}", im.dodge_weight),
+            ));
         }
         if im.epochs == Some(0) {
             return Err(err("imitation.epochs", "must be >= 1"));

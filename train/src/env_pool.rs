@@ -25,7 +25,8 @@ use std::time::{Duration, Instant};
 use tch::{Kind, Tensor};
 
 pub const MAGIC: &[u8; 8] = b"VDSHM\0\0\x01";
-pub const VERSION: u32 = 3; // 2: episode time and mean time between gates; 3: the expert's action
+pub const VERSION: u32 = 4; // 2: episode time and mean time between gates; 3: the expert's action;
+// 4: the expert's dodge flag
 pub const HEADER_BYTES: usize = 4096;
 pub const RECORD_BYTES: usize = 256;
 pub const ERROR_BYTES: usize = 4096;
@@ -949,6 +950,30 @@ impl EnvPool {
             }
         }
         Ok(Tensor::from_slice(&v).view([n as i64, 3]))
+    }
+
+    /// Whether each env's expert action ([`Self::expert_actions`]) is a dodge (1.0:
+    /// the expert saw a projectile threat) or gate steering only (0.0), `(n,)`
+    /// float32. Only for a pool started with `expert_labels`.
+    pub fn expert_dodging(&self) -> Result<Tensor, EnvError> {
+        self.check_open()?;
+        if !self.spec.expert_labels {
+            return Err(EnvError::Setup(
+                "expert_dodging: the pool was started without expert_labels".into(),
+            ));
+        }
+        let n = self.num_envs();
+        let mut v = Vec::with_capacity(n);
+        for i in 0..n {
+            let d = self.shm.read::<f32>(self.rec(i) + 236);
+            if d != 0.0 && d != 1.0 {
+                return Err(EnvError::Setup(format!(
+                    "expert_dodging: env {i} has no dodge flag ({d})"
+                )));
+            }
+            v.push(d);
+        }
+        Ok(Tensor::from_slice(&v))
     }
 
     /// The current observations of every env (one copy per block).

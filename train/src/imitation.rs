@@ -6,7 +6,7 @@
 //! The file is a sequence of chunks, one per iteration, each holding the batch's
 //! fields one after the other as raw little-endian tensors (frame history if the
 //! variant has images, privileged rows, mask, previous action, expert label, GAE
-//! return), every chunk the same size. A checkpoint records the file's length
+//! return, the expert's dodge flag), every chunk the same size. A checkpoint records the file's length
 //! (with the CSVs' lengths); `--resume` cuts the file back to it and reads it in,
 //! so a resumed run samples from exactly what the unbroken one held. The file
 //! is deleted once PPO has taken over and a checkpoint after the switch exists.
@@ -40,6 +40,21 @@ pub struct ImitationData {
     prev: Tensor,
     label: Tensor,
     ret: Tensor,
+    dodge: Tensor,
+}
+
+/// One minibatch of labelled observations.
+pub struct Minibatch {
+    pub hist: Option<Tensor>,
+    pub privileged: Tensor,
+    pub mask: Tensor,
+    pub prev: Tensor,
+    /// The expert's action.
+    pub label: Tensor,
+    /// GAE return (the value head's target).
+    pub ret: Tensor,
+    /// 1.0 where the expert's action is a dodge, 0.0 where it is gate steering.
+    pub dodge: Tensor,
 }
 
 fn zeros(capacity: i64, shape: &[i64], kind: Kind) -> Tensor {
@@ -83,6 +98,7 @@ impl ImitationData {
             prev: zeros(capacity, &[3], Kind::Float),
             label: zeros(capacity, &[3], Kind::Float),
             ret: zeros(capacity, &[], Kind::Float),
+            dodge: zeros(capacity, &[], Kind::Float),
             fields,
         }
     }
@@ -131,6 +147,7 @@ impl ImitationData {
         v.push((vec![3], Kind::Float));
         v.push((vec![3], Kind::Float));
         v.push((vec![], Kind::Float));
+        v.push((vec![], Kind::Float));
         v
     }
 
@@ -152,6 +169,7 @@ impl ImitationData {
             &self.prev,
             &self.label,
             &self.ret,
+            &self.dodge,
         ]);
         v
     }
@@ -180,12 +198,13 @@ impl ImitationData {
         prev: &Tensor,
         label: &Tensor,
         ret: &Tensor,
+        dodge: &Tensor,
     ) -> std::io::Result<()> {
         let mut parts: Vec<Tensor> = Vec::new();
         if let (Some(h), Some(_)) = (hist, &self.hist) {
             parts.push(h.shallow_clone());
         }
-        for t in [privileged, mask, prev, label, ret] {
+        for t in [privileged, mask, prev, label, ret, dodge] {
             parts.push(t.to_kind(Kind::Float));
         }
         for p in &parts {
@@ -210,20 +229,19 @@ impl ImitationData {
         self.len == 0
     }
 
-    /// A minibatch of `size` samples drawn uniformly (torch's generator, so seeded):
-    /// (hist, privileged, mask, prev, label, return).
-    #[allow(clippy::type_complexity)]
-    pub fn sample(&self, size: i64) -> (Option<Tensor>, Tensor, Tensor, Tensor, Tensor, Tensor) {
+    /// A minibatch of `size` samples drawn uniformly (torch's generator, so seeded).
+    pub fn sample(&self, size: i64) -> Minibatch {
         let idx = Tensor::randint(self.len, [size], (Kind::Int64, Device::Cpu));
         let pick = |t: &Tensor| t.narrow(0, 0, self.len).index_select(0, &idx);
-        (
-            self.hist.as_ref().map(pick),
-            pick(&self.privileged),
-            pick(&self.mask),
-            pick(&self.prev),
-            pick(&self.label),
-            pick(&self.ret),
-        )
+        Minibatch {
+            hist: self.hist.as_ref().map(pick),
+            privileged: pick(&self.privileged),
+            mask: pick(&self.mask),
+            prev: pick(&self.prev),
+            label: pick(&self.label),
+            ret: pick(&self.ret),
+            dodge: pick(&self.dodge),
+        }
     }
 
     /// Removes the file (PPO has taken over).

@@ -21,7 +21,7 @@ use crate::run::{
     Csv, STATE_FORMAT, STATE_VERSION,
 };
 
-pub const METRICS_COLUMNS: [&str; 21] = [
+pub const METRICS_COLUMNS: [&str; 24] = [
     "iteration",
     "global_step",
     "charts/learning_rate",
@@ -43,6 +43,9 @@ pub const METRICS_COLUMNS: [&str; 21] = [
     "time/update_s",
     "losses/imitation_loss",
     "charts/expert_beta",
+    "charts/expert_dodge_frac",
+    "losses/imitation_se_dodge",
+    "losses/imitation_se_steer",
 ];
 /// Columns that depend on the wall clock (excluded when runs are compared).
 pub const WALL_CLOCK_COLUMNS: [&str; 5] = [
@@ -445,6 +448,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         let mut b_act = Vec::with_capacity(num_steps);
         let mut b_logp = Vec::with_capacity(num_steps);
         let mut b_expert = Vec::with_capacity(if imitating { num_steps } else { 0 });
+        let mut b_dodge = Vec::with_capacity(if imitating { num_steps } else { 0 });
+        let mut b_mean = Vec::with_capacity(if imitating { num_steps } else { 0 });
         let mut values: Vec<f32> = Vec::with_capacity(batch_size);
         let mut rewards: Vec<f32> = Vec::with_capacity(batch_size);
         let mut ends: Vec<bool> = Vec::with_capacity(batch_size);
@@ -459,7 +464,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             b_priv.push(obs.privileged.shallow_clone());
             b_mask.push(obs.mask.shallow_clone());
             b_prev.push(obs.prev_action.shallow_clone());
-            let (action, logp, value) = tch::no_grad(|| {
+            let (action, logp, value, policy_mean) = tch::no_grad(|| {
                 let out = agent.forward(
                     history.hist.as_ref(),
                     &obs.privileged,
@@ -469,7 +474,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                 let std = out.log_std.exp();
                 let action = &out.mean + &std * out.mean.randn_like();
                 let logp = gaussian_log_prob(&action, &out.mean, &out.log_std);
-                (action, logp, out.value)
+                (action, logp, out.value, out.mean)
             });
             values.extend(to_vec_f32(&value));
             // the unclipped sample is what PPO's ratio uses; the env gets it clipped
@@ -488,6 +493,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                     }
                 }
                 b_expert.push(expert);
+                b_dodge.push(pool.expert_dodging()?);
+                b_mean.push(policy_mean);
             }
             b_act.push(action);
             b_logp.push(logp);
@@ -588,8 +595,11 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         tch::set_num_threads(update_threads);
         let mut imitation_loss = None;
         let mut imitation_entropy = None;
+        let mut on_policy = OnPolicyError::default();
         if imitating {
             let b_expert = flat(&b_expert);
+            let b_dodge = flat(&b_dodge);
+            on_policy = OnPolicyError::of(&flat(&b_mean), &b_expert, &b_dodge);
             if let Some(d) = im_data.as_mut() {
                 d.push(
                     b_hist.as_ref(),
@@ -598,6 +608,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                     &b_prev,
                     &b_expert,
                     &b_ret,
+                    &b_dodge,
                 )?;
             }
             let epochs = cfg.imitation.epochs.unwrap_or(cfg.ppo.update_epochs);
@@ -605,27 +616,35 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                 let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, device));
                 for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
                     // the whole aggregated set (DAgger) or this iteration's batch
-                    let (hist_mb, priv_mb, mask_mb, prev_mb, label_mb, ret_mb) = match &im_data {
+                    let mb_data = match &im_data {
                         Some(d) => d.sample(minibatch_size as i64),
                         None => {
                             let idx = perm.narrow(0, start_i as i64, minibatch_size as i64);
-                            (
-                                b_hist.as_ref().map(|h| h.index_select(0, &idx)),
-                                b_priv.index_select(0, &idx),
-                                b_mask.index_select(0, &idx),
-                                b_prev.index_select(0, &idx),
-                                b_expert.index_select(0, &idx),
-                                b_ret.index_select(0, &idx),
-                            )
+                            crate::imitation::Minibatch {
+                                hist: b_hist.as_ref().map(|h| h.index_select(0, &idx)),
+                                privileged: b_priv.index_select(0, &idx),
+                                mask: b_mask.index_select(0, &idx),
+                                prev: b_prev.index_select(0, &idx),
+                                label: b_expert.index_select(0, &idx),
+                                ret: b_ret.index_select(0, &idx),
+                                dodge: b_dodge.index_select(0, &idx),
+                            }
                         }
                     };
-                    let out = agent.forward(hist_mb.as_ref(), &priv_mb, &mask_mb, &prev_mb);
+                    let out = agent.forward(
+                        mb_data.hist.as_ref(),
+                        &mb_data.privileged,
+                        &mb_data.mask,
+                        &mb_data.prev,
+                    );
+                    let weights = dodge_weights(&mb_data.dodge, cfg.imitation.dodge_weight);
                     let parts = imitation_loss_parts(
                         &out.mean,
                         &out.log_std,
-                        &label_mb,
+                        &mb_data.label,
                         &out.value,
-                        &ret_mb,
+                        &mb_data.ret,
+                        weights.as_ref(),
                         cfg.ppo.vf_coef,
                         cfg.imitation.loss,
                     );
@@ -743,6 +762,9 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             fmt_f(Some(update_s)),
             fmt_f(imitation_loss),
             fmt_f(Some(beta)),
+            fmt_f(on_policy.dodge_frac),
+            fmt_f(on_policy.se_dodge),
+            fmt_f(on_policy.se_steer),
         ])?;
         bar.set_position(global_step);
         if opts.log_every > 0 && (iteration % opts.log_every == 0 || iteration == num_iterations) {
@@ -864,32 +886,87 @@ fn last_good_checkpoint(run_dir: &Path) -> anyhow::Result<String> {
 
 /// The imitation loss of a minibatch: `(total, squared error)`. The policy part is
 /// the Gaussian's negative log-likelihood of the expert's action (`nll`) or the
-/// squared error of its mean (`mse`); the value head learns the returns beside it
-/// (`vf_coef * 0.5 * (v - R)^2`, as in PPO). The second value, logged as
-/// `losses/imitation_loss` either way, is the squared error of the mean against
-/// the expert's action (m/s, summed over vx, vy, vz, averaged over the batch).
+/// squared error of its mean (`mse`), averaged over the samples with `weights`
+/// where given (`sum(w * l) / sum(w)`; None: the plain mean); the value head
+/// learns the returns beside it (`vf_coef * 0.5 * (v - R)^2`, as in PPO,
+/// unweighted). The second value, logged as `losses/imitation_loss` either way,
+/// is the unweighted squared error of the mean against the expert's action (m/s,
+/// summed over vx, vy, vz, averaged over the batch).
+#[allow(clippy::too_many_arguments)]
 pub fn imitation_loss_parts(
     mean: &Tensor,
     log_std: &Tensor,
     expert: &Tensor,
     value: &Tensor,
     returns: &Tensor,
+    weights: Option<&Tensor>,
     vf_coef: f64,
     kind: crate::config::ImitationLoss,
 ) -> (Tensor, f64) {
     let se = (mean - expert)
         .square()
-        .sum_dim_intlist(-1, false, Kind::Float)
-        .mean(Kind::Float);
-    let se_value = se.double_value(&[]);
-    let policy = match kind {
+        .sum_dim_intlist(-1, false, Kind::Float);
+    let se_value = se.mean(Kind::Float).double_value(&[]);
+    let per_sample = match kind {
         crate::config::ImitationLoss::Mse => se,
-        crate::config::ImitationLoss::Nll => {
-            -gaussian_log_prob(expert, mean, log_std).mean(Kind::Float)
-        }
+        crate::config::ImitationLoss::Nll => -gaussian_log_prob(expert, mean, log_std),
+    };
+    let policy = match weights {
+        None => per_sample.mean(Kind::Float),
+        Some(w) => (per_sample * w).sum(Kind::Float) / w.sum(Kind::Float),
     };
     let v = (value.view(-1) - returns).square().mean(Kind::Float) * 0.5;
     (policy + v * vf_coef, se_value)
+}
+
+/// Per-sample imitation weights from the expert's dodge flags (1.0 dodge, 0.0
+/// gate steering): `dodge_weight` for a dodge, 1 otherwise; None when
+/// `dodge_weight` is 1 (the plain mean, bit for bit what an unweighted run does).
+pub fn dodge_weights(dodge: &Tensor, dodge_weight: f64) -> Option<Tensor> {
+    (dodge_weight != 1.0).then(|| dodge * (dodge_weight - 1.0) + 1.0)
+}
+
+/// DAgger's on-policy error: the squared error (m/s, summed over vx, vy, vz) of the
+/// policy's mean action against the expert's label on the observations the batch
+/// visited, before the update sees them, over the expert's dodge steps and its
+/// gate-steering steps apart (`charts/expert_dodge_frac`,
+/// `losses/imitation_se_dodge`, `losses/imitation_se_steer`). None where the
+/// batch has no step of that kind.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct OnPolicyError {
+    pub dodge_frac: Option<f64>,
+    pub se_dodge: Option<f64>,
+    pub se_steer: Option<f64>,
+}
+
+impl OnPolicyError {
+    pub fn of(mean: &Tensor, expert: &Tensor, dodge: &Tensor) -> Self {
+        let se = Vec::<f32>::try_from(
+            &(mean - expert)
+                .square()
+                .sum_dim_intlist(-1, false, Kind::Float)
+                .contiguous(),
+        )
+        .expect("float tensor");
+        let dodge = Vec::<f32>::try_from(&dodge.to_kind(Kind::Float).contiguous())
+            .expect("float tensor");
+        let avg = |sel: bool| {
+            let v: Vec<f64> = se
+                .iter()
+                .zip(&dodge)
+                .filter(|(_, d)| (**d == 1.0) == sel)
+                .map(|(e, _)| *e as f64)
+                .collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        let n = dodge.len().max(1) as f64;
+        Self {
+            dodge_frac: (!dodge.is_empty())
+                .then(|| dodge.iter().filter(|d| **d == 1.0).count() as f64 / n),
+            se_dodge: avg(true),
+            se_steer: avg(false),
+        }
+    }
 }
 
 /// A log line: above the progress bar on a terminal, plain stderr otherwise (nohup logs).

@@ -103,6 +103,14 @@ fn impossible_values_name_the_key() {
             "imitation.learning_rate",
         ),
         (
+            "[imitation]\niterations = 2\ndodge_weight = 0.0\n",
+            "imitation.dodge_weight",
+        ),
+        (
+            "[imitation]\niterations = 2\ndodge_weight = nan\n",
+            "imitation.dodge_weight",
+        ),
+        (
             "[imitation]\niterations = 2\nepochs = 0\n",
             "imitation.epochs",
         ),

@@ -176,14 +176,21 @@ fn pool_matches_visdyn_env_seeding_autoreset_final_obs() {
 
 #[test]
 fn expert_labels_are_the_scripted_experts_action_on_each_observation() {
-    let sim = small_sim(0.5);
-    let (seed, n, steps) = (5u64, 2usize, 40usize);
+    // projectiles early and often, so that the expert dodges within the run
+    let sim = serde_json::json!({
+        "time_limit_s": 2.0,
+        "course": {"num_gates": 1},
+        "projectiles": {"first_launch_s": 0.1, "launch_rate_hz": 5.0},
+    });
+    let (seed, n, steps) = (5u64, 2usize, 60usize);
     let reference = reference_run(&sim, seed, n, steps);
 
     // without labels: asking is an error, not zeros
     let mut plain = EnvPool::new(spec(1, sim.clone())).unwrap();
     plain.reset(seed).unwrap();
     let e = plain.expert_actions().unwrap_err().to_string();
+    assert!(e.contains("expert_labels"), "{e}");
+    let e = plain.expert_dodging().unwrap_err().to_string();
     assert!(e.contains("expert_labels"), "{e}");
     plain.close();
 
@@ -195,28 +202,40 @@ fn expert_labels_are_the_scripted_experts_action_on_each_observation() {
     pool.reset(seed).unwrap();
     let first = pool.expert_actions().unwrap();
     assert_eq!(first.size(), [n as i64, 3]);
-    let mut moving = 0;
+    let dodge_of = |d: &tch::Tensor, i: usize| d.double_value(&[i as i64]) == 1.0;
+    let first_dodge = pool.expert_dodging().unwrap();
+    assert_eq!(first_dodge.size(), [n as i64]);
+    let (mut moving, mut dodges) = (0, 0);
     for i in 0..n {
         close(
             &vecf(&first.get(i as i64)),
             &f64s(&reference[i]["first_expert"]),
             "first label",
         );
+        assert_eq!(
+            dodge_of(&first_dodge, i),
+            reference[i]["first_dodge"].as_bool().unwrap()
+        );
     }
     for t in 0..steps {
         let actions: Vec<[f32; 3]> = (0..n).map(|i| action(i, t)).collect();
         pool.step(&actions).unwrap();
         let labels = pool.expert_actions().unwrap();
+        let dodging = pool.expert_dodging().unwrap();
         for i in 0..n {
             let got = vecf(&labels.get(i as i64));
             close(&got, &f64s(&reference[i]["experts"][t]), "label");
             moving += (got.iter().map(|x| x * x).sum::<f32>() > 0.25) as usize;
+            let want = reference[i]["dodges"][t].as_bool().unwrap();
+            assert_eq!(dodge_of(&dodging, i), want, "env {i} step {t}: dodge flag");
+            dodges += want as usize;
         }
     }
     assert!(
         moving > steps,
         "the expert flies: {moving} labels above 0.5 m/s"
     );
+    assert!(dodges > 0, "the reference run has a dodge to compare");
 }
 
 #[test]

@@ -4,7 +4,8 @@ the given actions, printing what the EnvPool must reproduce (JSON on stdout).
 usage: reference_env.py SIM_JSON SEED0 NUM_ENVS STEPS
 "experts": the scripted expert's action for the observation after each step (the
 next episode's first where one ended), "first_expert" for the first; the labels of
-an EnvPool started with expert_labels.
+an EnvPool started with expert_labels; "dodges" / "first_dodge": whether that
+action was a dodge (the expert's flag, the pool's expert_dodging).
 Actions: env i at step t gets (0.5 * sin(0.1 t + i), 0.3, 0.1 * cos(0.2 t)).
 """
 
@@ -46,7 +47,9 @@ def main() -> None:
             "next_first_privileged": [],
             "last_image_sum": 0,
             "first_expert": expert.act(env.world.truth()).tolist(),
+            "first_dodge": expert.dodging,
             "experts": [],
+            "dodges": [],
         }
         for t in range(steps):
             obs, r, term, trunc, info = env.step(np.array(action(i, t), np.float32))
@@ -66,6 +69,7 @@ def main() -> None:
                 obs, _ = env.reset()
                 rec["next_first_privileged"].append(obs["privileged"].tolist())
             rec["experts"].append(expert.act(env.world.truth()).tolist())
+            rec["dodges"].append(expert.dodging)
         rec["last_image_sum"] = int(obs["image"].astype(np.int64).sum())
         rec["last_privileged"] = obs["privileged"].tolist()
         env.close()

@@ -54,6 +54,7 @@ fn resume_after_kill_9_is_bit_exact() {
     let mut cfg = smoke(iterations);
     cfg.imitation.iterations = 4;
     cfg.imitation.beta_start = 1.0;
+    cfg.imitation.dodge_weight = 3.0; // the weighted loss and the dodge flags resume too
     std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
     let runs = tmp.path().join("runs");
     let run = |name: &str| -> Command {
@@ -209,6 +210,28 @@ fn imitation_iterations_fit_the_expert_then_ppo_takes_over() {
         .iter()
         .all(|r| r[im].is_empty() && !r[pg].is_empty()));
     assert!(rows[..12].iter().all(|r| r[pg].is_empty()));
+    // the on-policy error columns: imitation rows only, a share in [0, 1] and the
+    // error of the steps of each kind the batch held
+    let (frac, se_d, se_s) = (
+        col("charts/expert_dodge_frac"),
+        col("losses/imitation_se_dodge"),
+        col("losses/imitation_se_steer"),
+    );
+    for r in &rows[..12] {
+        let f: f64 = r[frac].parse().unwrap();
+        assert!((0.0..=1.0).contains(&f), "{f}");
+        assert_eq!(r[se_s].is_empty(), f == 1.0);
+        assert_eq!(r[se_d].is_empty(), f == 0.0);
+        for c in [se_d, se_s] {
+            if !r[c].is_empty() {
+                let v: f64 = r[c].parse().unwrap();
+                assert!(v.is_finite() && v >= 0.0, "{v}");
+            }
+        }
+    }
+    assert!(rows[12..]
+        .iter()
+        .all(|r| r[frac].is_empty() && r[se_d].is_empty() && r[se_s].is_empty()));
     // nll: log_std is fitted too (it moves off its initial -0.5 per dim, entropy
     // 3 * (-0.5 + 0.5 + ln(2 pi) / 2) = 2.757; on 48 Adam steps by a little)
     let ent = col("losses/entropy");

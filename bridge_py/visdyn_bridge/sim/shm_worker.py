@@ -17,7 +17,7 @@ checked field by field, a mismatch is an error naming the field):
 header (4096 bytes)::
 
     0   8s   magic b"VDSHM\\0\\0\\1"
-    8   u32  version (3)
+    8   u32  version (4)
     12  u32  num_envs
     16  u32  image height, 20 u32 image width
     24  u32  privileged length ((P_max + 1) * 9), 28 u32 mask length (P_max + 1)
@@ -41,6 +41,8 @@ per env record (256 bytes, at records + i * 256)::
     208 f64 episode time, s   216 f64 mean time between gates, s (NaN: no gate passed)
     224 3f32 the scripted expert's action for the current observation (``--expert``;
              NaN without it): the label of imitation (DAgger) iterations
+    236 f32  1.0 when that action is a dodge (the expert saw a projectile threat),
+             0.0 when it is gate steering only; NaN without ``--expert``
 
 Reset ``(first_seed, skip)``: the episode seed stream of a ``VisdynEnv``
 reset with ``seed=first_seed``, advanced ``skip`` episodes (``skip = 0`` is
@@ -71,7 +73,8 @@ import warnings
 import numpy as np
 
 MAGIC = b"VDSHM\x00\x00\x01"
-VERSION = 3  # 2: episode time and mean time between gates; 3: the expert's action
+VERSION = 4  # 2: episode time and mean time between gates; 3: the expert's action;
+# 4: the expert's dodge flag
 HEADER_BYTES = 4096
 RECORD_BYTES = 256
 ERROR_BYTES = 4096
@@ -226,7 +229,7 @@ class Worker:
         self.env = VisdynEnv(config)
         #: The scripted expert labels every observation when asked (imitation).
         self.expert = Expert(config) if expert else None
-        self._put("<3f", 224, *([float("nan")] * 3))
+        self._put("<4f", 224, *([float("nan")] * 4))
         self.seed_rng: np.random.Generator | None = None
         self.episode_index = 0
 
@@ -260,7 +263,8 @@ class Worker:
         """The expert's action for the observation now in the shared arrays."""
         if self.expert is not None:
             a = self.expert.act(self.env.world.truth())
-            self._put("<3f", 224, float(a[0]), float(a[1]), float(a[2]))
+            dodge = 1.0 if self.expert.dodging else 0.0
+            self._put("<4f", 224, float(a[0]), float(a[1]), float(a[2]), dodge)
 
     def reset(self, first_seed: int, skip: int) -> None:
         from .env import next_seed

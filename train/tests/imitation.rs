@@ -1,0 +1,86 @@
+//! The imitation (DAgger) loss with dodge weights, and the on-policy error split by
+//! the expert's dodge flag: small pure functions, checked against sums done by hand.
+
+use tch::{Kind, Tensor};
+use visdyn_train::config::ImitationLoss;
+use visdyn_train::phase1::{dodge_weights, imitation_loss_parts, OnPolicyError};
+
+fn t(v: &[f32], shape: &[i64]) -> Tensor {
+    Tensor::from_slice(v).view(shape)
+}
+
+fn batch() -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor) {
+    let mean = t(&[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.5, 0.5, 0.5], &[4, 3]);
+    let expert = t(&[1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 0.5, 1.5], &[4, 3]);
+    let log_std = t(&[-0.5, -0.5, -0.5], &[3]);
+    let value = t(&[0.0, 1.0, 2.0, 3.0], &[4, 1]);
+    let returns = t(&[1.0, 1.0, 1.0, 1.0], &[4]);
+    // samples 2 and 3 are dodges
+    let dodge = t(&[0.0, 0.0, 1.0, 1.0], &[4]);
+    (mean, expert, log_std, value, returns, dodge)
+}
+
+fn scalar(x: &Tensor) -> f64 {
+    x.double_value(&[])
+}
+
+#[test]
+fn weight_one_is_the_plain_mean_and_the_weighted_mean_is_sum_w_l_over_sum_w() {
+    let (mean, expert, log_std, value, returns, dodge) = batch();
+    assert!(dodge_weights(&dodge, 1.0).is_none());
+    let w = dodge_weights(&dodge, 4.0).unwrap();
+    assert_eq!(Vec::<f32>::try_from(&w).unwrap(), vec![1.0, 1.0, 4.0, 4.0]);
+
+    // per-sample squared errors: 1, 0, 4, 1 (mean 1.5); value loss 0.5 * mean((v-R)^2)
+    // = 0.5 * (1 + 0 + 1 + 4) / 4 = 0.75
+    let se = [1.0, 0.0, 4.0, 1.0];
+    let v_loss = 0.75;
+    let vf = 0.5;
+    let (plain, se_plain) = imitation_loss_parts(
+        &mean, &log_std, &expert, &value, &returns, None, vf, ImitationLoss::Mse,
+    );
+    assert!((se_plain - 1.5).abs() < 1e-6);
+    assert!((scalar(&plain) - (1.5 + vf * v_loss)).abs() < 1e-6);
+    let ones = Tensor::ones([4], (Kind::Float, tch::Device::Cpu));
+    let (same, _) = imitation_loss_parts(
+        &mean, &log_std, &expert, &value, &returns, Some(&ones), vf, ImitationLoss::Mse,
+    );
+    assert!((scalar(&same) - scalar(&plain)).abs() < 1e-6);
+    let (weighted, se_logged) = imitation_loss_parts(
+        &mean, &log_std, &expert, &value, &returns, Some(&w), vf, ImitationLoss::Mse,
+    );
+    let want = (se[0] + se[1] + 4.0 * se[2] + 4.0 * se[3]) / 10.0; // 21 / 10
+    assert!((scalar(&weighted) - (want + vf * v_loss)).abs() < 1e-6);
+    // the logged squared error stays the unweighted one
+    assert!((se_logged - 1.5).abs() < 1e-6);
+
+    // nll: per-sample -log N(expert; mean, std), std = e^-0.5 per dim
+    let var = (-1.0f64).exp();
+    let c = 3.0 * (-0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
+    let nll: Vec<f64> = se.iter().map(|e| e / (2.0 * var) + c).collect();
+    let want = (nll[0] + nll[1] + 4.0 * nll[2] + 4.0 * nll[3]) / 10.0;
+    let (weighted, _) = imitation_loss_parts(
+        &mean, &log_std, &expert, &value, &returns, Some(&w), vf, ImitationLoss::Nll,
+    );
+    assert!(
+        (scalar(&weighted) - (want + vf * v_loss)).abs() < 1e-5,
+        "{} vs {}",
+        scalar(&weighted),
+        want + vf * v_loss
+    );
+}
+
+#[test]
+fn on_policy_error_splits_the_squared_error_by_the_dodge_flag() {
+    let (mean, expert, _, _, _, dodge) = batch();
+    let e = OnPolicyError::of(&mean, &expert, &dodge);
+    assert_eq!(e.dodge_frac, Some(0.5));
+    assert!((e.se_dodge.unwrap() - 2.5).abs() < 1e-9); // (4 + 1) / 2
+    assert!((e.se_steer.unwrap() - 0.5).abs() < 1e-9); // (1 + 0) / 2
+    // no dodge in the batch: no dodge error (not a zero)
+    let none = Tensor::zeros([4], (Kind::Float, tch::Device::Cpu));
+    let e = OnPolicyError::of(&mean, &expert, &none);
+    assert_eq!(e.dodge_frac, Some(0.0));
+    assert_eq!(e.se_dodge, None);
+    assert!((e.se_steer.unwrap() - 1.5).abs() < 1e-9);
+}
