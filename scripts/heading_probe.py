@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from visdyn_bridge.sim import Expert, SimConfig, World, with_overrides
+from visdyn_bridge.sim import Expert, SimConfig, World, fly_expert, with_overrides
 from visdyn_bridge.sim.world import TOKEN_WIDTH
 
 
@@ -44,19 +44,13 @@ def main() -> None:
     feats, target, yaws = [], [], []
     try:
         for seed in range(args.seed0, args.seed0 + args.episodes):
-            obs = world.reset(seed)
-            while True:
-                truth = world.truth()
-                g = obs.privileged.reshape(-1, TOKEN_WIDTH)[-1]
-                y = truth.drone_yaw
+            for st in fly_expert(world, expert, seed):
+                g = st.observation.privileged.reshape(-1, TOKEN_WIDTH)[-1]
+                y = st.truth.drone_yaw
                 c, s = math.cos(y), math.sin(y)
                 feats.append([g[0], g[1], g[2], g[6], g[7], g[8]])
                 target.append([c * g[0] - s * g[1], s * g[0] + c * g[1]])
                 yaws.append(y)
-                res = world.step(expert.act(truth))
-                obs = res.observation
-                if res.terminated or res.truncated:
-                    break
     finally:
         world.close()
     x, t, yaw = np.asarray(feats), np.asarray(target), np.asarray(yaws)

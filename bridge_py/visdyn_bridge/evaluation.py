@@ -185,7 +185,7 @@ def summarize(variant: str, condition: str, eps: Sequence[Episode]) -> Summary:
 
 def _expert_chunk(job: tuple[str, list[int], dict[str, Any]]) -> list[dict[str, Any]]:
     condition, seeds, overrides = job
-    from visdyn_bridge.sim import Expert, SimConfig, World, with_overrides
+    from visdyn_bridge.sim import Expert, SimConfig, World, fly_expert, with_overrides
 
     cfg = with_overrides(SimConfig(), {"camera.enabled": False, **overrides})
     world = World(cfg)
@@ -193,16 +193,14 @@ def _expert_chunk(job: tuple[str, list[int], dict[str, Any]]) -> list[dict[str, 
     out = []
     try:
         for seed in seeds:
-            world.reset(seed, condition=condition)
-            truth = world.truth()
-            gates = [(g.centre[0], g.centre[1], g.yaw) for g in truth.gates]
-            path = [tuple(truth.drone_position[:2])]
-            while True:
-                r = world.step(expert.act(world.truth()))
+            path: list[tuple[float, float]] = []
+            for st in fly_expert(world, expert, seed, condition=condition):
+                if not path:
+                    gates = [(g.centre[0], g.centre[1], g.yaw) for g in st.truth.gates]
+                    path.append(tuple(st.truth.drone_position[:2]))
+                r = st.result
                 if r.info["step"] % 5 == 0:
                     path.append(tuple(world.truth().drone_position[:2]))
-                if r.terminated or r.truncated:
-                    break
             path.append(tuple(world.truth().drone_position[:2]))
             out.append({"stats": r.info["episode"], "path": path, "gates": gates})
     finally:

@@ -25,8 +25,9 @@ use std::time::{Duration, Instant};
 use tch::{Kind, Tensor};
 
 pub const MAGIC: &[u8; 8] = b"VDSHM\0\0\x01";
-pub const VERSION: u32 = 4; // 2: episode time and mean time between gates; 3: the expert's action;
-// 4: the expert's dodge flag
+/// 2: episode time and mean time between gates; 3: the expert's action; 4: the
+/// expert's dodge flag.
+pub const VERSION: u32 = 4;
 pub const HEADER_BYTES: usize = 4096;
 pub const RECORD_BYTES: usize = 256;
 pub const ERROR_BYTES: usize = 4096;

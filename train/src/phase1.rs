@@ -948,8 +948,8 @@ impl OnPolicyError {
                 .contiguous(),
         )
         .expect("float tensor");
-        let dodge = Vec::<f32>::try_from(&dodge.to_kind(Kind::Float).contiguous())
-            .expect("float tensor");
+        let dodge =
+            Vec::<f32>::try_from(&dodge.to_kind(Kind::Float).contiguous()).expect("float tensor");
         let avg = |sel: bool| {
             let v: Vec<f64> = se
                 .iter()

@@ -148,6 +148,13 @@ pub struct DynamicsSection {
     /// fresh. Ignored on `--resume` (the run's own checkpoint wins).
     #[serde(default)]
     pub init: Option<PathBuf>,
+    /// With `encoder = "trainable"`: start the module's patch encoder from this
+    /// agent folder's `encoder.*` (a phase-1 checkpoint or a shipped agent, e.g.
+    /// the full method's policy; the patch config must match) instead of a fresh
+    /// init; it trains on from there. Ignored on `--resume`, and overridden by
+    /// `init`.
+    #[serde(default)]
+    pub encoder_init: Option<PathBuf>,
 }
 
 impl Default for DynamicsSection {
@@ -326,6 +333,23 @@ impl Phase2Config {
                 return Err(err(
                     "dynamics.init",
                     format!("{} does not exist", init.display()),
+                ));
+            }
+        }
+        if let Some(dir) = &self.dynamics.encoder_init {
+            if self.dynamics.encoder != "trainable" {
+                return Err(err(
+                    "dynamics.encoder_init",
+                    format!(
+                        "needs dynamics.encoder = \"trainable\", got {:?}",
+                        self.dynamics.encoder
+                    ),
+                ));
+            }
+            if !dir.join("encoder.safetensors").exists() {
+                return Err(err(
+                    "dynamics.encoder_init",
+                    format!("{} holds no encoder.safetensors", dir.display()),
                 ));
             }
         }
@@ -1085,10 +1109,22 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
             );
             DynEncoder::Policy
         }
-        _ => DynEncoder::Trainable(Box::new(Checkpoint::<PatchEncoder>::new(
-            &p1.patch_config(),
-            Device::Cpu,
-        )?)),
+        _ => DynEncoder::Trainable(Box::new(match &cfg.dynamics.encoder_init {
+            Some(dir) => {
+                let e = Checkpoint::<PatchEncoder>::load(&dir.join("encoder"), Device::Cpu)
+                    .with_context(|| format!("dynamics.encoder_init = {}", dir.display()))?;
+                anyhow::ensure!(
+                    e.model.config() == &p1.patch_config(),
+                    "dynamics.encoder_init = {}: its patch encoder ({:?}) is not the one this \
+                     run's images need ({:?})",
+                    dir.display(),
+                    e.model.config(),
+                    p1.patch_config()
+                );
+                e
+            }
+            None => Checkpoint::<PatchEncoder>::new(&p1.patch_config(), Device::Cpu)?,
+        })),
     };
     let image_dim = match &encoder {
         DynEncoder::Policy => pc.image_dim,
@@ -1483,6 +1519,19 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("dynamics.init"), "{e}");
+        // encoder_init: only for a trainable encoder, and the folder must hold one
+        let e = Phase2Config::from_toml(
+            &format!("{base}[dynamics]\nencoder_init = \"{}\"\n", dir.display()),
+            "t",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("dynamics.encoder_init"), "{e}");
+        let e = Phase2Config::from_toml(
+            &format!("{base}[dynamics]\nencoder = \"trainable\"\nencoder_init = \"/nonexistent/agent\"\n"),
+            "t",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("encoder.safetensors"), "{e}");
         let e = Phase2Config::from_toml(&format!("{base}anneal_lr = \"yes\"\n"), "t").unwrap_err();
         assert!(e.to_string().contains("anneal_lr"), "{e}");
     }

@@ -10,8 +10,14 @@ fn t(v: &[f32], shape: &[i64]) -> Tensor {
 }
 
 fn batch() -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor) {
-    let mean = t(&[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.5, 0.5, 0.5], &[4, 3]);
-    let expert = t(&[1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 0.5, 1.5], &[4, 3]);
+    let mean = t(
+        &[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.5, 0.5, 0.5],
+        &[4, 3],
+    );
+    let expert = t(
+        &[1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 0.5, 1.5],
+        &[4, 3],
+    );
     let log_std = t(&[-0.5, -0.5, -0.5], &[3]);
     let value = t(&[0.0, 1.0, 2.0, 3.0], &[4, 1]);
     let returns = t(&[1.0, 1.0, 1.0, 1.0], &[4]);
@@ -37,17 +43,38 @@ fn weight_one_is_the_plain_mean_and_the_weighted_mean_is_sum_w_l_over_sum_w() {
     let v_loss = 0.75;
     let vf = 0.5;
     let (plain, se_plain) = imitation_loss_parts(
-        &mean, &log_std, &expert, &value, &returns, None, vf, ImitationLoss::Mse,
+        &mean,
+        &log_std,
+        &expert,
+        &value,
+        &returns,
+        None,
+        vf,
+        ImitationLoss::Mse,
     );
     assert!((se_plain - 1.5).abs() < 1e-6);
     assert!((scalar(&plain) - (1.5 + vf * v_loss)).abs() < 1e-6);
     let ones = Tensor::ones([4], (Kind::Float, tch::Device::Cpu));
     let (same, _) = imitation_loss_parts(
-        &mean, &log_std, &expert, &value, &returns, Some(&ones), vf, ImitationLoss::Mse,
+        &mean,
+        &log_std,
+        &expert,
+        &value,
+        &returns,
+        Some(&ones),
+        vf,
+        ImitationLoss::Mse,
     );
     assert!((scalar(&same) - scalar(&plain)).abs() < 1e-6);
     let (weighted, se_logged) = imitation_loss_parts(
-        &mean, &log_std, &expert, &value, &returns, Some(&w), vf, ImitationLoss::Mse,
+        &mean,
+        &log_std,
+        &expert,
+        &value,
+        &returns,
+        Some(&w),
+        vf,
+        ImitationLoss::Mse,
     );
     let want = (se[0] + se[1] + 4.0 * se[2] + 4.0 * se[3]) / 10.0; // 21 / 10
     assert!((scalar(&weighted) - (want + vf * v_loss)).abs() < 1e-6);
@@ -60,7 +87,14 @@ fn weight_one_is_the_plain_mean_and_the_weighted_mean_is_sum_w_l_over_sum_w() {
     let nll: Vec<f64> = se.iter().map(|e| e / (2.0 * var) + c).collect();
     let want = (nll[0] + nll[1] + 4.0 * nll[2] + 4.0 * nll[3]) / 10.0;
     let (weighted, _) = imitation_loss_parts(
-        &mean, &log_std, &expert, &value, &returns, Some(&w), vf, ImitationLoss::Nll,
+        &mean,
+        &log_std,
+        &expert,
+        &value,
+        &returns,
+        Some(&w),
+        vf,
+        ImitationLoss::Nll,
     );
     assert!(
         (scalar(&weighted) - (want + vf * v_loss)).abs() < 1e-5,
@@ -77,7 +111,7 @@ fn on_policy_error_splits_the_squared_error_by_the_dodge_flag() {
     assert_eq!(e.dodge_frac, Some(0.5));
     assert!((e.se_dodge.unwrap() - 2.5).abs() < 1e-9); // (4 + 1) / 2
     assert!((e.se_steer.unwrap() - 0.5).abs() < 1e-9); // (1 + 0) / 2
-    // no dodge in the batch: no dodge error (not a zero)
+                                                       // no dodge in the batch: no dodge error (not a zero)
     let none = Tensor::zeros([4], (Kind::Float, tch::Device::Cpu));
     let e = OnPolicyError::of(&mean, &expert, &none);
     assert_eq!(e.dodge_frac, Some(0.0));

@@ -269,3 +269,58 @@ fn dynamics_init_warm_starts_from_a_phase2_run_and_anneal_lr_lowers_the_rate_per
     let err = phase2::train(&bad, &opts(&tmp.path().join("f"), false)).unwrap_err();
     assert!(format!("{err:#}").contains("dynamics.init"), "{err:#}");
 }
+
+#[test]
+fn encoder_init_starts_a_trainable_encoder_from_an_agents_patch_encoder() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let ck1 = phase1_folder(tmp.path());
+    // the source: another agent's encoder (a different seed than ck1's)
+    let src = tmp.path().join("src");
+    std::fs::create_dir_all(&src).unwrap();
+    let cfg1 = TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml")).unwrap();
+    tch::manual_seed(11);
+    let other = Agent::new(&cfg1, Device::Cpu).unwrap();
+    let Encoder::Patch(e) = &other.encoder else {
+        panic!("the smoke agent has a patch encoder")
+    };
+    e.save(&src.join("encoder")).unwrap();
+    let source: std::collections::HashMap<String, tch::Tensor> =
+        tch::Tensor::read_safetensors(src.join("encoder.safetensors"))
+            .unwrap()
+            .into_iter()
+            .collect();
+
+    let mut cfg = config(&ck1, 1);
+    cfg.eval.episodes = 0;
+    cfg.data.onpolicy_steps = 0;
+    cfg.optim.learning_rate = 1e-12; // the weights stay where they started
+    cfg.dynamics.encoder = "trainable".into();
+    cfg.dynamics.encoder_init = Some(src.clone());
+    let run = tmp.path().join("run");
+    phase2::train(&cfg, &opts(&run, false)).unwrap();
+    let ck = latest_checkpoint(&run).unwrap().unwrap();
+    let saved: std::collections::HashMap<String, tch::Tensor> =
+        tch::Tensor::read_safetensors(ck.join("dynamics_encoder.safetensors"))
+            .unwrap()
+            .into_iter()
+            .collect();
+    assert_eq!(saved.len(), source.len());
+    for (k, t) in &source {
+        let d = (t - &saved[k]).abs().max().double_value(&[]);
+        assert!(d < 1e-6, "{k} moved by {d}");
+    }
+
+    // without it the encoder starts fresh: not the source's weights
+    cfg.dynamics.encoder_init = None;
+    let fresh = tmp.path().join("fresh");
+    phase2::train(&cfg, &opts(&fresh, false)).unwrap();
+    let ck = latest_checkpoint(&fresh).unwrap().unwrap();
+    let saved: Vec<(String, tch::Tensor)> =
+        tch::Tensor::read_safetensors(ck.join("dynamics_encoder.safetensors")).unwrap();
+    let far = saved
+        .iter()
+        .map(|(k, t)| (t - &source[k]).abs().max().double_value(&[]))
+        .fold(0.0, f64::max);
+    assert!(far > 1e-3, "a fresh encoder equals the source ({far})");
+}

@@ -30,7 +30,7 @@ from .config import (
     with_overrides,
 )
 from .env import VisdynEnv
-from .expert import Expert
+from .expert import Expert, ExpertStep, fly_expert
 from .vec_env import VisdynVecEnv, WorkerDiedError, make_vec_env
 from .world import TOKEN_WIDTH, ActionClampWarning, Observation, StepResult, Truth, World
 
@@ -44,6 +44,7 @@ __all__ = [
     "CourseConfig",
     "DroneConfig",
     "Expert",
+    "ExpertStep",
     "LightingConfig",
     "Observation",
     "ProjectileConfig",
@@ -58,6 +59,7 @@ __all__ = [
     "World",
     "WorkerDiedError",
     "compose",
+    "fly_expert",
     "make_vec_env",
     "preset",
     "with_overrides",

@@ -23,6 +23,8 @@ A classical baseline (and later the source of demonstrations):
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -30,7 +32,7 @@ from .config import SimConfig
 from .course import Gate
 from .projectiles import GRAVITY
 from .quadrotor import CF2X
-from .world import Truth
+from .world import Observation, StepResult, Truth, World
 
 
 def _norm(v: tuple[float, float, float]) -> float:
@@ -211,6 +213,52 @@ class Expert:
             if score > best_score:
                 best, best_score = d, score
         return best
+
+
+@dataclass(frozen=True)
+class ExpertStep:
+    """One control step of :func:`fly_expert`."""
+
+    #: What the world showed before the step (what a policy would act on).
+    observation: Observation
+    #: The privileged truth the expert acted on.
+    truth: Truth
+    #: The expert's action (the imitation label).
+    action: np.ndarray
+    #: Whether that action is a dodge (``Expert.dodging``).
+    dodging: bool
+    #: What was flown: the action, plus the noise when asked.
+    flown: np.ndarray
+    #: The world's answer; ``world.truth()`` is the state after the step.
+    result: StepResult
+
+
+def fly_expert(
+    world: World,
+    expert: Expert,
+    seed: int,
+    condition: str | None = None,
+    noise_mps: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> Iterator[ExpertStep]:
+    """The expert flies the episode ``seed`` defines (``condition``: a preset),
+    one :class:`ExpertStep` per control step until it ends. With ``noise_mps``
+    > 0, N(0, noise_mps) per axis from ``rng`` is added to what is flown (the
+    label stays the expert's), for states off the expert's own line."""
+    if noise_mps > 0.0 and rng is None:
+        raise ValueError("fly_expert: noise_mps > 0 needs an rng")
+    obs = world.reset(seed, condition=condition)
+    while True:
+        truth = world.truth()
+        action = expert.act(truth)
+        flown = action
+        if noise_mps > 0.0:
+            flown = action + rng.normal(0.0, noise_mps, 3).astype(np.float32)
+        res = world.step(flown)
+        yield ExpertStep(obs, truth, action, expert.dodging, flown, res)
+        obs = res.observation
+        if res.terminated or res.truncated:
+            return
 
 
 def _cross(a, b):

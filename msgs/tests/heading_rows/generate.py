@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 from visdyn_bridge import bridge_node
-from visdyn_bridge.sim import Expert, SimConfig, World, with_overrides
+from visdyn_bridge.sim import Expert, SimConfig, World, fly_expert, with_overrides
 
 OUT = Path(__file__).with_name("heading_rows.json")
 SEED, STEPS, EVERY = 1000, 600, 3
@@ -28,9 +28,8 @@ def main() -> None:
     world, expert = World(cfg), Expert(cfg)
     frames = []
     try:
-        obs = world.reset(SEED)
-        for k in range(STEPS):
-            truth = world.truth()
+        for k, st in enumerate(fly_expert(world, expert, SEED)):
+            truth, obs = st.truth, st.observation
             if k % EVERY == 0:
                 g = bridge_node.gate_msg(truth, None)
                 p = bridge_node.projectiles_msg(truth, world.p_max, None)
@@ -56,9 +55,7 @@ def main() -> None:
                         "mask": [float(v) for v in obs.privileged_mask],
                     }
                 )
-            res = world.step(expert.act(truth))
-            obs = res.observation
-            if res.terminated or res.truncated:
+            if k + 1 >= STEPS:
                 break
     finally:
         world.close()
