@@ -43,7 +43,7 @@ pub struct ImitationData {
     dodge: Tensor,
 }
 
-/// One minibatch of labelled observations.
+/// Labelled observations: one iteration's batch, or a minibatch drawn from the set.
 pub struct Minibatch {
     pub hist: Option<Tensor>,
     pub privileged: Tensor,
@@ -190,21 +190,19 @@ impl ImitationData {
 
     /// Appends one iteration's batch (memory and file; the file is flushed to disk
     /// at the next [`Self::sync`]).
-    pub fn push(
-        &mut self,
-        hist: Option<&Tensor>,
-        privileged: &Tensor,
-        mask: &Tensor,
-        prev: &Tensor,
-        label: &Tensor,
-        ret: &Tensor,
-        dodge: &Tensor,
-    ) -> std::io::Result<()> {
+    pub fn push(&mut self, batch: &Minibatch) -> std::io::Result<()> {
         let mut parts: Vec<Tensor> = Vec::new();
-        if let (Some(h), Some(_)) = (hist, &self.hist) {
+        if let (Some(h), Some(_)) = (&batch.hist, &self.hist) {
             parts.push(h.shallow_clone());
         }
-        for t in [privileged, mask, prev, label, ret, dodge] {
+        for t in [
+            &batch.privileged,
+            &batch.mask,
+            &batch.prev,
+            &batch.label,
+            &batch.ret,
+            &batch.dodge,
+        ] {
             parts.push(t.to_kind(Kind::Float));
         }
         for p in &parts {

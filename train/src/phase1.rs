@@ -601,15 +601,15 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             let b_dodge = flat(&b_dodge);
             on_policy = OnPolicyError::of(&flat(&b_mean), &b_expert, &b_dodge);
             if let Some(d) = im_data.as_mut() {
-                d.push(
-                    b_hist.as_ref(),
-                    &b_priv,
-                    &b_mask,
-                    &b_prev,
-                    &b_expert,
-                    &b_ret,
-                    &b_dodge,
-                )?;
+                d.push(&crate::imitation::Minibatch {
+                    hist: b_hist.as_ref().map(|h| h.shallow_clone()),
+                    privileged: b_priv.shallow_clone(),
+                    mask: b_mask.shallow_clone(),
+                    prev: b_prev.shallow_clone(),
+                    label: b_expert.shallow_clone(),
+                    ret: b_ret.shallow_clone(),
+                    dodge: b_dodge.shallow_clone(),
+                })?;
             }
             let epochs = cfg.imitation.epochs.unwrap_or(cfg.ppo.update_epochs);
             for epoch in 0..epochs {
