@@ -29,27 +29,17 @@ import numpy as np
 import torch
 
 from visdyn_bridge.sim import Expert, SimConfig, World, fly_expert, with_overrides
-from visdyn_bridge.sim.projectiles import GRAVITY
-from visdyn_bridge.sim.quadrotor import CF2X
 
 
 def threat_features(expert: Expert, truth, p_max: int) -> list[float]:
-    """Per projectile slot (nearest first, as the rows): closest approach within
-    the expert's horizon minus its safety radius (m), and its time (s)."""
-    pd, vd = truth.drone_position, truth.drone_velocity
+    """Per projectile slot (nearest first, as the rows): the expert's closest
+    approach within its horizon minus its safety radius (m), and its time (s)."""
+    pd = truth.drone_position
     prs = sorted(truth.projectiles, key=lambda pr: math.dist(pr.position, pd))[:p_max]
     out = [0.0] * (2 * p_max)
     for i, pr in enumerate(prs):
-        safety = pr.radius_m + CF2X.collision_radius_m + expert.margin
-        best_d, best_t = math.inf, 0.0
-        for t in expert._times:
-            rx = pr.position[0] + (pr.velocity[0] - vd[0]) * t - pd[0]
-            ry = pr.position[1] + (pr.velocity[1] - vd[1]) * t - pd[1]
-            rz = pr.position[2] + (pr.velocity[2] - vd[2] - 0.5 * GRAVITY * t) * t - pd[2]
-            d = math.sqrt(rx * rx + ry * ry + rz * rz)
-            if d < best_d:
-                best_d, best_t = d, t
-        out[2 * i : 2 * i + 2] = (best_d - safety, best_t)
+        dist, t = expert.closest_approach(pr, truth)
+        out[2 * i : 2 * i + 2] = (dist - expert.safety_radius(pr), t)
     return out
 
 

@@ -930,12 +930,7 @@ impl EnvPool {
     /// observation, `(n, 3)` float32: the imitation label. Only for a pool started
     /// with `expert_labels`.
     pub fn expert_actions(&self) -> Result<Tensor, EnvError> {
-        self.check_open()?;
-        if !self.spec.expert_labels {
-            return Err(EnvError::Setup(
-                "expert_actions: the pool was started without expert_labels".into(),
-            ));
-        }
+        self.check_labelled("expert_actions")?;
         let n = self.num_envs();
         let mut v = Vec::with_capacity(n * 3);
         for i in 0..n {
@@ -957,12 +952,7 @@ impl EnvPool {
     /// the expert saw a projectile threat) or gate steering only (0.0), `(n,)`
     /// float32. Only for a pool started with `expert_labels`.
     pub fn expert_dodging(&self) -> Result<Tensor, EnvError> {
-        self.check_open()?;
-        if !self.spec.expert_labels {
-            return Err(EnvError::Setup(
-                "expert_dodging: the pool was started without expert_labels".into(),
-            ));
-        }
+        self.check_labelled("expert_dodging")?;
         let n = self.num_envs();
         let mut v = Vec::with_capacity(n);
         for i in 0..n {
@@ -975,6 +965,17 @@ impl EnvPool {
             v.push(d);
         }
         Ok(Tensor::from_slice(&v))
+    }
+
+    /// Open, and started with `expert_labels` (else an error naming `what`).
+    fn check_labelled(&self, what: &str) -> Result<(), EnvError> {
+        self.check_open()?;
+        if !self.spec.expert_labels {
+            return Err(EnvError::Setup(format!(
+                "{what}: the pool was started without expert_labels"
+            )));
+        }
+        Ok(())
     }
 
     /// The current observations of every env (one copy per block).

@@ -33,6 +33,10 @@ fn scalar(x: &Tensor) -> f64 {
 #[test]
 fn weight_one_is_the_plain_mean_and_the_weighted_mean_is_sum_w_l_over_sum_w() {
     let (mean, expert, log_std, value, returns, dodge) = batch();
+    let vf = 0.5;
+    let loss = |w: Option<&Tensor>, kind: ImitationLoss| {
+        imitation_loss_parts(&mean, &log_std, &expert, &value, &returns, w, vf, kind)
+    };
     assert!(dodge_weights(&dodge, 1.0).is_none());
     let w = dodge_weights(&dodge, 4.0).unwrap();
     assert_eq!(Vec::<f32>::try_from(&w).unwrap(), vec![1.0, 1.0, 4.0, 4.0]);
@@ -41,41 +45,13 @@ fn weight_one_is_the_plain_mean_and_the_weighted_mean_is_sum_w_l_over_sum_w() {
     // = 0.5 * (1 + 0 + 1 + 4) / 4 = 0.75
     let se = [1.0, 0.0, 4.0, 1.0];
     let v_loss = 0.75;
-    let vf = 0.5;
-    let (plain, se_plain) = imitation_loss_parts(
-        &mean,
-        &log_std,
-        &expert,
-        &value,
-        &returns,
-        None,
-        vf,
-        ImitationLoss::Mse,
-    );
+    let (plain, se_plain) = loss(None, ImitationLoss::Mse);
     assert!((se_plain - 1.5).abs() < 1e-6);
     assert!((scalar(&plain) - (1.5 + vf * v_loss)).abs() < 1e-6);
     let ones = Tensor::ones([4], (Kind::Float, tch::Device::Cpu));
-    let (same, _) = imitation_loss_parts(
-        &mean,
-        &log_std,
-        &expert,
-        &value,
-        &returns,
-        Some(&ones),
-        vf,
-        ImitationLoss::Mse,
-    );
+    let (same, _) = loss(Some(&ones), ImitationLoss::Mse);
     assert!((scalar(&same) - scalar(&plain)).abs() < 1e-6);
-    let (weighted, se_logged) = imitation_loss_parts(
-        &mean,
-        &log_std,
-        &expert,
-        &value,
-        &returns,
-        Some(&w),
-        vf,
-        ImitationLoss::Mse,
-    );
+    let (weighted, se_logged) = loss(Some(&w), ImitationLoss::Mse);
     let want = (se[0] + se[1] + 4.0 * se[2] + 4.0 * se[3]) / 10.0; // 21 / 10
     assert!((scalar(&weighted) - (want + vf * v_loss)).abs() < 1e-6);
     // the logged squared error stays the unweighted one
@@ -86,16 +62,7 @@ fn weight_one_is_the_plain_mean_and_the_weighted_mean_is_sum_w_l_over_sum_w() {
     let c = 3.0 * (-0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
     let nll: Vec<f64> = se.iter().map(|e| e / (2.0 * var) + c).collect();
     let want = (nll[0] + nll[1] + 4.0 * nll[2] + 4.0 * nll[3]) / 10.0;
-    let (weighted, _) = imitation_loss_parts(
-        &mean,
-        &log_std,
-        &expert,
-        &value,
-        &returns,
-        Some(&w),
-        vf,
-        ImitationLoss::Nll,
-    );
+    let (weighted, _) = loss(Some(&w), ImitationLoss::Nll);
     assert!(
         (scalar(&weighted) - (want + vf * v_loss)).abs() < 1e-5,
         "{} vs {}",

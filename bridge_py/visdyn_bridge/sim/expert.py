@@ -130,21 +130,31 @@ class Expert:
     def _threats(self, truth: Truth) -> list[tuple]:
         """Projectiles whose ballistic path comes within the safety radius of
         the drone's constant-velocity path within the horizon."""
-        pd, vd = truth.drone_position, truth.drone_velocity
         out = []
         for pr in truth.projectiles:
-            safety = pr.radius_m + CF2X.collision_radius_m + self.margin
-            best_d, best_t = math.inf, 0.0
-            for t in self._times:
-                rx = pr.position[0] + pr.velocity[0] * t - pd[0] - vd[0] * t
-                ry = pr.position[1] + pr.velocity[1] * t - pd[1] - vd[1] * t
-                rz = pr.position[2] + (pr.velocity[2] - 0.5 * GRAVITY * t) * t - pd[2] - vd[2] * t
-                d = rx * rx + ry * ry + rz * rz
-                if d < best_d:
-                    best_d, best_t = d, t
-            if math.sqrt(best_d) < safety:
-                out.append((pr, best_t, safety))
+            safety = self.safety_radius(pr)
+            dist, t = self.closest_approach(pr, truth)
+            if dist < safety:
+                out.append((pr, t, safety))
         return out
+
+    def safety_radius(self, pr) -> float:
+        """Distance (m) below which a projectile's closest approach is a threat."""
+        return pr.radius_m + CF2X.collision_radius_m + self.margin
+
+    def closest_approach(self, pr, truth: Truth) -> tuple[float, float]:
+        """The projectile's ballistic path against the drone's constant-velocity
+        motion over the horizon: (closest distance, m; its time, s)."""
+        pd, vd = truth.drone_position, truth.drone_velocity
+        best_d, best_t = math.inf, 0.0
+        for t in self._times:
+            rx = pr.position[0] + pr.velocity[0] * t - pd[0] - vd[0] * t
+            ry = pr.position[1] + pr.velocity[1] * t - pd[1] - vd[1] * t
+            rz = pr.position[2] + (pr.velocity[2] - 0.5 * GRAVITY * t) * t - pd[2] - vd[2] * t
+            d = rx * rx + ry * ry + rz * rz
+            if d < best_d:
+                best_d, best_t = d, t
+        return math.sqrt(best_d), best_t
 
     def _dodge(self, truth: Truth) -> tuple[float, float, float] | None:
         """Pick the side-step direction that best clears every threat while
