@@ -104,3 +104,31 @@ def test_frame_clearance_measures_the_distance_to_the_bars():
         )
     finally:
         w.close()
+
+
+def test_fly_expert_steps_the_expert_until_the_episode_ends_and_refuses_noise_without_rng():
+    import numpy as np
+
+    from visdyn_bridge.sim import fly_expert
+
+    cfg = quiet(**{"time_limit_s": 3.0, "projectiles.first_launch_s": 0.1})
+    w, e = World(cfg), Expert(cfg)
+    try:
+        with pytest.raises(ValueError, match="needs an rng"):
+            next(fly_expert(w, e, 3, noise_mps=0.5))
+        steps = list(fly_expert(w, e, 3))
+        assert steps and all(not (s.result.terminated or s.result.truncated) for s in steps[:-1])
+        last = steps[-1].result
+        assert last.terminated or last.truncated
+        # the labels are the expert's on each step's truth; nothing added without noise
+        again = Expert(cfg)
+        for s in steps:
+            assert np.array_equal(s.action, again.act(s.truth)) and s.dodging == again.dodging
+            assert s.flown is s.action
+        # with noise: the same labels' kind, the flown action differs from the label
+        rng = np.random.default_rng(0)
+        noisy = list(fly_expert(w, e, 3, noise_mps=0.5, rng=rng))
+        assert not np.array_equal(noisy[0].flown, noisy[0].action)
+        assert np.array_equal(noisy[0].action, steps[0].action)  # same first state
+    finally:
+        w.close()

@@ -323,4 +323,20 @@ fn encoder_init_starts_a_trainable_encoder_from_an_agents_patch_encoder() {
         .map(|(k, t)| (t - &source[k]).abs().max().double_value(&[]))
         .fold(0.0, f64::max);
     assert!(far > 1e-3, "a fresh encoder equals the source ({far})");
+
+    // an encoder of another shape is refused, naming the key, before any round
+    let odd = tmp.path().join("odd");
+    std::fs::create_dir_all(&odd).unwrap();
+    let mut pc = cfg1.patch_config();
+    pc.dim = 32;
+    visdyn_models::Checkpoint::<visdyn_models::PatchEncoder>::new(&pc, Device::Cpu)
+        .unwrap()
+        .save(&odd.join("encoder"))
+        .unwrap();
+    cfg.dynamics.encoder_init = Some(odd);
+    let e = phase2::train(&cfg, &opts(&tmp.path().join("odd_run"), false)).unwrap_err();
+    assert!(e.to_string().contains("dynamics.encoder_init"), "{e}");
+    assert!(latest_checkpoint(&tmp.path().join("odd_run"))
+        .unwrap()
+        .is_none());
 }
