@@ -16,6 +16,7 @@ gap, computing the threat is what is hard to learn; if not, the dodge
 direction is. Prints one JSON line.
 
     python scripts/dodge_probe.py [--episodes 60] [--seed0 7000] [--threat-features]
+        [--dodge-rule search|escape]
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ def threat_features(expert: Expert, truth, p_max: int) -> list[float]:
 
 def collect(args) -> dict[str, np.ndarray]:
     cfg = with_overrides(SimConfig(), {"camera.enabled": False, "control.command_frame": "heading"})
-    world, expert = World(cfg), Expert(cfg)
+    world = World(cfg)
+    expert = Expert(cfg, dodge_rule=args.dodge_rule, dodge_band_m=args.dodge_band)
     rng = np.random.default_rng(args.seed0)
     rows, labels, dodges, episode, threats = [], [], [], [], []
     p_max = cfg.projectiles.max_in_flight
@@ -104,6 +106,8 @@ def main() -> None:
     ap.add_argument("--dodge-weight", type=float, default=4.0)
     ap.add_argument("--steps", type=int, default=6000)
     ap.add_argument("--threat-features", action="store_true")
+    ap.add_argument("--dodge-band", type=float, default=0.0)
+    ap.add_argument("--dodge-rule", choices=("search", "escape", "up", "steer"), default="search")
     args = ap.parse_args()
     torch.set_num_threads(1)
     t0 = time.time()
@@ -124,6 +128,8 @@ def main() -> None:
                 "noise_mps": args.noise,
                 "dodge_weight": args.dodge_weight,
                 "threat_features": args.threat_features,
+                "dodge_rule": args.dodge_rule,
+                "dodge_band_m": args.dodge_band,
                 "steps_train": int((~test).sum()),
                 "steps_test": int(test.sum()),
                 "dodge_frac": round(float(d["dodge"].mean()), 4),

@@ -132,3 +132,50 @@ def test_fly_expert_steps_the_expert_until_the_episode_ends_and_refuses_noise_wi
         assert np.array_equal(noisy[0].action, steps[0].action)  # same first state
     finally:
         w.close()
+
+
+@pytest.mark.parametrize("rule,band", [("escape", 0.0), ("up", 0.0), ("steer", 0.0), ("up", 0.4)])
+@pytest.mark.parametrize("side", [3.0, -3.0])
+def test_the_other_dodge_rules_dodge_the_same_throw(rule, band, side):
+    # scripts/dodge_dagger.py's expert variants: the throw that hits a
+    # steering-only drone is dodged by each of them too
+    outcome, hits = outcome_with(lambda cfg: Expert(cfg, dodge_rule=rule, dodge_band_m=band), side)
+    assert hits == 0 and outcome in ("flying", "success")
+
+
+def test_a_dodge_band_scales_the_side_step_with_the_threat():
+    # with a band, a threat just outside the safety radius gets a partial
+    # side step (severity < 1) where the default expert does not dodge at all
+    cfg = quiet(**{"projectiles.launch_rate_hz": 0.0})
+    w = World(cfg)
+    try:
+        w.reset(2)
+        plain, banded = Expert(cfg), Expert(cfg, dodge_band_m=0.4)
+        for _ in range(30):
+            w.step(plain.act(w.truth()))
+        throw_ahead(w, 3.0)
+        partial = 0
+        for _ in range(40):
+            t = w.truth()
+            a = plain.act(t)
+            banded.act(t)
+            if banded.dodging and not plain.dodging:
+                assert 0.0 < banded._severity < 1.0
+                partial += 1
+            if plain.dodging:
+                assert banded.dodging and banded._severity == 1.0
+            r = w.step(a)
+            if r.terminated:
+                break
+        assert partial > 0
+    finally:
+        w.close()
+
+
+def test_unknown_dodge_rules_and_negative_bands_are_refused():
+    with pytest.raises(ValueError, match="dodge_rule"):
+        Expert(quiet(), dodge_rule="sideways")
+    with pytest.raises(ValueError, match="dodge_band_m"):
+        Expert(quiet(), dodge_band_m=-0.1)
+    with pytest.raises(ValueError, match="dodge_band_m"):
+        Expert(quiet(), dodge_band_m=float("nan"))

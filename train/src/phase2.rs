@@ -1063,9 +1063,20 @@ pub struct Phase2Summary {
     pub wall_s: f64,
 }
 
+/// The phase-1 config beside a checkpoint: `config.toml` in a checkpoint
+/// folder, `phase1_config.toml` in a shipped agent folder (`models/shipped/*`).
+pub fn phase1_config_path(ck: &Path) -> PathBuf {
+    let shipped = ck.join("phase1_config.toml");
+    if !ck.join("config.toml").exists() && shipped.exists() {
+        shipped
+    } else {
+        ck.join("config.toml")
+    }
+}
+
 /// The phase-1 run's config with phase 2's sim table (when it has one).
 fn phase1_config(ck: &Path, cfg: &Phase2Config) -> anyhow::Result<TrainConfig> {
-    let mut p1 = TrainConfig::load(&ck.join("config.toml"))
+    let mut p1 = TrainConfig::load(&phase1_config_path(ck))
         .with_context(|| format!("the phase-1 config beside {}", ck.display()))?;
     if !cfg.sim.is_empty() {
         p1.sim = cfg.sim.clone();

@@ -340,3 +340,43 @@ fn encoder_init_starts_a_trainable_encoder_from_an_agents_patch_encoder() {
         .unwrap()
         .is_none());
 }
+
+#[test]
+fn phase2_takes_a_shipped_agent_folder_and_names_a_missing_phase1_config() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let ck1 = phase1_folder(tmp.path());
+    // the layout of models/shipped/<variant>: the weights, and the phase-1
+    // config as phase1_config.toml
+    let shipped = tmp.path().join("shipped");
+    std::fs::create_dir_all(&shipped).unwrap();
+    for entry in std::fs::read_dir(&ck1).unwrap() {
+        let p = entry.unwrap().path();
+        if p.file_name().unwrap() != "config.toml" {
+            std::fs::copy(&p, shipped.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    let mut cfg = config(&shipped, 1);
+    cfg.data.onpolicy_steps = 0;
+    cfg.eval.episodes = 0;
+    let err = phase2::train(&cfg, &opts(&tmp.path().join("none"), false)).unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains("the phase-1 config beside") && msg.contains("shipped"),
+        "{msg}"
+    );
+
+    std::fs::copy(ck1.join("config.toml"), shipped.join("phase1_config.toml")).unwrap();
+    assert_eq!(
+        phase2::phase1_config_path(&shipped),
+        shipped.join("phase1_config.toml")
+    );
+    assert_eq!(phase2::phase1_config_path(&ck1), ck1.join("config.toml"));
+    let run = tmp.path().join("run");
+    let summary = phase2::train(&cfg, &opts(&run, false)).unwrap();
+    assert_eq!(summary.rounds, 1);
+    let (bags, _, _) = summary.last_eval.unwrap();
+    assert!(bags.unwrap().all.is_finite(), "held-out nMSE of the bag");
+    let ck = latest_checkpoint(&run).unwrap().unwrap();
+    assert!(ck.join("dynamics.safetensors").exists());
+}

@@ -18,6 +18,16 @@ A classical baseline (and later the source of demonstrations):
   response (tau = 0.2 s) and scoring clearance from every threat, minus a
   penalty for coming near a gate frame, the ground or the ceiling; a
   quarter of the gate-steering command is kept.
+
+Variants of the dodge for ablations (``scripts/dodge_dagger.py``; the graph's
+Rust port, ``visdyn_nodes::expert``, flies the default): ``dodge_rule``
+"escape" (away from the nearest threat's closest approach), "up" or "steer"
+(the component of world up, or of the gate-steering command, perpendicular
+to the threat's relative path) instead of the search, which stays the
+fallback when that direction would not clear or would hit a frame, the
+ground or the ceiling; ``dodge_band_m`` > 0 starts the dodge that far
+outside the safety radius and scales it by the threat's severity (0 at the
+band's edge, 1 at the safety radius) instead of all or nothing.
 """
 
 from __future__ import annotations
@@ -48,7 +58,19 @@ class Expert:
         horizon_s: float = 1.2,
         safety_margin_m: float = 0.22,
         dodge: bool = True,
+        dodge_rule: str = "search",
+        dodge_band_m: float = 0.0,
     ) -> None:
+        if not dodge_band_m >= 0.0:
+            raise ValueError(f"Expert: dodge_band_m must be >= 0, not {dodge_band_m}")
+        self.band = dodge_band_m
+        self._severity = 1.0
+        if dodge_rule not in ("search", "escape", "up", "steer"):
+            raise ValueError(
+                "Expert: dodge_rule must be 'search', 'escape', 'up' or 'steer', "
+                f"not {dodge_rule!r}"
+            )
+        self.dodge_rule = dodge_rule
         self.config = config if config is not None else SimConfig()
         self.cap = self.config.control.speed_cap_mps
         self.cruise = min(cruise_mps, self.cap)
@@ -67,7 +89,15 @@ class Expert:
         v = self._steer(truth)
         dodge = self._dodge(truth) if self.dodge_enabled else None
         self.dodging = dodge is not None
-        if dodge is not None:
+        if dodge is not None and self.band > 0.0:
+            w = self._severity
+            keep = 1.0 - 0.75 * w
+            v = (
+                w * dodge[0] * self.cap + keep * v[0],
+                w * dodge[1] * self.cap + keep * v[1],
+                w * dodge[2] * self.cap + keep * v[2],
+            )
+        elif dodge is not None:
             v = (
                 dodge[0] * self.cap + 0.25 * v[0],
                 dodge[1] * self.cap + 0.25 * v[1],
@@ -131,11 +161,14 @@ class Expert:
         """Projectiles whose ballistic path comes within the safety radius of
         the drone's constant-velocity path within the horizon."""
         out = []
+        self._severity = 0.0
         for pr in truth.projectiles:
             safety = self.safety_radius(pr)
             dist, t = self.closest_approach(pr, truth)
-            if dist < safety:
+            if dist < safety + self.band:
                 out.append((pr, t, safety))
+                sev = 1.0 if self.band <= 0.0 else min(1.0, (safety + self.band - dist) / self.band)
+                self._severity = max(self._severity, sev)
         return out
 
     def safety_radius(self, pr) -> float:
@@ -188,41 +221,84 @@ class Expert:
         gn = truth.gate.normal
         cands += [gn, (-gn[0], -gn[1], -gn[2])]
         steer = self._steer(truth)
+        if self.dodge_rule != "search":
+            if self.dodge_rule == "escape":
+                d = self._escape(truth, pr0, t0, u, e1, steer)
+            else:
+                ref = (0.0, 0.0, 1.0) if self.dodge_rule == "up" else steer
+                d = _perpendicular(ref, u, e1)
+            clear, hazard = self._predict(truth, d, threats, times)
+            if hazard <= 0.0 and clear >= 0.0:
+                return d
         sn = _norm(steer) or 1.0
         near_gates = [g for g in truth.gates if math.dist(g.centre, pd) < 3.0 + g.width_m] or [
             truth.gate
         ]
         best, best_score = None, -math.inf
-        tau = self.tau
         for d in cands:
-            vc = (d[0] * self.cap, d[1] * self.cap, d[2] * self.cap)
-            clear = math.inf
-            hazard = 0.0
-            for t in times:
-                f = tau * (1.0 - math.exp(-t / tau))
-                q = (
-                    pd[0] + vc[0] * t + (vd[0] - vc[0]) * f,
-                    pd[1] + vc[1] * t + (vd[1] - vc[1]) * f,
-                    pd[2] + vc[2] * t + (vd[2] - vc[2]) * f,
-                )
-                for pr, _, safety in threats:
-                    rz = pr.position[2] + (pr.velocity[2] - 0.5 * GRAVITY * t) * t - q[2]
-                    rx = pr.position[0] + pr.velocity[0] * t - q[0]
-                    ry = pr.position[1] + pr.velocity[1] * t - q[1]
-                    clear = min(clear, math.sqrt(rx * rx + ry * ry + rz * rz) - safety)
-                if q[2] < self.min_height:
-                    hazard = max(hazard, self.min_height - q[2])
-                for g in near_gates:
-                    fc = frame_clearance(g, q, truth.post) - CF2X.collision_radius_m - 0.05
-                    if fc < 0.0:
-                        hazard = max(hazard, -fc)
-                if q[2] > self.config.course.ceiling_m - 0.3:
-                    hazard = max(hazard, q[2] - self.config.course.ceiling_m + 0.3)
+            clear, hazard = self._predict(truth, d, threats, times, near_gates)
             along = (d[0] * steer[0] + d[1] * steer[1] + d[2] * steer[2]) / sn
             score = min(clear, 0.3) - 4.0 * hazard + 0.05 * along
             if score > best_score:
                 best, best_score = d, score
         return best
+
+    def _escape(self, truth: Truth, pr0, t0: float, u, e1, steer) -> tuple[float, float, float]:
+        """The "escape" rule: straight away from the nearest threat's closest
+        approach, perpendicular to its relative path (a smooth function of the
+        state, where the search's arg-max among ties is not); on a dead-centre
+        approach, the side of the plane the gate steering points to."""
+        pd, vd = truth.drone_position, truth.drone_velocity
+        r = (
+            pd[0] + vd[0] * t0 - (pr0.position[0] + pr0.velocity[0] * t0),
+            pd[1] + vd[1] * t0 - (pr0.position[1] + pr0.velocity[1] * t0),
+            pd[2] + vd[2] * t0 - (pr0.position[2] + (pr0.velocity[2] - 0.5 * GRAVITY * t0) * t0),
+        )
+        ru = r[0] * u[0] + r[1] * u[1] + r[2] * u[2]
+        rp = (r[0] - ru * u[0], r[1] - ru * u[1], r[2] - ru * u[2])
+        n = _norm(rp)
+        if n < 0.02:
+            su = steer[0] * u[0] + steer[1] * u[1] + steer[2] * u[2]
+            rp = (steer[0] - su * u[0], steer[1] - su * u[1], steer[2] - su * u[2])
+            n = _norm(rp)
+            if n < 1e-6:
+                return e1
+        return (rp[0] / n, rp[1] / n, rp[2] / n)
+
+    def _predict(self, truth: Truth, d, threats, times, near_gates=None) -> tuple[float, float]:
+        """Side-stepping along ``d`` at full speed (first-order velocity
+        response): (least clearance from the threats, m; worst intrusion into
+        a frame, the ground or the ceiling, m)."""
+        pd, vd = truth.drone_position, truth.drone_velocity
+        if near_gates is None:
+            near_gates = [g for g in truth.gates if math.dist(g.centre, pd) < 3.0 + g.width_m] or [
+                truth.gate
+            ]
+        tau = self.tau
+        vc = (d[0] * self.cap, d[1] * self.cap, d[2] * self.cap)
+        clear = math.inf
+        hazard = 0.0
+        for t in times:
+            f = tau * (1.0 - math.exp(-t / tau))
+            q = (
+                pd[0] + vc[0] * t + (vd[0] - vc[0]) * f,
+                pd[1] + vc[1] * t + (vd[1] - vc[1]) * f,
+                pd[2] + vc[2] * t + (vd[2] - vc[2]) * f,
+            )
+            for pr, _, safety in threats:
+                rz = pr.position[2] + (pr.velocity[2] - 0.5 * GRAVITY * t) * t - q[2]
+                rx = pr.position[0] + pr.velocity[0] * t - q[0]
+                ry = pr.position[1] + pr.velocity[1] * t - q[1]
+                clear = min(clear, math.sqrt(rx * rx + ry * ry + rz * rz) - safety)
+            if q[2] < self.min_height:
+                hazard = max(hazard, self.min_height - q[2])
+            for g in near_gates:
+                fc = frame_clearance(g, q, truth.post) - CF2X.collision_radius_m - 0.05
+                if fc < 0.0:
+                    hazard = max(hazard, -fc)
+            if q[2] > self.config.course.ceiling_m - 0.3:
+                hazard = max(hazard, q[2] - self.config.course.ceiling_m + 0.3)
+        return clear, hazard
 
 
 @dataclass(frozen=True)
@@ -269,6 +345,16 @@ def fly_expert(
         obs = res.observation
         if res.terminated or res.truncated:
             return
+
+
+def _perpendicular(ref, u, fallback):
+    """The unit component of ``ref`` perpendicular to the unit vector ``u``."""
+    ru = ref[0] * u[0] + ref[1] * u[1] + ref[2] * u[2]
+    p = (ref[0] - ru * u[0], ref[1] - ru * u[1], ref[2] - ru * u[2])
+    n = _norm(p)
+    if n < 1e-6:
+        return fallback
+    return (p[0] / n, p[1] / n, p[2] / n)
 
 
 def _cross(a, b):
