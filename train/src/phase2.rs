@@ -15,7 +15,11 @@
 //!   Each round trains on the offline windows plus that round's on-policy
 //!   windows, so a round depends only on the weights at its start: the
 //!   checkpoint at a round's end holds all the state there is, and `--resume`
-//!   gives exactly what an unbroken run gives.
+//!   gives exactly what an unbroken run gives. With `data.onpolicy_keep` > 0
+//!   the on-policy windows of every round are aggregated instead (DAgger's
+//!   aggregation, as phase 1's imitation does): a seeded reservoir of at most
+//!   that many; each round's windows are saved in `onpolicy/` of the run
+//!   folder and `--resume` replays them into the reservoir, so it stays exact.
 //!
 //! Evaluation (every `eval.every` rounds and at the end): the normalized MSE
 //! (squared error / the variance of the true tokens, gate and projectile
@@ -114,6 +118,12 @@ pub struct DataConfig {
     pub max_heldout_windows: usize,
     /// On-policy env steps per round (all envs together), flown on the predictions.
     pub onpolicy_steps: usize,
+    /// DAgger's aggregation for the on-policy windows: at most this many are kept
+    /// across rounds (a seeded reservoir over every round's windows, each round's
+    /// saved in the run folder's `onpolicy/` for `--resume`); 0 (default): each
+    /// round trains on its own on-policy windows only.
+    #[serde(default)]
+    pub onpolicy_keep: usize,
 }
 
 /// The dynamics module: sizes (`image_dim`, `token_dim`, `p_max` come from the policy)
@@ -303,6 +313,12 @@ impl Phase2Config {
                 ));
             }
         }
+        if self.data.onpolicy_keep > 0 && self.data.onpolicy_steps == 0 {
+            return Err(err(
+                "data.onpolicy_keep",
+                "keeps on-policy windows across rounds: needs data.onpolicy_steps > 0",
+            ));
+        }
         if self.data.onpolicy_steps == 0 && self.data.bags.is_empty() {
             return Err(err(
                 "data",
@@ -454,6 +470,132 @@ impl Windows {
             mask: self.mask.index_select(0, idx),
         }
     }
+}
+
+const WINDOW_FIELDS: [&str; 5] = ["frames", "actions", "valid", "rows", "mask"];
+
+impl Windows {
+    fn shallow_clone(&self) -> Windows {
+        Windows {
+            frames: self.frames.shallow_clone(),
+            actions: self.actions.shallow_clone(),
+            valid: self.valid.shallow_clone(),
+            rows: self.rows.shallow_clone(),
+            mask: self.mask.shallow_clone(),
+        }
+    }
+
+    fn fields(&self) -> [&Tensor; 5] {
+        [
+            &self.frames,
+            &self.actions,
+            &self.valid,
+            &self.rows,
+            &self.mask,
+        ]
+    }
+
+    fn save(&self, path: &Path) -> anyhow::Result<()> {
+        let tmp = path.with_extension("tmp-write");
+        let named: Vec<(&str, &Tensor)> =
+            WINDOW_FIELDS.iter().copied().zip(self.fields()).collect();
+        Tensor::write_safetensors(&named, &tmp)?;
+        std::fs::File::open(&tmp)?.sync_all()?;
+        std::fs::rename(&tmp, path)?;
+        Ok(())
+    }
+
+    fn load(path: &Path) -> anyhow::Result<Windows> {
+        let mut map: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(path)
+            .with_context(|| format!("{}: on-policy windows", path.display()))?
+            .into_iter()
+            .collect();
+        let mut take = |k: &str| {
+            map.remove(k)
+                .with_context(|| format!("{}: no tensor {k}", path.display()))
+        };
+        Ok(Windows {
+            frames: take("frames")?,
+            actions: take("actions")?,
+            valid: take("valid")?,
+            rows: take("rows")?,
+            mask: take("mask")?,
+        })
+    }
+}
+
+/// The on-policy windows kept across rounds (`data.onpolicy_keep`): a
+/// reservoir sample of every window flown so far, each kept with equal
+/// probability, decided by a seeded generator in the windows' order, so that
+/// replaying the saved rounds rebuilds it exactly.
+struct OnPolicyReservoir {
+    keep: usize,
+    seen: u64,
+    rng: SplitMix64,
+    data: Option<Windows>,
+}
+
+impl OnPolicyReservoir {
+    fn new(keep: usize, seed: u64) -> Self {
+        Self {
+            keep,
+            seen: 0,
+            rng: SplitMix64(seed ^ 0x0A66_0E6A_7E00_0001),
+            data: None,
+        }
+    }
+
+    fn len(&self) -> i64 {
+        self.data.as_ref().map_or(0, Windows::len)
+    }
+
+    /// Offers a round's windows, one after the other.
+    fn add(&mut self, w: &Windows) {
+        let mut len = self.len() as usize;
+        let mut append = Vec::new();
+        let mut replace = std::collections::BTreeMap::new(); // slot -> window (last wins)
+        for i in 0..w.len() {
+            self.seen += 1;
+            if len < self.keep {
+                append.push(i);
+                len += 1;
+            } else {
+                let k = (self.rng.next() % self.seen) as usize;
+                if k < self.keep {
+                    replace.insert(k as i64, i);
+                }
+            }
+        }
+        if !append.is_empty() {
+            let new = w.select(&Tensor::from_slice(&append));
+            self.data = match self.data.take() {
+                None => Some(new),
+                Some(old) => Windows::cat(&[&old, &new]),
+            };
+        }
+        if !replace.is_empty() {
+            let slots: Vec<i64> = replace.keys().copied().collect();
+            let src: Vec<i64> = replace.values().copied().collect();
+            let (slots, src) = (Tensor::from_slice(&slots), Tensor::from_slice(&src));
+            let new = w.select(&src);
+            let d = self.data.as_mut().expect("a full reservoir has data");
+            for (dst, from) in [
+                (&mut d.frames, &new.frames),
+                (&mut d.actions, &new.actions),
+                (&mut d.valid, &new.valid),
+                (&mut d.rows, &new.rows),
+                (&mut d.mask, &new.mask),
+            ] {
+                let _ = dst.index_copy_(0, &slots, from);
+            }
+        }
+    }
+}
+
+fn onpolicy_path(run_dir: &Path, round: u64) -> PathBuf {
+    run_dir
+        .join("onpolicy")
+        .join(format!("round-{round:06}.safetensors"))
 }
 
 /// Lists of per-window tensors, stacked at the end.
@@ -1213,6 +1355,17 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
     }
     let mut metrics = Csv::open(&run_dir.join("metrics.csv"), &METRICS_COLUMNS)?;
     let mut eval_csv = Csv::open(&run_dir.join("eval.csv"), &EVAL_COLUMNS)?;
+    // ---- on-policy windows kept across rounds: replay the saved rounds -------
+    let mut reservoir = (cfg.data.onpolicy_keep > 0)
+        .then(|| OnPolicyReservoir::new(cfg.data.onpolicy_keep, cfg.run.seed));
+    if let Some(res) = reservoir.as_mut() {
+        std::fs::create_dir_all(run_dir.join("onpolicy"))?;
+        for r in 1..=round0 {
+            res.add(&Windows::load(&onpolicy_path(run_dir, r)).with_context(|| {
+                format!("--resume: the on-policy windows of round {r} (data.onpolicy_keep)")
+            })?);
+        }
+    }
 
     // ---- data: offline windows (deterministic, rebuilt on resume) ----------
     let (offline, heldout, offline_seen) =
@@ -1264,6 +1417,17 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
         };
         env_steps += cfg.data.onpolicy_steps as u64;
         let collect_s = round_start.elapsed().as_secs_f64();
+        let onpolicy = match reservoir.as_mut() {
+            Some(res) => {
+                onpolicy.save(&onpolicy_path(run_dir, round))?;
+                res.add(&onpolicy);
+                res.data
+                    .as_ref()
+                    .map(Windows::shallow_clone)
+                    .unwrap_or_else(|| WindowsBuilder::default().build())
+            }
+            None => onpolicy,
+        };
         let data = Windows::cat(&[&offline, &onpolicy]).context("no training windows")?;
         // ---- updates -------------------------------------------------------
         let lr = cfg.optim.learning_rate_at(round, cfg.run.rounds);
@@ -1460,6 +1624,62 @@ fn load_params(named: &[(String, Tensor)], path: &Path) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Windows whose every field carries the window's number `i`.
+    fn numbered(range: std::ops::Range<i64>) -> Windows {
+        let ids = Tensor::arange_start(range.start, range.end, (Kind::Float, Device::Cpu));
+        let n = range.end - range.start;
+        Windows {
+            frames: ids.view([n, 1, 1]).repeat([1, 2, 3]),
+            actions: ids.view([n, 1, 1]).repeat([1, 2, 3]),
+            valid: ids.view([n, 1]).repeat([1, 2]),
+            rows: ids.view([n, 1, 1]).repeat([1, 2, 9]),
+            mask: ids.view([n, 1]).repeat([1, 2]),
+        }
+    }
+
+    #[test]
+    fn the_onpolicy_reservoir_is_algorithm_r_in_the_windows_order_across_batches() {
+        // the reference: one window at a time, the same generator
+        let (keep, seed) = (5usize, 7u64);
+        let mut rng = OnPolicyReservoir::new(keep, seed).rng;
+        let mut slots: Vec<i64> = Vec::new();
+        for (seen, i) in (0..40i64).enumerate() {
+            if slots.len() < keep {
+                slots.push(i);
+            } else {
+                let k = (rng.next() % (seen as u64 + 1)) as usize;
+                if k < keep {
+                    slots[k] = i;
+                }
+            }
+        }
+        // batches of uneven size, one filling the reservoir part way through
+        let mut res = OnPolicyReservoir::new(keep, seed);
+        for r in [0..3, 3..11, 11..12, 12..40] {
+            res.add(&numbered(r));
+        }
+        let d = res.data.as_ref().unwrap();
+        assert_eq!(res.seen, 40);
+        for (name, t) in WINDOW_FIELDS.iter().zip(d.fields()) {
+            let first = t.reshape([keep as i64, -1]).select(1, 0);
+            assert_eq!(
+                Vec::<f32>::try_from(&first).unwrap(),
+                slots.iter().map(|&i| i as f32).collect::<Vec<_>>(),
+                "{name}"
+            );
+            // every element of a window is that window's
+            let flat = t.reshape([keep as i64, -1]);
+            assert!(
+                bool::try_from(flat.eq_tensor(&first.unsqueeze(1)).all()).unwrap(),
+                "{name}"
+            );
+        }
+        assert!(
+            slots.iter().any(|&i| i >= 12),
+            "the reservoir took later windows too"
+        );
+    }
 
     #[test]
     fn the_matched_error_is_zero_for_a_perfect_prediction_in_any_query_order() {

@@ -380,3 +380,79 @@ fn phase2_takes_a_shipped_agent_folder_and_names_a_missing_phase1_config() {
     let ck = latest_checkpoint(&run).unwrap().unwrap();
     assert!(ck.join("dynamics.safetensors").exists());
 }
+
+#[test]
+fn onpolicy_keep_aggregates_the_rounds_windows_and_resumes_exactly() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let ck1 = phase1_folder(tmp.path());
+    let cfg = |rounds| {
+        let mut c = config(&ck1, rounds);
+        c.data.onpolicy_keep = 20; // 16 windows a round: full in round 2, then a reservoir
+        c
+    };
+    let a = tmp.path().join("a");
+    phase2::train(&cfg(3), &opts(&a, false)).unwrap();
+    let text = std::fs::read_to_string(a.join("metrics.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let col = header
+        .iter()
+        .position(|h| *h == "charts/windows_onpolicy")
+        .unwrap();
+    let kept: Vec<&str> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(col).unwrap())
+        .collect();
+    assert_eq!(kept, ["16", "20", "20"], "the windows trained on per round");
+    for r in 1..=3 {
+        assert!(a
+            .join(format!("onpolicy/round-00000{r}.safetensors"))
+            .exists());
+    }
+
+    // broken after round 1 and after round 2 (a reservoir already full):
+    // the same rows and weights as the unbroken run
+    let b = tmp.path().join("b");
+    phase2::train(&cfg(1), &opts(&b, false)).unwrap();
+    phase2::train(&cfg(2), &opts(&b, true)).unwrap();
+    phase2::train(&cfg(3), &opts(&b, true)).unwrap();
+    assert_eq!(
+        rows_without_wall_clock(&b.join("metrics.csv")),
+        rows_without_wall_clock(&a.join("metrics.csv"))
+    );
+    assert_eq!(
+        rows_without_wall_clock(&b.join("eval.csv")),
+        rows_without_wall_clock(&a.join("eval.csv"))
+    );
+    let (ka, kb) = (
+        latest_checkpoint(&a).unwrap().unwrap(),
+        latest_checkpoint(&b).unwrap().unwrap(),
+    );
+    for f in ["trainable.safetensors", "optimizer.safetensors"] {
+        assert_eq!(
+            std::fs::read(ka.join(f)).unwrap(),
+            std::fs::read(kb.join(f)).unwrap(),
+            "{f} differs after resume"
+        );
+    }
+
+    // a lost round file: --resume says which, before any work
+    let c = tmp.path().join("c");
+    phase2::train(&cfg(1), &opts(&c, false)).unwrap();
+    std::fs::remove_file(c.join("onpolicy/round-000001.safetensors")).unwrap();
+    let err = phase2::train(&cfg(2), &opts(&c, true)).unwrap_err();
+    assert!(format!("{err:#}").contains("round 1"), "{err:#}");
+}
+
+#[test]
+fn onpolicy_keep_without_onpolicy_steps_is_refused_naming_the_key() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let ck1 = phase1_folder(tmp.path());
+    let mut c = config(&ck1, 1);
+    c.data.onpolicy_keep = 100;
+    c.data.onpolicy_steps = 0;
+    let err = c.validate().unwrap_err().to_string();
+    assert!(err.contains("data.onpolicy_keep"), "{err}");
+}
