@@ -109,6 +109,16 @@ def fly_learner(
             return
 
 
+def fly_expert_limited(world: World, expert: Expert, seed: int, accel: float) -> dict:
+    """One episode of the expert, its commands through the rate limit; its stats."""
+    world.reset(seed)
+    limit = RateLimit(accel, 30.0)
+    while True:
+        res = world.step(np.asarray(limit(expert.act(world.truth())), np.float32))
+        if res.terminated or res.truncated:
+            return res.info["episode"]
+
+
 def score(infos: list[dict]) -> dict:
     n = len(infos)
     return {
@@ -136,8 +146,9 @@ def main() -> None:
         "--accel-limit",
         type=float,
         default=0.0,
-        help="m/s^2: cmd_vel_node's rate limit (15 in the graph) on the learner's evaluation"
-        " flights (and, with --train-accel-limit, on its training flights); 0: off",
+        help="m/s^2: cmd_vel_node's rate limit (15 in the graph) on the evaluation flights of"
+        " the learner and the expert (and, with --train-accel-limit, on the learner's"
+        " training flights); 0: off",
     )
     ap.add_argument("--train-accel-limit", action="store_true")
     args = ap.parse_args()
@@ -184,8 +195,7 @@ def main() -> None:
         for s in range(args.eval_seed0, args.eval_seed0 + args.eval):
             *_, last = fly_learner(world, expert, learner, s, cap, args.accel_limit)
             learned.append(last[-1].info["episode"])
-            *_, last_expert = fly_expert(world, expert, s)
-            flown_by_expert.append(last_expert.result.info["episode"])
+            flown_by_expert.append(fly_expert_limited(world, expert, s, args.accel_limit))
     finally:
         world.close()
     print(
