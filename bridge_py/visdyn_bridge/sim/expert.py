@@ -255,15 +255,9 @@ class Expert:
             pd[2] + vd[2] * t0 - (pr0.position[2] + (pr0.velocity[2] - 0.5 * GRAVITY * t0) * t0),
         )
         ru = r[0] * u[0] + r[1] * u[1] + r[2] * u[2]
-        rp = (r[0] - ru * u[0], r[1] - ru * u[1], r[2] - ru * u[2])
-        n = _norm(rp)
-        if n < 0.02:
-            su = steer[0] * u[0] + steer[1] * u[1] + steer[2] * u[2]
-            rp = (steer[0] - su * u[0], steer[1] - su * u[1], steer[2] - su * u[2])
-            n = _norm(rp)
-            if n < 1e-6:
-                return e1
-        return (rp[0] / n, rp[1] / n, rp[2] / n)
+        if _norm((r[0] - ru * u[0], r[1] - ru * u[1], r[2] - ru * u[2])) < 0.02:
+            return _perpendicular(steer, u, e1)
+        return _perpendicular(r, u, e1)
 
     def _predict(self, truth: Truth, d, threats, times, near_gates=None) -> tuple[float, float]:
         """Side-stepping along ``d`` at full speed (first-order velocity
