@@ -24,14 +24,11 @@ def fly(world: World, expert: Expert, max_steps: int = 900):
 @pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
 def test_without_projectiles_the_expert_passes_every_gate(seed):
     cfg = quiet(**{"projectiles.enabled": False})
-    w = World(cfg)
-    try:
+    with World(cfg) as w:
         w.reset(seed)
         r = fly(w, Expert(cfg))
-        assert r.info["episode"]["outcome"] == "success"
-        assert r.info["episode"]["mean_time_between_gates_s"] < 3.0
-    finally:
-        w.close()
+    assert r.info["episode"]["outcome"] == "success"
+    assert r.info["episode"]["mean_time_between_gates_s"] < 3.0
 
 
 class SteerOnly(Expert):
@@ -47,24 +44,31 @@ def throw_ahead(w: World, side: float) -> None:
     w.projectiles.launch(LaunchPlan(launch, ballistic_velocity(launch, aim, t), t, aim), w.time_s)
 
 
+def cruise_then_throw(w: World, expert: Expert, side: float) -> None:
+    """Seed 2 without random throws: 30 steps towards the first gate (steady
+    speed by then), then one throw from `side` at where the drone will be."""
+    w.reset(2)
+    for _ in range(30):
+        w.step(expert.act(w.truth()))
+    throw_ahead(w, side)
+
+
+def no_throws() -> SimConfig:
+    return quiet(**{"projectiles.launch_rate_hz": 0.0})
+
+
 def outcome_with(expert_cls, side: float) -> tuple[str, int]:
-    cfg = quiet(**{"projectiles.launch_rate_hz": 0.0})
-    w = World(cfg)
-    try:
-        w.reset(2)
-        expert = expert_cls(cfg)
-        for _ in range(30):  # cruise towards the first gate (steady speed by now)
-            w.step(expert.act(w.truth()))
-        throw_ahead(w, side)
+    cfg = no_throws()
+    expert = expert_cls(cfg)
+    with World(cfg) as w:
+        cruise_then_throw(w, expert, side)
         hits = 0
         for _ in range(40):
             r = w.step(expert.act(w.truth()))
             hits += "hit" in r.events
             if r.terminated:
                 break
-        return (r.info.get("episode") or {}).get("outcome", "flying"), hits
-    finally:
-        w.close()
+    return (r.info.get("episode") or {}).get("outcome", "flying"), hits
 
 
 @pytest.mark.parametrize("side", [3.0, -3.0])
@@ -76,8 +80,7 @@ def test_a_throw_that_hits_a_steering_only_drone_is_dodged_by_the_expert(side):
 
 def test_expert_commands_respect_the_speed_cap():
     cfg = quiet(**{"projectiles.launch_rate_hz": 3.0})
-    w = World(cfg)
-    try:
+    with World(cfg) as w:
         w.reset(7)
         ex = Expert(cfg)
         for _ in range(200):
@@ -87,23 +90,16 @@ def test_expert_commands_respect_the_speed_cap():
             assert w.stats.actions_clamped == 0
             if r.terminated or r.truncated:
                 break
-    finally:
-        w.close()
 
 
 def test_frame_clearance_measures_the_distance_to_the_bars():
-    w = World(quiet())
-    try:
+    with World(quiet()) as w:
         w.reset(0)
         g = w.gates[0]
-        assert frame_clearance(g, g.centre) == pytest.approx(0.4)  # half the opening
-        on_bar = g.to_world((0.0, 0.45, 0.0))
-        assert frame_clearance(g, on_bar) == 0.0
-        assert frame_clearance(g, g.to_world((1.0, 0.0, 0.0))) == pytest.approx(
-            math.hypot(0.95, 0.4)
-        )
-    finally:
-        w.close()
+    assert frame_clearance(g, g.centre) == pytest.approx(0.4)  # half the opening
+    on_bar = g.to_world((0.0, 0.45, 0.0))
+    assert frame_clearance(g, on_bar) == 0.0
+    assert frame_clearance(g, g.to_world((1.0, 0.0, 0.0))) == pytest.approx(math.hypot(0.95, 0.4))
 
 
 def test_fly_expert_steps_the_expert_until_the_episode_ends_and_refuses_noise_without_rng():
@@ -112,8 +108,8 @@ def test_fly_expert_steps_the_expert_until_the_episode_ends_and_refuses_noise_wi
     from visdyn_bridge.sim import fly_expert
 
     cfg = quiet(**{"time_limit_s": 3.0, "projectiles.first_launch_s": 0.1})
-    w, e = World(cfg), Expert(cfg)
-    try:
+    e = Expert(cfg)
+    with World(cfg) as w:
         with pytest.raises(ValueError, match="needs an rng"):
             next(fly_expert(w, e, 3, noise_mps=0.5))
         steps = list(fly_expert(w, e, 3))
@@ -130,8 +126,6 @@ def test_fly_expert_steps_the_expert_until_the_episode_ends_and_refuses_noise_wi
         noisy = list(fly_expert(w, e, 3, noise_mps=0.5, rng=rng))
         assert not np.array_equal(noisy[0].flown, noisy[0].action)
         assert np.array_equal(noisy[0].action, steps[0].action)  # same first state
-    finally:
-        w.close()
 
 
 @pytest.mark.parametrize("rule,band", [("escape", 0.0), ("up", 0.0), ("steer", 0.0), ("up", 0.4)])
@@ -146,14 +140,10 @@ def test_the_other_dodge_rules_dodge_the_same_throw(rule, band, side):
 def test_a_dodge_band_scales_the_side_step_with_the_threat():
     # with a band, a threat just outside the safety radius gets a partial
     # side step (severity < 1) where the default expert does not dodge at all
-    cfg = quiet(**{"projectiles.launch_rate_hz": 0.0})
-    w = World(cfg)
-    try:
-        w.reset(2)
-        plain, banded = Expert(cfg), Expert(cfg, dodge_band_m=0.4)
-        for _ in range(30):
-            w.step(plain.act(w.truth()))
-        throw_ahead(w, 3.0)
+    cfg = no_throws()
+    plain, banded = Expert(cfg), Expert(cfg, dodge_band_m=0.4)
+    with World(cfg) as w:
+        cruise_then_throw(w, plain, 3.0)
         partial = 0
         for _ in range(40):
             t = w.truth()
@@ -167,9 +157,7 @@ def test_a_dodge_band_scales_the_side_step_with_the_threat():
             r = w.step(a)
             if r.terminated:
                 break
-        assert partial > 0
-    finally:
-        w.close()
+    assert partial > 0
 
 
 def test_unknown_dodge_rules_and_negative_bands_are_refused():

@@ -189,3 +189,12 @@ def test_the_speed_cap_bounds_the_flown_speed():
         assert speeds[-1] == pytest.approx(cap, rel=0.08)
     finally:
         w.close()
+
+
+def test_a_world_used_as_a_context_manager_disconnects_its_client_on_exit():
+    with World(quiet_config()) as w:
+        w.reset(0)
+        client = w.client
+        assert p.isConnected(physicsClientId=client)
+    assert w.client == -1 and not p.isConnected(physicsClientId=client)
+    w.close()  # closing twice is harmless

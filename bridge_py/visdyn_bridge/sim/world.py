@@ -472,7 +472,13 @@ class World:
                 pass
             self.client = -1
 
-    def __del__(self) -> None:  # best effort; close() is the API
+    def __enter__(self) -> "World":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # best effort; close() (or `with World(...)`) is the API
         try:
             self.close()
         except Exception:
