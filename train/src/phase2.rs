@@ -124,6 +124,15 @@ pub struct DataConfig {
     /// round trains on its own on-policy windows only.
     #[serde(default)]
     pub onpolicy_keep: usize,
+    /// Photometric jitter of the training windows' images, strength `s` in
+    /// [0, 1): per window one brightness gain and one contrast factor drawn from
+    /// [1 - s, 1 + s] and a colour tint per channel from [1 - s/2, 1 + s/2], the
+    /// same for the window's N frames (an episode's light does not flicker).
+    /// Only the updates see it, never the flights or the held-out nMSE. Needs
+    /// the frames stored as images (a patch encoder, the policy's or a trainable
+    /// one; not DINOv2 features). 0 (default): off.
+    #[serde(default)]
+    pub photometric: f64,
 }
 
 /// The dynamics module: sizes (`image_dim`, `token_dim`, `p_max` come from the policy)
@@ -317,6 +326,15 @@ impl Phase2Config {
             return Err(err(
                 "data.onpolicy_keep",
                 "keeps on-policy windows across rounds: needs data.onpolicy_steps > 0",
+            ));
+        }
+        if !(self.data.photometric.is_finite() && (0.0..1.0).contains(&self.data.photometric)) {
+            return Err(err(
+                "data.photometric",
+                format!(
+                    "{} is not a jitter strength in [0, 1)",
+                    self.data.photometric
+                ),
             ));
         }
         if self.data.onpolicy_steps == 0 && self.data.bags.is_empty() {
@@ -522,6 +540,32 @@ impl Windows {
             mask: take("mask")?,
         })
     }
+}
+
+/// `data.photometric`: rgb8 windows `(b, N, h, w, 3)` with one random
+/// brightness gain, contrast factor (about the window's mean) and per-channel
+/// tint per window, the same for its N frames; frames that are not real
+/// (`valid` 0, the padding before an episode's first) stay zero. Draws from
+/// libtorch's generator, which each round seeds, so runs and resumes repeat.
+fn photometric_jitter(frames: &Tensor, valid: &Tensor, strength: f64) -> Tensor {
+    let b = frames.size()[0];
+    let opts = (Kind::Float, frames.device());
+    let factor = |channels: i64, spread: f64| {
+        Tensor::rand([b, 1, 1, 1, channels], opts) * (2.0 * spread) + (1.0 - spread)
+    };
+    let (gain, contrast, tint) = (
+        factor(1, strength),
+        factor(1, strength),
+        factor(3, strength / 2.0),
+    );
+    let x = frames.to_kind(Kind::Float);
+    let real = valid.to_kind(Kind::Float).reshape([b, -1, 1, 1, 1]);
+    let n = (real.sum_dim_intlist([1i64].as_slice(), true, Kind::Float)
+        * (frames.size()[2] * frames.size()[3] * 3) as f64)
+        .clamp_min(1.0);
+    let mean = (&x * &real).sum_dim_intlist([1i64, 2, 3, 4].as_slice(), true, Kind::Float) / n;
+    let y = ((&x - &mean) * contrast + &mean) * gain * tint * real;
+    y.clamp(0.0, 255.0).round().to_kind(Kind::Uint8)
 }
 
 /// The on-policy windows kept across rounds (`data.onpolicy_keep`): a
@@ -1260,6 +1304,11 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
                 "dynamics.encoder = \"policy\": the {} policy has no image encoder; use \"trainable\"",
                 pc.variant.name()
             );
+            anyhow::ensure!(
+                cfg.data.photometric == 0.0 || matches!(agent.encoder, Encoder::Patch(_)),
+                "data.photometric jitters images: the policy's encoder stores DINOv2 features, \
+                 not images (use dynamics.encoder = \"trainable\", or photometric = 0)"
+            );
             DynEncoder::Policy
         }
         _ => DynEncoder::Trainable(Box::new(match &cfg.dynamics.encoder_init {
@@ -1439,7 +1488,10 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
                 [batch.min(data.len())],
                 (Kind::Int64, Device::Cpu),
             );
-            let w = data.select(&idx);
+            let mut w = data.select(&idx);
+            if cfg.data.photometric > 0.0 {
+                w.frames = photometric_jitter(&w.frames, &w.valid, cfg.data.photometric);
+            }
             let out = model.forward(&w);
             let target = model.target_tokens(&w.rows);
             let mut loss = model.dynamics.model.loss(&out, &target, &w.mask)?;
@@ -1624,6 +1676,44 @@ fn load_params(named: &[(String, Tensor)], path: &Path) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn photometric_jitter_is_one_transform_per_window_and_keeps_padding_black() {
+        tch::manual_seed(0);
+        // 3 windows of 3 frames 4x4; window k's frames are all the same image,
+        // the first frame of window 2 is padding
+        let img = (Tensor::arange(48, (Kind::Float, Device::Cpu)) * 5.0).reshape([1, 1, 4, 4, 3]);
+        let frames = img.repeat([3, 3, 1, 1, 1]).to_kind(Kind::Uint8);
+        let valid = Tensor::from_slice(&[1i64, 1, 1, 1, 1, 1, 0, 1, 1]).reshape([3, 3]);
+        let frames = &frames * valid.reshape([3, 3, 1, 1, 1]).to_kind(Kind::Uint8);
+
+        // strength 0: the images as they were
+        assert!(photometric_jitter(&frames, &valid, 0.0).equal(&frames));
+
+        let out = photometric_jitter(&frames, &valid, 0.5);
+        assert_eq!(out.size(), frames.size());
+        assert_eq!(out.kind(), Kind::Uint8);
+        // within a window, every real frame gets the same transform
+        for k in 0..3 {
+            let w = out.get(k);
+            assert!(w.get(1).equal(&w.get(2)), "window {k}'s frames differ");
+        }
+        assert!(out.get(0).get(0).equal(&out.get(0).get(1)));
+        // the padding frame stays black; the real frames moved
+        assert_eq!(out.get(2).get(0).abs().sum(Kind::Int64).int64_value(&[]), 0);
+        for k in 0..3 {
+            assert!(
+                !out.get(k).get(1).equal(&frames.get(k).get(1)),
+                "window {k} unchanged"
+            );
+        }
+        // windows get different draws (the same image, other pixels)
+        assert!(!out.get(0).get(1).equal(&out.get(1).get(1)));
+        // and the draws repeat under the same seed
+        tch::manual_seed(0);
+        let _ = photometric_jitter(&frames, &valid, 0.0);
+        assert!(photometric_jitter(&frames, &valid, 0.5).equal(&out));
+    }
 
     /// Windows whose every field carries the window's number `i`.
     fn numbered(range: std::ops::Range<i64>) -> Windows {

@@ -88,21 +88,6 @@ fn opts(run_dir: &Path, resume: bool) -> RunOptions {
     }
 }
 
-fn rows_without_wall_clock(path: &Path) -> Vec<Vec<String>> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let keep: Vec<usize> = (0..header.len())
-        .filter(|&k| !["charts/sps", "time/wall_s", "time/eval_s"].contains(&header[k]))
-        .collect();
-    lines
-        .map(|l| {
-            let cells: Vec<&str> = l.split(',').collect();
-            keep.iter().map(|&k| cells[k].to_string()).collect()
-        })
-        .collect()
-}
-
 #[test]
 fn phase2_trains_reports_held_out_nmse_writes_an_agent_and_resumes_exactly() {
     let _serial = serial();
@@ -112,15 +97,15 @@ fn phase2_trains_reports_held_out_nmse_writes_an_agent_and_resumes_exactly() {
     let a = tmp.path().join("a");
     let summary = phase2::train(&config(&ck1, 2), &opts(&a, false)).unwrap();
     assert_eq!(summary.rounds, 2);
-    let metrics = rows_without_wall_clock(&a.join("metrics.csv"));
+    let metrics = common::csv_without_wall_clock(&a.join("metrics.csv"));
     assert_eq!(metrics.len(), 2);
-    let eval = std::fs::read_to_string(a.join("eval.csv")).unwrap();
-    let header: Vec<&str> = eval.lines().next().unwrap().split(',').collect();
-    let last: Vec<&str> = eval.lines().last().unwrap().split(',').collect();
-    let col = |name: &str| last[header.iter().position(|h| *h == name).unwrap()];
-    let nmse: f64 = col("nmse_heldout_bags").parse().unwrap();
+    let last = |name: &str| -> f64 {
+        let col = common::csv_column(&a.join("eval.csv"), name);
+        col.last().unwrap().parse().unwrap()
+    };
+    let nmse = last("nmse_heldout_bags");
     assert!(nmse.is_finite() && nmse > 0.0, "held-out nMSE {nmse}");
-    let nmse_eps: f64 = col("nmse_heldout_episodes").parse().unwrap();
+    let nmse_eps = last("nmse_heldout_episodes");
     assert!(nmse_eps.is_finite() && nmse_eps > 0.0);
     let (bags, eps, flight) = summary.last_eval.clone().unwrap();
     assert!(bags.is_some() && eps.is_some());
@@ -145,19 +130,20 @@ fn phase2_trains_reports_held_out_nmse_writes_an_agent_and_resumes_exactly() {
     let b = tmp.path().join("b");
     phase2::train(&config(&ck1, 1), &opts(&b, false)).unwrap();
     phase2::train(&config(&ck1, 2), &opts(&b, true)).unwrap();
-    assert_eq!(rows_without_wall_clock(&b.join("metrics.csv")), metrics);
     assert_eq!(
-        rows_without_wall_clock(&b.join("eval.csv")),
-        rows_without_wall_clock(&a.join("eval.csv"))
+        common::csv_without_wall_clock(&b.join("metrics.csv")),
+        metrics
+    );
+    assert_eq!(
+        common::csv_without_wall_clock(&b.join("eval.csv")),
+        common::csv_without_wall_clock(&a.join("eval.csv"))
     );
     let kb = latest_checkpoint(&b).unwrap().unwrap();
-    for f in ["trainable.safetensors", "optimizer.safetensors"] {
-        assert_eq!(
-            std::fs::read(ck.join(f)).unwrap(),
-            std::fs::read(kb.join(f)).unwrap(),
-            "{f} differs after resume"
-        );
-    }
+    common::assert_same_files(
+        &ck,
+        &kb,
+        &["trainable.safetensors", "optimizer.safetensors"],
+    );
 }
 
 #[test]
@@ -208,20 +194,12 @@ fn dynamics_init_warm_starts_from_a_phase2_run_and_anneal_lr_lowers_the_rate_per
     base.data.onpolicy_steps = 0;
     let a = tmp.path().join("a");
     phase2::train(&base, &opts(&a, false)).unwrap();
-    let read = |run: &Path| -> std::collections::HashMap<String, tch::Tensor> {
+    let read = |run: &Path| {
         let ck = latest_checkpoint(run).unwrap().unwrap();
-        tch::Tensor::read_safetensors(ck.join("trainable.safetensors"))
-            .unwrap()
-            .into_iter()
-            .collect()
+        common::read_tensors(&ck.join("trainable.safetensors"))
     };
     let wa = read(&a);
-    let max_diff = |x: &std::collections::HashMap<String, tch::Tensor>,
-                    y: &std::collections::HashMap<String, tch::Tensor>| {
-        x.iter()
-            .map(|(k, t)| (t - &y[k]).abs().max().double_value(&[]))
-            .fold(0.0, f64::max)
-    };
+    let max_diff = common::max_abs_diff;
 
     // warm start with a vanishing learning rate: the weights stay a's; annealed
     // over 2 rounds the rate goes from lr to lr / 10
@@ -236,16 +214,9 @@ fn dynamics_init_warm_starts_from_a_phase2_run_and_anneal_lr_lowers_the_rate_per
     phase2::train(&warm, &opts(&c, false)).unwrap();
     let d = max_diff(&read(&c), &wa);
     assert!(d < 1e-6, "warm-started weights moved by {d}");
-    let text = std::fs::read_to_string(c.join("metrics.csv")).unwrap();
-    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
-    let k = header
+    let lrs: Vec<f64> = common::csv_column(&c.join("metrics.csv"), "charts/learning_rate")
         .iter()
-        .position(|h| *h == "charts/learning_rate")
-        .unwrap();
-    let lrs: Vec<f64> = text
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').nth(k).unwrap().parse().unwrap())
+        .map(|v| v.parse().unwrap())
         .collect();
     assert_eq!(lrs.len(), 2);
     assert!(
@@ -285,11 +256,7 @@ fn encoder_init_starts_a_trainable_encoder_from_an_agents_patch_encoder() {
         panic!("the smoke agent has a patch encoder")
     };
     e.save(&src.join("encoder")).unwrap();
-    let source: std::collections::HashMap<String, tch::Tensor> =
-        tch::Tensor::read_safetensors(src.join("encoder.safetensors"))
-            .unwrap()
-            .into_iter()
-            .collect();
+    let source = common::read_tensors(&src.join("encoder.safetensors"));
 
     let mut cfg = config(&ck1, 1);
     cfg.eval.episodes = 0;
@@ -300,28 +267,18 @@ fn encoder_init_starts_a_trainable_encoder_from_an_agents_patch_encoder() {
     let run = tmp.path().join("run");
     phase2::train(&cfg, &opts(&run, false)).unwrap();
     let ck = latest_checkpoint(&run).unwrap().unwrap();
-    let saved: std::collections::HashMap<String, tch::Tensor> =
-        tch::Tensor::read_safetensors(ck.join("dynamics_encoder.safetensors"))
-            .unwrap()
-            .into_iter()
-            .collect();
+    let saved = common::read_tensors(&ck.join("dynamics_encoder.safetensors"));
     assert_eq!(saved.len(), source.len());
-    for (k, t) in &source {
-        let d = (t - &saved[k]).abs().max().double_value(&[]);
-        assert!(d < 1e-6, "{k} moved by {d}");
-    }
+    let d = common::max_abs_diff(&source, &saved);
+    assert!(d < 1e-6, "the encoder moved by {d}");
 
     // without it the encoder starts fresh: not the source's weights
     cfg.dynamics.encoder_init = None;
     let fresh = tmp.path().join("fresh");
     phase2::train(&cfg, &opts(&fresh, false)).unwrap();
     let ck = latest_checkpoint(&fresh).unwrap().unwrap();
-    let saved: Vec<(String, tch::Tensor)> =
-        tch::Tensor::read_safetensors(ck.join("dynamics_encoder.safetensors")).unwrap();
-    let far = saved
-        .iter()
-        .map(|(k, t)| (t - &source[k]).abs().max().double_value(&[]))
-        .fold(0.0, f64::max);
+    let saved = common::read_tensors(&ck.join("dynamics_encoder.safetensors"));
+    let far = common::max_abs_diff(&saved, &source);
     assert!(far > 1e-3, "a fresh encoder equals the source ({far})");
 
     // an encoder of another shape is refused, naming the key, before any round
@@ -393,17 +350,7 @@ fn onpolicy_keep_aggregates_the_rounds_windows_and_resumes_exactly() {
     };
     let a = tmp.path().join("a");
     phase2::train(&cfg(3), &opts(&a, false)).unwrap();
-    let text = std::fs::read_to_string(a.join("metrics.csv")).unwrap();
-    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
-    let col = header
-        .iter()
-        .position(|h| *h == "charts/windows_onpolicy")
-        .unwrap();
-    let kept: Vec<&str> = text
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').nth(col).unwrap())
-        .collect();
+    let kept = common::csv_column(&a.join("metrics.csv"), "charts/windows_onpolicy");
     assert_eq!(kept, ["16", "20", "20"], "the windows trained on per round");
     for r in 1..=3 {
         assert!(a
@@ -418,24 +365,22 @@ fn onpolicy_keep_aggregates_the_rounds_windows_and_resumes_exactly() {
     phase2::train(&cfg(2), &opts(&b, true)).unwrap();
     phase2::train(&cfg(3), &opts(&b, true)).unwrap();
     assert_eq!(
-        rows_without_wall_clock(&b.join("metrics.csv")),
-        rows_without_wall_clock(&a.join("metrics.csv"))
+        common::csv_without_wall_clock(&b.join("metrics.csv")),
+        common::csv_without_wall_clock(&a.join("metrics.csv"))
     );
     assert_eq!(
-        rows_without_wall_clock(&b.join("eval.csv")),
-        rows_without_wall_clock(&a.join("eval.csv"))
+        common::csv_without_wall_clock(&b.join("eval.csv")),
+        common::csv_without_wall_clock(&a.join("eval.csv"))
     );
     let (ka, kb) = (
         latest_checkpoint(&a).unwrap().unwrap(),
         latest_checkpoint(&b).unwrap().unwrap(),
     );
-    for f in ["trainable.safetensors", "optimizer.safetensors"] {
-        assert_eq!(
-            std::fs::read(ka.join(f)).unwrap(),
-            std::fs::read(kb.join(f)).unwrap(),
-            "{f} differs after resume"
-        );
-    }
+    common::assert_same_files(
+        &ka,
+        &kb,
+        &["trainable.safetensors", "optimizer.safetensors"],
+    );
 
     // a lost round file: --resume says which, before any work
     let c = tmp.path().join("c");
@@ -455,4 +400,62 @@ fn onpolicy_keep_without_onpolicy_steps_is_refused_naming_the_key() {
     c.data.onpolicy_steps = 0;
     let err = c.validate().unwrap_err().to_string();
     assert!(err.contains("data.onpolicy_keep"), "{err}");
+}
+
+#[test]
+fn photometric_jitter_changes_the_updates_resumes_exactly_and_names_a_bad_strength() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let ck1 = phase1_folder(tmp.path());
+    let cfg = |rounds, photometric| {
+        let mut c = config(&ck1, rounds);
+        c.eval.episodes = 0;
+        c.data.onpolicy_steps = 0; // the bag's windows only: fast
+        c.data.photometric = photometric;
+        c
+    };
+    let weights = |run: &Path| {
+        let ck = latest_checkpoint(run).unwrap().unwrap();
+        common::read_tensors(&ck.join("trainable.safetensors"))
+    };
+    let plain = tmp.path().join("plain");
+    phase2::train(&cfg(2, 0.0), &opts(&plain, false)).unwrap();
+    let a = tmp.path().join("a");
+    phase2::train(&cfg(2, 0.5), &opts(&a, false)).unwrap();
+    let moved = common::max_abs_diff(&weights(&a), &weights(&plain));
+    assert!(moved > 1e-6, "the jitter changed nothing ({moved})");
+    // the held-out nMSE is measured on the images as recorded: with the
+    // weights held still (a vanishing rate) the jitter does not move it
+    let still = |photometric| {
+        let mut c = cfg(1, photometric);
+        c.optim.learning_rate = 1e-12;
+        let run = tmp.path().join(format!("still{photometric}"));
+        phase2::train(&c, &opts(&run, false)).unwrap();
+        let col = common::csv_column(&run.join("eval.csv"), "nmse_heldout_bags");
+        col.last().unwrap().parse::<f64>().unwrap()
+    };
+    let (n0, n1) = (still(0.0), still(0.5));
+    assert!(
+        n0.is_finite() && (n0 - n1).abs() < 1e-6 * n0,
+        "{n0} vs {n1}"
+    );
+
+    // broken after round 1: the same rows and weights
+    let b = tmp.path().join("b");
+    phase2::train(&cfg(1, 0.5), &opts(&b, false)).unwrap();
+    phase2::train(&cfg(2, 0.5), &opts(&b, true)).unwrap();
+    assert_eq!(
+        common::csv_without_wall_clock(&b.join("metrics.csv")),
+        common::csv_without_wall_clock(&a.join("metrics.csv"))
+    );
+    common::assert_same_files(
+        &latest_checkpoint(&a).unwrap().unwrap(),
+        &latest_checkpoint(&b).unwrap().unwrap(),
+        &["trainable.safetensors", "optimizer.safetensors"],
+    );
+
+    for bad in [1.0, -0.1, f64::NAN] {
+        let err = cfg(1, bad).validate().unwrap_err().to_string();
+        assert!(err.contains("data.photometric"), "{bad}: {err}");
+    }
 }

@@ -5,13 +5,13 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use visdyn_train::phase1::{self, RunOptions, WALL_CLOCK_COLUMNS};
+use visdyn_train::phase1::{self, RunOptions};
 use visdyn_train::run::latest_checkpoint;
 use visdyn_train::TrainConfig;
 
@@ -20,21 +20,6 @@ fn smoke(iterations: u64) -> TrainConfig {
     let mut cfg = TrainConfig::load(&path).unwrap();
     cfg.run.total_steps = iterations * cfg.batch_size() as u64;
     cfg
-}
-
-fn csv_without_wall_clock(path: &Path) -> Vec<Vec<String>> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let keep: Vec<usize> = (0..header.len())
-        .filter(|&k| !WALL_CLOCK_COLUMNS.contains(&header[k]))
-        .collect();
-    lines
-        .map(|l| {
-            let cells: Vec<&str> = l.split(',').collect();
-            keep.iter().map(|&k| cells[k].to_string()).collect()
-        })
-        .collect()
 }
 
 fn train_bin() -> Command {
@@ -115,24 +100,21 @@ fn resume_after_kill_9_is_bit_exact() {
     );
 
     for f in ["metrics.csv", "episodes.csv", "eval.csv"] {
-        let a = csv_without_wall_clock(&runs.join("unbroken").join(f));
-        let b = csv_without_wall_clock(&broken.join(f));
+        let a = common::csv_without_wall_clock(&runs.join("unbroken").join(f));
+        let b = common::csv_without_wall_clock(&broken.join(f));
         assert!(!a.is_empty(), "{f} empty");
         assert_eq!(a, b, "{f} differs between the unbroken and the resumed run");
     }
     let last = format!("iter-{iterations:06}");
-    for f in [
-        "policy.safetensors",
-        "encoder.safetensors",
-        "optimizer.safetensors",
-    ] {
-        let a = std::fs::read(runs.join("unbroken/checkpoints").join(&last).join(f)).unwrap();
-        let b = std::fs::read(broken.join("checkpoints").join(&last).join(f)).unwrap();
-        assert!(
-            a == b,
-            "{f} differs between the unbroken and the resumed run"
-        );
-    }
+    common::assert_same_files(
+        &runs.join("unbroken/checkpoints").join(&last),
+        &broken.join("checkpoints").join(&last),
+        &[
+            "policy.safetensors",
+            "encoder.safetensors",
+            "optimizer.safetensors",
+        ],
+    );
 }
 
 #[test]

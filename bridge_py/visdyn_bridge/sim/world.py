@@ -472,7 +472,7 @@ class World:
                 pass
             self.client = -1
 
-    def __enter__(self) -> "World":
+    def __enter__(self) -> World:
         return self
 
     def __exit__(self, *exc) -> None:

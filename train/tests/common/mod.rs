@@ -57,3 +57,72 @@ pub fn action(i: usize, t: usize) -> [f32; 3] {
         (0.1 * (0.2 * t).cos()) as f32,
     ]
 }
+
+/// A run's CSV (metrics, episodes, eval) without the wall-clock columns, the
+/// part two runs of the same seed and config must agree on.
+pub fn csv_without_wall_clock(path: &std::path::Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&k| !visdyn_train::phase1::WALL_CLOCK_COLUMNS.contains(&header[k]))
+        .collect();
+    lines
+        .map(|l| {
+            let cells: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&k| cells[k].to_string()).collect()
+        })
+        .collect()
+}
+
+/// One column of a run's CSV, row by row (panics naming a missing column).
+pub fn csv_column(path: &std::path::Path, name: &str) -> Vec<String> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let k = header
+        .iter()
+        .position(|h| *h == name)
+        .unwrap_or_else(|| panic!("{}: no column {name}", path.display()));
+    lines
+        .map(|l| l.split(',').nth(k).unwrap().to_string())
+        .collect()
+}
+
+/// A safetensors file's tensors by name.
+pub fn read_tensors(path: &std::path::Path) -> std::collections::HashMap<String, tch::Tensor> {
+    tch::Tensor::read_safetensors(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .into_iter()
+        .collect()
+}
+
+/// The largest absolute difference between same-named tensors (`b` has all of `a`'s).
+pub fn max_abs_diff(
+    a: &std::collections::HashMap<String, tch::Tensor>,
+    b: &std::collections::HashMap<String, tch::Tensor>,
+) -> f64 {
+    a.iter()
+        .map(|(k, t)| {
+            let u = b.get(k).unwrap_or_else(|| panic!("no tensor {k}"));
+            (t - u).abs().max().double_value(&[])
+        })
+        .fold(0.0, f64::max)
+}
+
+/// The named files of two checkpoint folders are byte for byte the same.
+pub fn assert_same_files(a: &std::path::Path, b: &std::path::Path, files: &[&str]) {
+    for f in files {
+        let (x, y) = (
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+        );
+        assert!(!x.is_empty(), "{f} is empty");
+        assert!(
+            x == y,
+            "{f} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
+    }
+}
