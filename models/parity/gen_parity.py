@@ -353,7 +353,7 @@ def permutation_matrices(p: int) -> torch.Tensor:
 
 
 def dynamics_loss(c, tokens, logits, target_tokens, target_mask):
-    """Mean over the batch of: gate-token MSE + (1/P) * sum over projectile queries of
+    """Mean over the batch of: gate_weight * gate-token MSE + (1/P) * sum over projectile queries of
     (present * token MSE + presence_weight * BCE), with queries assigned to target slots
     in canonical order (nearest first) or by the best permutation ("matched")."""
     p = c["p_max"]
@@ -370,7 +370,7 @@ def dynamics_loss(c, tokens, logits, target_tokens, target_mask):
     else:
         perms = permutation_matrices(p)  # (k, p, p)
         per_sample = (cost[:, None] * perms[None]).sum((2, 3)).min(1).values
-    return (gate + per_sample / p).mean()
+    return (c.get("gate_weight", 1.0) * gate + per_sample / p).mean()
 
 
 # -- DINOv2 (Hugging Face) ---------------------------------------------------------------

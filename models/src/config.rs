@@ -447,6 +447,14 @@ pub struct DynamicsConfig {
     pub ordering: Ordering,
     /// Weight of the presence (binary cross-entropy) term of the loss.
     pub presence_weight: f64,
+    /// Weight of the target gate's token error in the loss (the projectile
+    /// queries' mean weighs 1); 1 for modules saved before it existed.
+    #[serde(default = "unit_weight")]
+    pub gate_weight: f64,
+}
+
+fn unit_weight() -> f64 {
+    1.0
 }
 
 impl Default for DynamicsConfig {
@@ -464,6 +472,7 @@ impl Default for DynamicsConfig {
             token_dim: 64,
             ordering: Ordering::Matched,
             presence_weight: 1.0,
+            gate_weight: 1.0,
         }
     }
 }
@@ -494,6 +503,12 @@ impl DynamicsConfig {
             return Err(ConfigError::new(
                 format!("{f}.presence_weight"),
                 format!("must be finite and >= 0, got {}", self.presence_weight),
+            ));
+        }
+        if !(self.gate_weight.is_finite() && self.gate_weight >= 0.0) {
+            return Err(ConfigError::new(
+                format!("{f}.gate_weight"),
+                format!("must be finite and >= 0, got {}", self.gate_weight),
             ));
         }
         Ok(())

@@ -15,7 +15,7 @@
 //!   `presence_head` on the projectile queries -> presence logits `(batch, p_max)`; the
 //!   predicted mask is `logit > 0` for projectiles and 1 for the gate.
 //!
-//! Loss ([`dynamics_loss`]): gate-token MSE + the mean over projectile queries of
+//! Loss ([`dynamics_loss`]): `gate_weight` * gate-token MSE + the mean over projectile queries of
 //! `present * token MSE + presence_weight * BCE(logit, present)`, with queries
 //! assigned to target slots either in the simulator's canonical order (nearest first)
 //! or by the best permutation (`matched`, the default). Why `matched`: the policy is
@@ -315,5 +315,5 @@ pub fn dynamics_loss(
                 .0
         }
     };
-    (gate + per_sample / p as f64).mean(Kind::Float)
+    (gate * config.gate_weight + per_sample / p as f64).mean(Kind::Float)
 }

@@ -152,3 +152,62 @@ fn the_loss_backpropagates_into_the_dynamics_module() {
     let grad = vars["query_embed.weight"].grad();
     assert!(grad.defined() && grad.abs().sum(Kind::Float).double_value(&[]) > 0.0);
 }
+
+#[test]
+fn gate_weight_scales_only_the_gate_term_and_old_configs_read_as_one() {
+    tch::manual_seed(6);
+    let config = DynamicsConfig::default();
+    assert_eq!(config.gate_weight, 1.0);
+    let d = Checkpoint::<Dynamics>::new(&config, Device::Cpu).unwrap();
+    let out = d
+        .model
+        .forward(
+            &Tensor::randn([3, 4, 16, 64], F32),
+            &Tensor::randn([3, 4, 3], F32),
+            None,
+        )
+        .unwrap();
+    let targets = Tensor::randn([3, 4, 64], F32);
+    let mask = Tensor::from_slice(&[1f32, 1., 1., 1., 1., 0., 1., 1., 0., 0., 0., 1.]).view([3, 4]);
+    let loss = |w: f64, t: &Tensor| {
+        let c = DynamicsConfig {
+            gate_weight: w,
+            ..config.clone()
+        };
+        dynamics_loss(&c, None, &out, t, &mask).double_value(&[])
+    };
+    // the gate term by itself: the batch mean of the gate token's MSE
+    let gate = (out.tokens.select(1, 3) - targets.select(1, 3))
+        .square()
+        .mean(Kind::Float)
+        .double_value(&[]);
+    let (l1, l4, l0) = (
+        loss(1.0, &targets),
+        loss(4.0, &targets),
+        loss(0.0, &targets),
+    );
+    assert!(
+        (l4 - l1 - 3.0 * gate).abs() < 1e-5,
+        "{l4} vs {l1} + 3 * {gate}"
+    );
+    assert!((l1 - l0 - gate).abs() < 1e-5);
+    // with the gate predicted exactly, the weight changes nothing
+    let exact_gate = targets.copy();
+    exact_gate.select(1, 3).copy_(&out.tokens.select(1, 3));
+    assert!((loss(4.0, &exact_gate) - loss(1.0, &exact_gate)).abs() < 1e-6);
+
+    // a module saved before gate_weight existed reads as 1; negative is refused
+    let mut json = serde_json::to_value(&config).unwrap();
+    json.as_object_mut().unwrap().remove("gate_weight");
+    let old: DynamicsConfig = serde_json::from_value(json).unwrap();
+    assert_eq!(old, config);
+    let bad = DynamicsConfig {
+        gate_weight: -1.0,
+        ..config
+    };
+    assert!(bad
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("gate_weight"));
+}

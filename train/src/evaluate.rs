@@ -5,7 +5,9 @@
 //! graph today"), on the simulator's arrays instead of messages:
 //!
 //! - `dynamics_node` (vision-only variants): [`LearnedDynamics::estimate_window`]
-//!   over the last N (frame tokens, previous target) pairs of the episode;
+//!   over the last N (frame tokens, previous target) pairs of the episode, its
+//!   gate token through the node's [`GateSmoother`] (`gate_smoothing`, off by
+//!   default);
 //! - `policy_node`: [`LearnedPolicy::act_frame`] with the privileged rows (the
 //!   privileged policy), the estimate (vision-only, B3) or neither (B1, B2), and
 //!   the previous velocity *target* (what `PolicyNode` keeps);
@@ -29,7 +31,7 @@ use tch::Tensor;
 use visdyn_msgs::geometry_msgs::{Twist, TwistStamped, Vector3};
 use visdyn_msgs::std_msgs::Header;
 use visdyn_nodes::cmd_vel::{CmdVelConfig, CmdVelSafety};
-use visdyn_nodes::learned::{Frame, LearnedDynamics, LearnedPolicy, ObjectSource};
+use visdyn_nodes::learned::{Frame, GateSmoother, LearnedDynamics, LearnedPolicy, ObjectSource};
 
 use crate::env_pool::{default_python, EnvPool, EpisodeStats, PoolSpec};
 
@@ -118,6 +120,8 @@ pub struct EvalSpec<'a> {
     pub dinov2_weights: Option<&'a Path>,
     /// Ablation: object slots given the truth or hidden ([`Ablation::none`]: as the variant flies).
     pub ablation: Ablation,
+    /// The dynamics node's `gate_smoothing` ([`GateSmoother`]; 1: off).
+    pub gate_smoothing: f32,
 }
 
 /// The object slots of the policy's input: the `P_max` projectile slots and the
@@ -262,6 +266,7 @@ struct EnvState {
     policy: LearnedPolicy,
     safety: CmdVelSafety,
     window: Vec<(Tensor, [f32; 3])>,
+    gate: GateSmoother,
     prev_target: [f32; 3],
     step: u64,
 }
@@ -350,6 +355,7 @@ pub fn evaluate_observed(
             policy,
             safety: CmdVelSafety::new(CmdVelConfig::default())?,
             window: Vec::new(),
+            gate: GateSmoother::new(spec.gate_smoothing).map_err(anyhow::Error::msg)?,
             prev_target: [0.0; 3],
             step: 0,
         });
@@ -385,7 +391,10 @@ pub fn evaluate_observed(
                     if st.window.len() > history {
                         drop(st.window.remove(0));
                     }
-                    Some(d.estimate_window(&st.window).map_err(anyhow::Error::msg)?)
+                    let (mut tokens, presence) =
+                        d.estimate_window(&st.window).map_err(anyhow::Error::msg)?;
+                    st.gate.apply(&mut tokens, d.token_dim());
+                    Some((tokens, presence))
                 }
                 None => None,
             };
@@ -448,11 +457,16 @@ pub fn evaluate_observed(
                 if !tag.is_empty() {
                     record.source = format!("{} [ablation: {tag}]", record.source);
                 }
+                if spec.gate_smoothing < 1.0 {
+                    record.source =
+                        format!("{} [gate_smoothing {}]", record.source, spec.gate_smoothing);
+                }
                 records.push(record);
                 let st = &mut states[i];
                 st.policy.reset_history();
                 st.safety.reset();
                 st.window.clear();
+                st.gate.reset();
                 st.prev_target = [0.0; 3];
                 st.step = 0;
                 if next < spec.episodes {

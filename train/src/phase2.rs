@@ -157,6 +157,9 @@ pub struct DynamicsSection {
     pub ordering: Ordering,
     #[serde(default = "one_f64")]
     pub presence_weight: f64,
+    /// Weight of the gate token's error in the loss (the projectile queries' mean: 1).
+    #[serde(default = "one_f64")]
+    pub gate_weight: f64,
     /// `policy`: the phase-1 policy's own (frozen) image encoder; `trainable`: a new
     /// patch encoder trained with the module (B3 has no image encoder of its own).
     #[serde(default = "policy_encoder")]
@@ -410,6 +413,7 @@ impl Phase2Config {
             token_dim: 1,
             ordering: self.dynamics.ordering,
             presence_weight: self.dynamics.presence_weight,
+            gate_weight: self.dynamics.gate_weight,
         };
         probe.validate().map_err(|e| err(&e.field, e.message))?;
         Ok(())
@@ -1345,6 +1349,7 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
         token_dim: pc.d_model,
         ordering: cfg.dynamics.ordering,
         presence_weight: cfg.dynamics.presence_weight,
+        gate_weight: cfg.dynamics.gate_weight,
     };
     let model = Model {
         agent: &agent,

@@ -85,6 +85,8 @@ pub trait DynamicsModel {
     fn needs_truth(&self) -> bool;
     /// The estimate for the newest frame of the window.
     fn estimate(&mut self, input: &DynamicsInput<'_>) -> Result<Estimate, DynamicsError>;
+    /// A new episode: forget what the estimates of the last one carried over.
+    fn reset(&mut self) {}
 }
 
 impl DynamicsModel for Box<dyn DynamicsModel> {
@@ -98,6 +100,10 @@ impl DynamicsModel for Box<dyn DynamicsModel> {
 
     fn estimate(&mut self, input: &DynamicsInput<'_>) -> Result<Estimate, DynamicsError> {
         self.as_mut().estimate(input)
+    }
+
+    fn reset(&mut self) {
+        self.as_mut().reset()
     }
 }
 
@@ -172,6 +178,7 @@ impl<M: DynamicsModel> DynamicsNode<M> {
 
     /// A new episode: the window starts empty.
     pub fn reset(&mut self) {
+        self.model.reset();
         self.window.clear();
         self.pending = None;
         self.last_action = [0.0; 3];

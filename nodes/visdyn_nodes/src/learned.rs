@@ -449,12 +449,73 @@ impl Policy for LearnedPolicy {
     }
 }
 
+/// Exponential smoothing of the dynamics module's target-gate token over an
+/// episode's frames: `s <- alpha * estimate + (1 - alpha) * s`, started at the
+/// episode's first estimate; `alpha = 1` passes the estimate through. The
+/// module's gate estimate moves from frame to frame many times more than the
+/// gate does (`scripts/gate_error_profile.py`). The projectile slots are left
+/// as they are: their order and presence change from frame to frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GateSmoother {
+    alpha: f32,
+    state: Option<Vec<f32>>,
+}
+
+impl GateSmoother {
+    /// `alpha` in (0, 1]: the weight of the newest estimate.
+    pub fn new(alpha: f32) -> Result<Self, String> {
+        if !(alpha > 0.0 && alpha <= 1.0) {
+            return Err(format!(
+                "gate_smoothing {alpha}: the newest estimate's weight must be in (0, 1] (1: off)"
+            ));
+        }
+        Ok(Self { alpha, state: None })
+    }
+
+    /// Off: every estimate as the module made it.
+    pub fn off() -> Self {
+        Self {
+            alpha: 1.0,
+            state: None,
+        }
+    }
+
+    pub fn alpha(&self) -> f32 {
+        self.alpha
+    }
+
+    /// A new episode: the next estimate starts the average.
+    pub fn reset(&mut self) {
+        self.state = None;
+    }
+
+    /// Smooths the gate slot (the last `dim` values) of `tokens` in place.
+    pub fn apply(&mut self, tokens: &mut [f32], dim: usize) {
+        if self.alpha >= 1.0 || dim == 0 || tokens.len() < dim {
+            return;
+        }
+        let start = tokens.len() - dim;
+        let gate = &mut tokens[start..];
+        match &mut self.state {
+            Some(s) if s.len() == dim => {
+                for (v, m) in gate.iter_mut().zip(s.iter_mut()) {
+                    *m = self.alpha * *v + (1.0 - self.alpha) * *m;
+                    *v = *m;
+                }
+            }
+            _ => self.state = Some(gate.to_vec()),
+        }
+    }
+}
+
 /// The dynamics module of a checkpoint folder (`dynamics.*` + `dynamics_encoder.*`).
 pub struct LearnedDynamics {
     dynamics: Checkpoint<Dynamics>,
     encoder: FrameEncoder,
     /// Image tokens of the frames of the window, by header stamp (ns), oldest first.
     cache: VecDeque<(i64, Tensor)>,
+    /// Smoothing of the gate token across the node's estimates (off by default).
+    gate: GateSmoother,
 }
 
 impl LearnedDynamics {
@@ -477,7 +538,14 @@ impl LearnedDynamics {
             dynamics,
             encoder,
             cache: VecDeque::new(),
+            gate: GateSmoother::off(),
         })
+    }
+
+    /// Smooths the gate token of the node's estimates ([`GateSmoother`]).
+    pub fn set_gate_smoothing(&mut self, alpha: f32) -> Result<(), String> {
+        self.gate = GateSmoother::new(alpha)?;
+        Ok(())
     }
 
     /// N: the pairs the module looks at.
@@ -556,6 +624,10 @@ impl DynamicsModel for LearnedDynamics {
         false
     }
 
+    fn reset(&mut self) {
+        self.gate.reset();
+    }
+
     fn estimate(&mut self, input: &DynamicsInput<'_>) -> Result<Estimate, DynamicsError> {
         let failed = |message: String| DynamicsError::Model {
             model: "learned",
@@ -590,7 +662,8 @@ impl DynamicsModel for LearnedDynamics {
             };
             frames.push((tokens, p.action.map(|v| v as f32)));
         }
-        let (tokens, presence) = self.estimate_window(&frames).map_err(failed)?;
+        let (mut tokens, presence) = self.estimate_window(&frames).map_err(failed)?;
+        self.gate.apply(&mut tokens, self.token_dim());
         Ok(Estimate {
             tokens,
             presence,
