@@ -415,8 +415,7 @@ fn a_dynamics_node_with_gate_smoothing_averages_its_gate_token_per_episode() {
     assert!(m.set_gate_smoothing(0.0).is_err());
     m.set_gate_smoothing(0.5).unwrap();
     let mut smooth = DynamicsNode::new(m, 4, 0.5);
-    let fly = |node: &mut DynamicsNode<LearnedDynamics>,
-                   secs: std::ops::RangeInclusive<i32>| {
+    let fly = |node: &mut DynamicsNode<LearnedDynamics>, secs: std::ops::RangeInclusive<i32>| {
         let mut out = Vec::new();
         for sec in secs {
             node.on_image(image(sec, 64), 0.0);
