@@ -18,16 +18,24 @@ def test_killing_the_policy_makes_the_drone_hover_and_a_restart_resumes(rust_bin
     node = dds.RosNode("fault_observer", domain_id=domain_id)
     cmds = node.create_reader(topics.CMD_VEL)
 
-    def watch(seconds):
+    def watch(seconds, until=None):
+        """Commands for `seconds`, or until one satisfies `until` (startup and
+        discovery take longer on a loaded machine: that is not what is tested)."""
         out, end = [], time.monotonic() + seconds
         while time.monotonic() < end:
-            out += [(time.monotonic(), c.linear.x) for c in cmds.take(N=100)]
+            new = [(time.monotonic(), c.linear.x) for c in cmds.take(N=100)]
+            out += new
+            if until is not None and any(until(vx) for _, vx in new):
+                break
             time.sleep(0.005)
         return out
 
+    def forward(vx):
+        return vx > 0.5
+
     try:
-        flying = watch(2.0)
-        assert any(vx > 0.5 for _, vx in flying), "the expert flies forward"
+        flying = watch(30.0, until=forward)
+        assert any(forward(vx) for _, vx in flying), "the expert flies forward"
         policy.proc.kill()
         policy.proc.wait()
         killed_at = time.monotonic()
@@ -40,8 +48,8 @@ def test_killing_the_policy_makes_the_drone_hover_and_a_restart_resumes(rust_bin
         assert all(vx == 0.0 for t, vx in after if t > hover[0])
         assert bridge.proc.poll() is None, "the bridge keeps running"
         policy = NodeProcess(sim_node_cmd(rust_bin("policy_node")), env)
-        resumed = watch(3.0)
-        assert any(vx > 0.5 for _, vx in resumed), (
+        resumed = watch(30.0, until=forward)
+        assert any(forward(vx) for _, vx in resumed), (
             f"the flight resumes after a restart: {resumed[-5:]}\n{policy.log_text()[-1500:]}"
         )
     finally:
