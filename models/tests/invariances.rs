@@ -18,6 +18,23 @@ fn reorder(t: &Tensor, order: [i64; 3]) -> Tensor {
     t.index_select(1, &idx)
 }
 
+/// A fresh module's prediction for 3 random windows, random target tokens, and a
+/// mask with 3, 2 and 0 projectiles present (the gate always).
+fn random_prediction(config: &DynamicsConfig) -> (DynamicsOutput, Tensor, Tensor) {
+    let d = Checkpoint::<Dynamics>::new(config, Device::Cpu).unwrap();
+    let out = d
+        .model
+        .forward(
+            &Tensor::randn([3, 4, 16, 64], F32),
+            &Tensor::randn([3, 4, 3], F32),
+            None,
+        )
+        .unwrap();
+    let targets = Tensor::randn([3, 4, 64], F32);
+    let mask = Tensor::from_slice(&[1f32, 1., 1., 1., 1., 0., 1., 1., 0., 0., 0., 1.]).view([3, 4]);
+    (out, targets, mask)
+}
+
 fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
     (a - b).abs().max().double_value(&[])
 }
@@ -88,17 +105,7 @@ fn the_policy_output_does_not_depend_on_the_order_of_projectile_tokens() {
 fn the_matched_loss_ignores_the_order_of_target_slots_and_the_canonical_does_not() {
     tch::manual_seed(4);
     let config = DynamicsConfig::default();
-    let d = Checkpoint::<Dynamics>::new(&config, Device::Cpu).unwrap();
-    let out = d
-        .model
-        .forward(
-            &Tensor::randn([3, 4, 16, 64], F32),
-            &Tensor::randn([3, 4, 3], F32),
-            None,
-        )
-        .unwrap();
-    let targets = Tensor::randn([3, 4, 64], F32);
-    let mask = Tensor::from_slice(&[1f32, 1., 1., 1., 1., 0., 1., 1., 0., 0., 0., 1.]).view([3, 4]);
+    let (out, targets, mask) = random_prediction(&config);
     let loss = |ordering, t: &Tensor, m: &Tensor| {
         let c = DynamicsConfig {
             ordering,
@@ -158,17 +165,7 @@ fn gate_weight_scales_only_the_gate_term_and_old_configs_read_as_one() {
     tch::manual_seed(6);
     let config = DynamicsConfig::default();
     assert_eq!(config.gate_weight, 1.0);
-    let d = Checkpoint::<Dynamics>::new(&config, Device::Cpu).unwrap();
-    let out = d
-        .model
-        .forward(
-            &Tensor::randn([3, 4, 16, 64], F32),
-            &Tensor::randn([3, 4, 3], F32),
-            None,
-        )
-        .unwrap();
-    let targets = Tensor::randn([3, 4, 64], F32);
-    let mask = Tensor::from_slice(&[1f32, 1., 1., 1., 1., 0., 1., 1., 0., 0., 0., 1.]).view([3, 4]);
+    let (out, targets, mask) = random_prediction(&config);
     let loss = |w: f64, t: &Tensor| {
         let c = DynamicsConfig {
             gate_weight: w,

@@ -480,10 +480,6 @@ impl GateSmoother {
         }
     }
 
-    pub fn alpha(&self) -> f32 {
-        self.alpha
-    }
-
     /// A new episode: the next estimate starts the average.
     pub fn reset(&mut self) {
         self.state = None;

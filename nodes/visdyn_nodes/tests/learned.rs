@@ -370,32 +370,31 @@ fn the_dynamics_module_gives_the_same_estimate_with_cached_and_fresh_tokens() {
 
 #[test]
 fn the_gate_smoother_averages_only_the_gate_slot_and_restarts_at_reset() {
-    let mut g = GateSmoother::new(0.25).unwrap();
     // 2 slots of width 2: a projectile slot, then the gate
-    let mut first = vec![9.0, 9.0, 4.0, 8.0];
-    g.apply(&mut first, 2);
+    let apply = |g: &mut GateSmoother, t: [f32; 4]| {
+        let mut t = t.to_vec();
+        g.apply(&mut t, 2);
+        t
+    };
+    let mut g = GateSmoother::new(0.25).unwrap();
+    let first = apply(&mut g, [9.0, 9.0, 4.0, 8.0]);
     assert_eq!(
         first,
         [9.0, 9.0, 4.0, 8.0],
         "the first estimate starts the average"
     );
-    let mut second = vec![1.0, 1.0, 0.0, 0.0];
-    g.apply(&mut second, 2);
+    let second = apply(&mut g, [1.0, 1.0, 0.0, 0.0]);
     assert_eq!(
         second,
         [1.0, 1.0, 3.0, 6.0],
         "0.25 * new + 0.75 * old, the gate only"
     );
     g.reset();
-    let mut again = vec![1.0, 1.0, 0.0, 0.0];
-    g.apply(&mut again, 2);
-    assert_eq!(again, [1.0, 1.0, 0.0, 0.0]);
+    assert_eq!(apply(&mut g, [1.0, 1.0, 0.0, 0.0]), [1.0, 1.0, 0.0, 0.0]);
     // off passes everything through
     let mut off = GateSmoother::off();
     for _ in 0..2 {
-        let mut t = vec![1.0, 2.0, 3.0, 4.0];
-        off.apply(&mut t, 2);
-        assert_eq!(t, [1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(apply(&mut off, [1.0, 2.0, 3.0, 4.0]), [1.0, 2.0, 3.0, 4.0]);
     }
     for bad in [0.0, -0.5, 1.5, f32::NAN] {
         assert!(GateSmoother::new(bad)
