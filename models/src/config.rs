@@ -451,6 +451,12 @@ pub struct DynamicsConfig {
     /// queries' mean weighs 1); 1 for modules saved before it existed.
     #[serde(default = "unit_weight")]
     pub gate_weight: f64,
+    /// Image tokens per frame when the module learns a position embedding of its
+    /// own for them (`patch_embed`, added to every frame's tokens as `frame_embed`
+    /// is); 0 = none, the module then sees only what position the encoder's tokens
+    /// carry (modules saved before it existed).
+    #[serde(default)]
+    pub image_tokens: i64,
 }
 
 fn unit_weight() -> f64 {
@@ -473,6 +479,7 @@ impl Default for DynamicsConfig {
             ordering: Ordering::Matched,
             presence_weight: 1.0,
             gate_weight: 1.0,
+            image_tokens: 0,
         }
     }
 }
@@ -509,6 +516,15 @@ impl DynamicsConfig {
             return Err(ConfigError::new(
                 format!("{f}.gate_weight"),
                 format!("must be finite and >= 0, got {}", self.gate_weight),
+            ));
+        }
+        if self.image_tokens < 0 {
+            return Err(ConfigError::new(
+                format!("{f}.image_tokens"),
+                format!(
+                    "must be >= 0 (0 = no patch position embedding), got {}",
+                    self.image_tokens
+                ),
             ));
         }
         Ok(())

@@ -5,7 +5,10 @@
 //! DETR-style encoder-decoder:
 //! - memory: per frame f (oldest first), its n image tokens `image_proj(x) +
 //!   frame_embed[f] + type_embed[IMAGE]` and one action token `action_proj(a_f) +
-//!   frame_embed[f] + type_embed[ACTION]`: `N * (n + 1)` tokens; frames marked invalid
+//!   frame_embed[f] + type_embed[ACTION]`: `N * (n + 1)` tokens (with
+//!   `image_tokens = n > 0`, each image token also gets `patch_embed[t]`, the module's
+//!   own position embedding of patch t: the frozen policy encoder's position signal
+//!   is weak when the policy had the privileged tokens to steer by); frames marked invalid
 //!   by `history_mask` (an episode younger than N steps) are masked out of attention;
 //! - `num_encoder_layers` pre-LN self-attention blocks over the memory, `encoder_norm`;
 //! - P_max + 1 learned queries (`query_embed`: P_max projectile queries, then the gate
@@ -55,6 +58,8 @@ pub struct Dynamics {
     action_proj: nn::Linear,
     frame_embed: nn::Embedding,
     type_embed: nn::Embedding,
+    /// `(image_tokens, d_model)`, when `image_tokens > 0`.
+    patch_embed: Option<nn::Embedding>,
     encoder: Vec<Block>,
     encoder_norm: nn::LayerNorm,
     query_embed: nn::Embedding,
@@ -68,7 +73,7 @@ pub struct Dynamics {
 
 impl Dynamics {
     /// Variables under `p`: `image_proj.*`, `action_proj.*`, `frame_embed.weight`,
-    /// `type_embed.weight`, `encoder.{i}.*` (as the policy's blocks), `encoder_norm.*`,
+    /// `type_embed.weight`, `patch_embed.weight` (when `image_tokens > 0`), `encoder.{i}.*` (as the policy's blocks), `encoder_norm.*`,
     /// `query_embed.weight`, `decoder.{i}.{norm1,self_attn.qkv,self_attn.proj,norm2,
     /// cross_attn.q,cross_attn.kv,cross_attn.proj,norm3,mlp.fc1,mlp.fc2}.*`,
     /// `decoder_norm.*`, `token_head.*`, `presence_head.*`.
@@ -85,6 +90,8 @@ impl Dynamics {
             action_proj: nn::linear(p / "action_proj", c.action_dim, d, Default::default()),
             frame_embed: nn::embedding(p / "frame_embed", c.history_frames, d, Default::default()),
             type_embed: nn::embedding(p / "type_embed", NUM_TOKEN_TYPES, d, Default::default()),
+            patch_embed: (c.image_tokens > 0)
+                .then(|| nn::embedding(p / "patch_embed", c.image_tokens, d, Default::default())),
             encoder: (0..c.num_encoder_layers)
                 .map(|i| block(p / "encoder" / i))
                 .collect(),
@@ -122,7 +129,14 @@ impl Dynamics {
             &[
                 ("batch", Dim::Any),
                 ("history_frames", Dim::Is(n)),
-                ("tokens", Dim::Any),
+                (
+                    "tokens",
+                    if c.image_tokens > 0 {
+                        Dim::Is(c.image_tokens)
+                    } else {
+                        Dim::Any
+                    },
+                ),
                 ("image_dim", Dim::Is(c.image_dim)),
             ],
         )?;
@@ -172,7 +186,10 @@ impl Dynamics {
         let d = self.config.d_model;
         let te = &self.type_embed.ws;
         let fe = self.frame_embed.ws.unsqueeze(1); // (frames, 1, d)
-        let img = image_tokens.apply(&self.image_proj) + &fe + te.get(TYPE_IMAGE); // (b, f, n, d)
+        let mut img = image_tokens.apply(&self.image_proj) + &fe + te.get(TYPE_IMAGE); // (b, f, n, d)
+        if let Some(pe) = &self.patch_embed {
+            img += &pe.ws; // (n, d)
+        }
         let act = actions.apply(&self.action_proj).unsqueeze(2) + &fe + te.get(TYPE_ACTION); // (b, f, 1, d)
         let mut memory = Tensor::cat(&[img, act], 2).reshape([b, f * (n + 1), d]);
         let mask = history_mask.map(|m| {

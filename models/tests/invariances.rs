@@ -208,3 +208,63 @@ fn gate_weight_scales_only_the_gate_term_and_old_configs_read_as_one() {
         .to_string()
         .contains("gate_weight"));
 }
+
+#[test]
+fn patch_embed_makes_the_module_see_where_a_patch_is() {
+    tch::manual_seed(7);
+    let tokens = Tensor::randn([2, 4, 16, 64], F32);
+    let actions = Tensor::randn([2, 4, 3], F32);
+    // the same permutation of the 16 patches in every frame
+    let order: Vec<i64> = (0..16).map(|i| (i * 5 + 3) % 16).collect();
+    let shuffled = tokens.index_select(2, &Tensor::from_slice(&order));
+    let gate = |d: &Checkpoint<Dynamics>, t: &Tensor| {
+        d.model
+            .forward(t, &actions, None)
+            .unwrap()
+            .tokens
+            .select(1, 3)
+    };
+
+    // without it the module is blind to patch order: a set of patches per frame
+    let blind = Checkpoint::<Dynamics>::new(&DynamicsConfig::default(), Device::Cpu).unwrap();
+    assert!(!blind.vs.variables().contains_key("patch_embed.weight"));
+    assert!(max_diff(&gate(&blind, &tokens), &gate(&blind, &shuffled)) < 1e-5);
+
+    // with it, moving the patches moves the estimate
+    let config = DynamicsConfig {
+        image_tokens: 16,
+        ..DynamicsConfig::default()
+    };
+    let seeing = Checkpoint::<Dynamics>::new(&config, Device::Cpu).unwrap();
+    assert_eq!(
+        seeing.vs.variables()["patch_embed.weight"].size(),
+        vec![16, 64]
+    );
+    assert!(max_diff(&gate(&seeing, &tokens), &gate(&seeing, &shuffled)) > 1e-3);
+
+    // a window with another token count is refused, naming the input
+    let err = seeing
+        .model
+        .forward(&Tensor::randn([2, 4, 9, 64], F32), &actions, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("image_tokens") && err.contains("tokens=16"),
+        "{err}"
+    );
+
+    // modules saved before the field existed read as 0; negative is refused
+    let mut json = serde_json::to_value(&config).unwrap();
+    json.as_object_mut().unwrap().remove("image_tokens");
+    let old: DynamicsConfig = serde_json::from_value(json).unwrap();
+    assert_eq!(old, DynamicsConfig::default());
+    let bad = DynamicsConfig {
+        image_tokens: -1,
+        ..config
+    };
+    assert!(bad
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("image_tokens"));
+}

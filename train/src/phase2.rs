@@ -160,6 +160,11 @@ pub struct DynamicsSection {
     /// Weight of the gate token's error in the loss (the projectile queries' mean: 1).
     #[serde(default = "one_f64")]
     pub gate_weight: f64,
+    /// Give the module a learned position embedding of its own for the image
+    /// tokens (`DynamicsConfig::image_tokens` = the encoder's token count); off
+    /// by default, as for the modules trained before it existed.
+    #[serde(default)]
+    pub patch_positions: bool,
     /// `policy`: the phase-1 policy's own (frozen) image encoder; `trainable`: a new
     /// patch encoder trained with the module (B3 has no image encoder of its own).
     #[serde(default = "policy_encoder")]
@@ -414,6 +419,7 @@ impl Phase2Config {
             ordering: self.dynamics.ordering,
             presence_weight: self.dynamics.presence_weight,
             gate_weight: self.dynamics.gate_weight,
+            image_tokens: 0,
         };
         probe.validate().map_err(|e| err(&e.field, e.message))?;
         Ok(())
@@ -1336,6 +1342,13 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
         DynEncoder::Policy => pc.image_dim,
         DynEncoder::Trainable(e) => e.model.config().dim,
     };
+    let image_tokens = match (&encoder, &agent.encoder) {
+        _ if !cfg.dynamics.patch_positions => 0,
+        (DynEncoder::Trainable(e), _) => e.model.config().num_tokens(),
+        (DynEncoder::Policy, Encoder::Patch(e)) => e.model.config().num_tokens(),
+        (DynEncoder::Policy, Encoder::Dinov2 { model, .. }) => model.config().num_tokens(),
+        (DynEncoder::Policy, Encoder::None) => unreachable!("refused above"),
+    };
     let dcfg = DynamicsConfig {
         history_frames: cfg.dynamics.history_frames,
         image_dim,
@@ -1350,6 +1363,7 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
         ordering: cfg.dynamics.ordering,
         presence_weight: cfg.dynamics.presence_weight,
         gate_weight: cfg.dynamics.gate_weight,
+        image_tokens,
     };
     let model = Model {
         agent: &agent,

@@ -459,3 +459,50 @@ fn photometric_jitter_changes_the_updates_resumes_exactly_and_names_a_bad_streng
         assert!(err.contains("data.photometric"), "{bad}: {err}");
     }
 }
+
+#[test]
+fn patch_positions_give_the_module_a_position_per_image_token_and_resume() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let ck1 = phase1_folder(tmp.path());
+    let smoke = TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml")).unwrap();
+    let tokens = smoke.patch_config().num_tokens();
+    let cfg = |rounds, encoder: &str| {
+        let mut c = config(&ck1, rounds);
+        c.eval.episodes = 0;
+        c.data.onpolicy_steps = 0; // the bag's windows only: fast
+        c.dynamics.patch_positions = true;
+        c.dynamics.encoder = encoder.to_string();
+        c
+    };
+    for encoder in ["policy", "trainable"] {
+        let a = tmp.path().join(format!("a_{encoder}"));
+        phase2::train(&cfg(2, encoder), &opts(&a, false)).unwrap();
+        let ck = latest_checkpoint(&a).unwrap().unwrap();
+        let saved: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(ck.join("dynamics.json")).unwrap()).unwrap();
+        assert_eq!(saved["config"]["image_tokens"], tokens, "{encoder}");
+        let weights = common::read_tensors(&ck.join("dynamics.safetensors"));
+        let pe = &weights["patch_embed.weight"];
+        assert_eq!(pe.size(), vec![tokens, 64], "{encoder}");
+        // the nodes load and run it
+        let dynamics = visdyn_nodes::learned::LearnedDynamics::load(&ck, None).unwrap();
+        assert_eq!(dynamics.history_frames(), 4);
+
+        // broken after round 1: the same rows and weights
+        let b = tmp.path().join(format!("b_{encoder}"));
+        phase2::train(&cfg(1, encoder), &opts(&b, false)).unwrap();
+        phase2::train(&cfg(2, encoder), &opts(&b, true)).unwrap();
+        assert_eq!(
+            common::csv_without_wall_clock(&b.join("metrics.csv")),
+            common::csv_without_wall_clock(&a.join("metrics.csv"))
+        );
+        common::assert_same_files(
+            &ck,
+            &latest_checkpoint(&b).unwrap().unwrap(),
+            &["trainable.safetensors", "optimizer.safetensors"],
+        );
+    }
+    // the default stays off: modules trained before it existed resume as they were
+    assert!(!config(&ck1, 1).dynamics.patch_positions);
+}
