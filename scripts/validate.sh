@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Flies a vision-only agent on the validation seeds (5000.., away from the
+# results table's 1000..1099 and from training's) under every condition
+# preset, for comparing phase-2 modules without selecting on the table. Usage:
+#   scripts/validate.sh NAME AGENT [OUT_DIR] [EPISODES] [SEED0] [VARIANT]
+#   scripts/validate.sh shipped models/shipped/vision
+#   scripts/validate.sh patchpos runs/phase2_vision_patchpos/checkpoints/iter-000030
+# Writes OUT_DIR/<condition>/<condition>-NAME.jsonl (kept when there: delete
+# to refly) and, per condition, summary.md / summary.csv with the paired gate
+# difference to the row `<condition>-shipped` when it is there
+# (python -m visdyn_bridge.ablation).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/env.sh
+name=${1:?usage: scripts/validate.sh NAME AGENT [OUT_DIR] [EPISODES] [SEED0] [VARIANT]}
+agent=${2:?usage: scripts/validate.sh NAME AGENT [OUT_DIR] [EPISODES] [SEED0] [VARIANT]}
+out=${3:-results/validation}
+episodes=${4:-100}
+seed0=${5:-5000}
+variant=${6:-vision}
+[[ -d "$agent" ]] || { echo "validate: no agent folder $agent" >&2; exit 2; }
+cargo build --release --locked -p visdyn-train --bin train >/dev/null
+exe="$CARGO_TARGET_DIR/release/train"
+for condition in nominal wind lighting scenery; do
+  dir="$out/$condition"
+  file="$dir/$condition-$name.jsonl"
+  mkdir -p "$dir"
+  if [[ -s "$file" ]]; then
+    echo "validate: $file exists, kept"
+  else
+    echo "validate: $name under $condition ($episodes episodes from seed $seed0)"
+    "$exe" evaluate --agent "$agent" --variant "$variant" --condition "$condition" \
+      --episodes "$episodes" --seed0 "$seed0" --num-envs 2 --out "$file.tmp"
+    mv "$file.tmp" "$file"
+  fi
+  ref=()
+  [[ -s "$dir/$condition-shipped.jsonl" ]] && ref=(--reference "$condition-shipped")
+  python -m visdyn_bridge.ablation "$dir" "${ref[@]}"
+done
