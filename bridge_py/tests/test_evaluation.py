@@ -127,10 +127,12 @@ def test_a_learned_agent_is_flown_by_the_rust_evaluator_and_counted_the_same_way
     assert rows[("b1", "nominal")] == "not trained"
 
 
-def test_predicted_vs_true_tracks_are_plotted_and_their_errors_recomputed(tmp_path):
+def test_predicted_vs_true_tracks_are_plotted_and_their_errors_recomputed(tmp_path, monkeypatch):
     """The vision-only agent's dynamics module, decoded to metres: the summary's
     errors are the CSV's, and the probe (fitted on other episodes) is accurate
-    on the true tokens, so the plotted prediction error is the module's."""
+    on the true tokens, so the plotted prediction error is the module's. A
+    refusal names its reason even when RUST_BACKTRACE makes anyhow append a
+    long stack backtrace."""
     import math
     import statistics
     from pathlib import Path
@@ -152,8 +154,10 @@ def test_predicted_vs_true_tracks_are_plotted_and_their_errors_recomputed(tmp_pa
     assert math.isclose(err, summary["predicted_error_m_gate"], rel_tol=1e-4)
     assert summary["probe_error_m_gate"] < 0.1 < summary["predicted_error_m_gate"] < 1.5
     assert min(summary["probe_r2_gate"]) > 0.8
-    with pytest.raises(EvaluationError, match="no dynamics module"):
+    monkeypatch.setenv("RUST_BACKTRACE", "1")
+    with pytest.raises(EvaluationError, match="no dynamics module") as refused:
         run_tracks("privileged", agent, 1000, small, tmp_path)
+    assert "std::rt::lang_start" not in str(refused.value)
 
 
 def test_reuse_takes_cached_flights_only_for_the_same_key(tmp_path, monkeypatch):

@@ -251,13 +251,21 @@ def _sim_dict(overrides: dict[str, Any]) -> dict[str, Any]:
     return with_overrides(SimConfig(), overrides).to_dict() if overrides else {}
 
 
+def _train_error(stderr: str) -> str:
+    """The error in a failed ``train``'s stderr: its tail, less the stack
+    backtrace that anyhow appends when RUST_BACKTRACE is set (that would push
+    the error itself out of the tail)."""
+    head, sep, _ = stderr.partition("\nStack backtrace:")
+    return head[-2000:] + ("\n(stack backtrace left out)" if sep else "")
+
+
 def _run_train(cmd: list[str], what: str) -> None:
     """Runs the ``train`` binary; a failure is an EvaluationError with its stderr."""
     import subprocess
 
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
-        raise EvaluationError(f"{what} failed:\n{res.stderr[-2000:]}")
+        raise EvaluationError(f"{what} failed:\n{_train_error(res.stderr)}")
 
 
 def run_learned(
