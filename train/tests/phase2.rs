@@ -185,6 +185,54 @@ fn phase2_refuses_a_policy_without_object_tokens_before_any_work() {
 }
 
 #[test]
+fn photometric_jitter_on_a_dinov2_policys_stored_features_is_refused_before_any_work() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    // a phase-1 folder whose policy reads a tiny random DINOv2 (2 layers, 32
+    // wide, written as safetensors): its frames are stored as features
+    let dcfg = visdyn_models::Dinov2Config {
+        hidden_size: 32,
+        num_hidden_layers: 2,
+        num_attention_heads: 2,
+        mlp_ratio: 4,
+        patch_size: 14,
+        pretrained_image_size: 518,
+        image_size: 56,
+        layer_norm_eps: 1e-6,
+        token_pool: 1,
+    };
+    let weights = tmp.path().join("dinov2_tiny.safetensors");
+    {
+        let vs = tch::nn::VarStore::new(Device::Cpu);
+        visdyn_models::Dinov2::new(&vs.root(), &dcfg).unwrap();
+        vs.save(&weights).unwrap();
+    }
+    let mut cfg = TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml")).unwrap();
+    cfg.model.dinov2_weights = Some(weights);
+    cfg.model.dinov2 = Some(dcfg);
+    let agent = Agent::new(&cfg, Device::Cpu).unwrap();
+    assert!(matches!(agent.encoder, Encoder::Dinov2 { .. }));
+    let ck = tmp.path().join("dino");
+    std::fs::create_dir_all(&ck).unwrap();
+    agent.policy.save(&ck.join("policy")).unwrap();
+    std::fs::write(ck.join("config.toml"), cfg.to_toml()).unwrap();
+
+    let mut c = config(&ck, 1);
+    c.data.photometric = 0.4;
+    let run = tmp.path().join("r");
+    let err = phase2::train(&c, &opts(&run, false))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("data.photometric") && err.contains("DINOv2 features"),
+        "{err}"
+    );
+    // refused before any work: no metrics, no checkpoint
+    assert!(!run.join("metrics.csv").exists());
+    assert!(latest_checkpoint(&run).unwrap().is_none());
+}
+
+#[test]
 fn dynamics_init_warm_starts_from_a_phase2_run_and_anneal_lr_lowers_the_rate_per_round() {
     let _serial = serial();
     let tmp = tempfile::tempdir().unwrap();
