@@ -64,6 +64,27 @@ impl Agent {
         })
     }
 
+    /// The parameters the optimizer trains: [`Self::named_parameters`] less the
+    /// parts `model.freeze` names (`encoder`: `encoder/...`; `privileged`:
+    /// `policy/privileged...`), which are set not to require gradients.
+    pub fn trained_parameters(&self, freeze: &[String]) -> Vec<(String, Tensor)> {
+        let frozen = |name: &str| {
+            freeze.iter().any(|part| match part.as_str() {
+                "encoder" => name.starts_with("encoder/"),
+                "privileged" => name.starts_with("policy/privileged."),
+                _ => false,
+            })
+        };
+        let (kept, trained): (Vec<_>, Vec<_>) = self
+            .named_parameters()
+            .into_iter()
+            .partition(|(name, _)| frozen(name));
+        for (_, t) in &kept {
+            let _ = t.shallow_clone().set_requires_grad(false);
+        }
+        trained
+    }
+
     /// Named trainable parameters, sorted by name (`policy/...`, `encoder/...`).
     pub fn named_parameters(&self) -> Vec<(String, Tensor)> {
         let mut out: Vec<(String, Tensor)> = self
@@ -120,20 +141,60 @@ impl Agent {
         mask: &Tensor,
         prev_action: &Tensor,
     ) -> PolicyOutput {
+        self.forward_with_token_noise(hist, privileged, mask, prev_action, 0.0)
+    }
+
+    /// [`Self::forward`] with `imitation.token_noise`: the privileged MLP's object
+    /// tokens get [`noisy_object_tokens`] before the policy reads them (the MLP
+    /// still learns through them). `noise` 0 is exactly [`Self::forward`] and
+    /// draws nothing from libtorch's generator.
+    pub fn forward_with_token_noise(
+        &self,
+        hist: Option<&Tensor>,
+        privileged: &Tensor,
+        mask: &Tensor,
+        prev_action: &Tensor,
+        noise: f64,
+    ) -> PolicyOutput {
         let img = hist.map(|h| self.image_tokens(h));
         let rows = mask.size()[1];
         let features = privileged.reshape([-1, rows, 9]);
         let uses_objects = self.policy.model.config().uses_objects();
+        let noisy = match self.policy.model.privileged_encoder() {
+            Some(enc) if uses_objects && noise > 0.0 => Some(noisy_object_tokens(
+                &enc.forward_unchecked(&features),
+                noise,
+            )),
+            _ => None,
+        };
+        let objects = match &noisy {
+            Some(tokens) => ObjectTokens::Predicted { tokens, mask },
+            None => ObjectTokens::Privileged {
+                features: &features,
+                mask,
+            },
+        };
         let input = PolicyInput {
             prev_action,
             image_tokens: img.as_ref(),
-            objects: uses_objects.then_some(ObjectTokens::Privileged {
-                features: &features,
-                mask,
-            }),
+            objects: uses_objects.then_some(objects),
         };
         self.policy.model.forward_unchecked(&input)
     }
+}
+
+/// Object tokens `(batch, rows, d)` plus Gaussian noise of `noise` times each
+/// token's own RMS over its `d` features (the scale detached: the MLP cannot
+/// outgrow the noise by scaling its tokens up, and its gradient is the clean
+/// one). Drawn from libtorch's generator, which the trainer seeds per
+/// iteration, so runs and resumes repeat.
+pub fn noisy_object_tokens(tokens: &Tensor, noise: f64) -> Tensor {
+    let rms = tokens
+        .detach()
+        .square()
+        .mean_dim([-1i64].as_slice(), true, Kind::Float)
+        .sqrt();
+    tokens + rms * noise * tokens.randn_like()
 }
 
 /// Per-env history of the last `frames` frame reps, oldest first; an episode's

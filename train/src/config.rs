@@ -146,6 +146,13 @@ pub struct ModelConfig {
     /// own checkpoint wins).
     #[serde(default)]
     pub init_from: Option<PathBuf>,
+    /// Parts kept as they are (not trained): `"encoder"` (the trainable patch
+    /// encoder) and / or `"privileged"` (the policy's privileged MLP). With
+    /// `init_from` and `imitation.token_noise`, the policy's transformer learns
+    /// to fly on noisy object tokens while the token space stays the one a
+    /// phase-2 module of the `init_from` policy already predicts. Default: none.
+    #[serde(default)]
+    pub freeze: Vec<String>,
 }
 
 /// Periodic evaluation on fixed seeds, deterministic (mean action).
@@ -209,6 +216,14 @@ pub struct ImitationConfig {
     /// 1 (default): the plain mean.
     #[serde(default = "one_f")]
     pub dodge_weight: f64,
+    /// Gaussian noise on the privileged MLP's object tokens during the imitation
+    /// iterations (the student's rollout actions and the imitation loss), of this
+    /// many times each token's own RMS (`agent::noisy_object_tokens`): a policy
+    /// that learns to fly with an imperfect estimate of its object tokens, the size
+    /// of error the phase-2 module leaves. 0 (default): none; evaluation and PPO
+    /// iterations always see the clean tokens.
+    #[serde(default)]
+    pub token_noise: f64,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -230,6 +245,7 @@ impl Default for ImitationConfig {
             aggregate: true,
             loss: ImitationLoss::Nll,
             dodge_weight: one_f(),
+            token_noise: 0.0,
         }
     }
 }
@@ -523,6 +539,30 @@ impl TrainConfig {
             ));
         }
         let m = &self.model;
+        for (i, part) in m.freeze.iter().enumerate() {
+            let ok = match part.as_str() {
+                "encoder" => m.dinov2_weights.is_none() && self.policy_config().image_frames() > 0,
+                "privileged" => self.policy_config().uses_objects(),
+                _ => {
+                    return Err(err(
+                        "model.freeze",
+                        format!("unknown part {part:?} (\"encoder\", \"privileged\")"),
+                    ))
+                }
+            };
+            if !ok {
+                return Err(err(
+                    "model.freeze",
+                    format!(
+                        "the {} policy has no trainable {part} to freeze",
+                        m.variant.name()
+                    ),
+                ));
+            }
+            if m.freeze[..i].contains(part) {
+                return Err(err("model.freeze", format!("{part:?} named twice")));
+            }
+        }
         if let Some(d) = &m.init_from {
             if !d.join("policy.safetensors").exists() {
                 return Err(err(
@@ -569,6 +609,18 @@ impl TrainConfig {
         }
         if im.epochs == Some(0) {
             return Err(err("imitation.epochs", "must be >= 1"));
+        }
+        if !(im.token_noise.is_finite() && im.token_noise >= 0.0) {
+            return Err(err(
+                "imitation.token_noise",
+                format!("must be a finite number >= 0, got {}", im.token_noise),
+            ));
+        }
+        if im.token_noise > 0.0 && !self.policy_config().uses_objects() {
+            return Err(err(
+                "imitation.token_noise",
+                "the variant takes no object tokens to put noise on",
+            ));
         }
         if im.iterations >= self.num_iterations() {
             return Err(err(

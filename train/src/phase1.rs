@@ -293,7 +293,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         load_weights(&agent, init)
             .with_context(|| format!("model.init_from {}", init.display()))?;
     }
-    let named = agent.named_parameters();
+    let named = agent.trained_parameters(&cfg.model.freeze);
     let params: Vec<Tensor> = named.iter().map(|(_, t)| t.shallow_clone()).collect();
     let mut adam = Adam::new(&params, cfg.ppo.adam_eps);
     let mut iteration0 = 0u64;
@@ -465,11 +465,17 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             b_mask.push(obs.mask.shallow_clone());
             b_prev.push(obs.prev_action.shallow_clone());
             let (action, logp, value, policy_mean) = tch::no_grad(|| {
-                let out = agent.forward(
+                // DAgger's student flies on noisy object tokens (imitation.token_noise)
+                let out = agent.forward_with_token_noise(
                     history.hist.as_ref(),
                     &obs.privileged,
                     &obs.mask,
                     &obs.prev_action,
+                    if imitating {
+                        cfg.imitation.token_noise
+                    } else {
+                        0.0
+                    },
                 );
                 let std = out.log_std.exp();
                 let action = &out.mean + &std * out.mean.randn_like();
@@ -631,11 +637,12 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                             }
                         }
                     };
-                    let out = agent.forward(
+                    let out = agent.forward_with_token_noise(
                         mb_data.hist.as_ref(),
                         &mb_data.privileged,
                         &mb_data.mask,
                         &mb_data.prev,
+                        cfg.imitation.token_noise,
                     );
                     let weights = dodge_weights(&mb_data.dodge, cfg.imitation.dodge_weight);
                     let parts = imitation_loss_parts(

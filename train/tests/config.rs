@@ -93,6 +93,30 @@ fn impossible_values_name_the_key() {
     assert!(e.contains("model.policy.num_heads"), "{e}");
     let e = error_of(&base().replace("[env]\n", "[env]\nconditions = [\"windy\"]\n"));
     assert!(e.contains("env.conditions"), "{e}");
+    for (freeze, key) in [
+        ("[\"decoder\"]", "unknown part"),
+        ("[\"encoder\", \"encoder\"]", "named twice"),
+    ] {
+        let e = error_of(&base().replace("[model]\n", &format!("[model]\nfreeze = {freeze}\n")));
+        assert!(e.contains("model.freeze") && e.contains(key), "{e}");
+    }
+    let e = error_of(&base().replace(
+        "variant = \"full\"",
+        "variant = \"b1_current_image\"\nfreeze = [\"privileged\"]",
+    ));
+    assert!(
+        e.contains("model.freeze") && e.contains("no trainable privileged"),
+        "{e}"
+    );
+    // B1 has no object tokens to put noise on
+    let e = error_of(&format!(
+        "{}\n[imitation]\niterations = 1\ntoken_noise = 0.5\n",
+        base().replace("variant = \"full\"", "variant = \"b1_current_image\"")
+    ));
+    assert!(
+        e.contains("imitation.token_noise") && e.contains("no object tokens"),
+        "{e}"
+    );
     for (table, key) in [
         (
             "[imitation]\niterations = 2\nbeta_start = 1.5\n",
@@ -113,6 +137,14 @@ fn impossible_values_name_the_key() {
         (
             "[imitation]\niterations = 2\nepochs = 0\n",
             "imitation.epochs",
+        ),
+        (
+            "[imitation]\niterations = 2\ntoken_noise = -0.1\n",
+            "imitation.token_noise",
+        ),
+        (
+            "[imitation]\niterations = 2\ntoken_noise = nan\n",
+            "imitation.token_noise",
         ),
         // 64 steps / 32 per batch = 2 iterations: imitation must leave PPO some
         ("[imitation]\niterations = 2\n", "imitation.iterations"),

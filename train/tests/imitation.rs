@@ -1,6 +1,8 @@
 //! The imitation (DAgger) loss with dodge weights, and the on-policy error split by
 //! the expert's dodge flag: small pure functions, checked against sums done by hand.
 
+mod common;
+
 use tch::{Kind, Tensor};
 use visdyn_train::config::ImitationLoss;
 use visdyn_train::phase1::{dodge_weights, imitation_loss_parts, OnPolicyError};
@@ -84,4 +86,61 @@ fn on_policy_error_splits_the_squared_error_by_the_dodge_flag() {
     assert_eq!(e.dodge_frac, Some(0.0));
     assert_eq!(e.se_dodge, None);
     assert!((e.se_steer.unwrap() - 1.5).abs() < 1e-9);
+}
+
+#[test]
+fn token_noise_is_relative_to_each_tokens_rms_and_leaves_the_gradient_clean() {
+    use visdyn_train::agent::noisy_object_tokens;
+    tch::manual_seed(11);
+    // tokens of very different scales: the noise follows each token's own RMS
+    let scale = Tensor::from_slice(&[0.01f32, 1.0, 100.0]).reshape([1, 3, 1]);
+    let tokens = (Tensor::randn([4000, 3, 64], (Kind::Float, tch::Device::Cpu)) * &scale)
+        .set_requires_grad(true);
+    assert!(noisy_object_tokens(&tokens, 0.0).equal(&tokens));
+    let noisy = noisy_object_tokens(&tokens, 0.5);
+    let rms = |x: &Tensor| {
+        x.square()
+            .mean_dim([0i64, 2].as_slice(), false, Kind::Float)
+            .sqrt()
+    };
+    let ratio =
+        Vec::<f32>::try_from(rms(&(&noisy - &tokens).detach()) / rms(&tokens.detach())).unwrap();
+    for r in ratio {
+        assert!((r - 0.5).abs() < 0.01, "noise / token RMS {r}");
+    }
+    // d(sum noisy)/d tokens = 1: the scale is detached, the MLP learns as without
+    noisy.sum(Kind::Float).backward();
+    let g = tokens.grad();
+    assert!(g.equal(&g.ones_like()));
+}
+
+#[test]
+fn forward_without_token_noise_is_the_plain_forward_and_draws_nothing() {
+    use visdyn_train::agent::Agent;
+    let cfg =
+        visdyn_train::TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml"))
+            .unwrap();
+    tch::manual_seed(5);
+    let agent = Agent::new(&cfg, tch::Device::Cpu).unwrap();
+    let opts = (Kind::Float, tch::Device::Cpu);
+    let rows = cfg.policy_config().privileged.rows();
+    let frames = Tensor::randint(255, [2, 1, 64, 64, 3], (Kind::Uint8, tch::Device::Cpu));
+    let privileged = Tensor::randn([2, rows * 9], opts);
+    let mask = Tensor::ones([2, rows], opts);
+    let prev = Tensor::randn([2, 3], opts);
+    let plain = tch::no_grad(|| agent.forward(Some(&frames), &privileged, &mask, &prev));
+    tch::manual_seed(9);
+    let zero = tch::no_grad(|| {
+        agent.forward_with_token_noise(Some(&frames), &privileged, &mask, &prev, 0.0)
+    });
+    let after_zero = Tensor::randn([4], opts);
+    tch::manual_seed(9);
+    let fresh = Tensor::randn([4], opts);
+    assert!(zero.mean.equal(&plain.mean) && zero.value.equal(&plain.value));
+    assert!(after_zero.equal(&fresh), "noise 0 drew from the generator");
+    let noisy = tch::no_grad(|| {
+        agent.forward_with_token_noise(Some(&frames), &privileged, &mask, &prev, 0.5)
+    });
+    let moved = (&noisy.mean - &plain.mean).abs().max().double_value(&[]);
+    assert!(moved > 1e-4, "the noise did not reach the action ({moved})");
 }

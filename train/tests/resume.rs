@@ -40,6 +40,7 @@ fn resume_after_kill_9_is_bit_exact() {
     cfg.imitation.iterations = 4;
     cfg.imitation.beta_start = 1.0;
     cfg.imitation.dodge_weight = 3.0; // the weighted loss and the dodge flags resume too
+    cfg.imitation.token_noise = 0.5; // and the noise on the student's object tokens
     std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
     let runs = tmp.path().join("runs");
     let run = |name: &str| -> Command {
@@ -231,6 +232,63 @@ fn imitation_iterations_fit_the_expert_then_ppo_takes_over() {
     let first = loss[0];
     let last = (loss[10] + loss[11]) / 2.0;
     assert!(last < 0.5 * first, "imitation loss {loss:?}");
+}
+
+#[test]
+fn frozen_parts_stay_as_init_from_gave_them_while_the_rest_learns_on_noisy_tokens() {
+    common::python();
+    let tmp = tempfile::tempdir().unwrap();
+    // the init: an untrained smoke agent, saved as a phase-1 checkpoint folder
+    let init = tmp.path().join("init");
+    std::fs::create_dir_all(&init).unwrap();
+    {
+        tch::manual_seed(21);
+        let agent = visdyn_train::agent::Agent::new(&smoke(1), tch::Device::Cpu).unwrap();
+        agent.policy.save(&init.join("policy")).unwrap();
+        if let visdyn_train::agent::Encoder::Patch(e) = &agent.encoder {
+            e.save(&init.join("encoder")).unwrap();
+        }
+    }
+    let mut cfg = smoke(3);
+    cfg.imitation.iterations = 2;
+    cfg.imitation.token_noise = 0.5;
+    cfg.model.init_from = Some(init.clone());
+    cfg.model.freeze = vec!["encoder".into(), "privileged".into()];
+    cfg.eval.every = 0;
+    let opts = RunOptions {
+        run_dir: tmp.path().join("run"),
+        resume: false,
+        progress: false,
+        stop: Arc::new(AtomicBool::new(false)),
+        log_every: 0,
+    };
+    phase1::train(&cfg, &opts).unwrap();
+    let ck = latest_checkpoint(&opts.run_dir).unwrap().unwrap();
+    let (a, b) = (
+        common::read_tensors(&init.join("policy.safetensors")),
+        common::read_tensors(&ck.join("policy.safetensors")),
+    );
+    let mut moved = 0;
+    for (name, t) in &a {
+        let same = t.equal(&b[name]);
+        if name.starts_with("privileged.") {
+            assert!(same, "{name} is frozen but changed");
+        } else if !same {
+            moved += 1;
+        }
+    }
+    assert!(moved > 10, "only {moved} policy tensors learned");
+    common::assert_same_files(&init, &ck, &["encoder.safetensors"]);
+    // the optimizer holds moments for the trained tensors only
+    let moments = common::read_tensors(&ck.join("optimizer.safetensors"));
+    assert!(!moments.is_empty());
+    assert!(
+        moments
+            .keys()
+            .all(|k| !k.contains("encoder/") && !k.contains("policy/privileged.")),
+        "{:?}",
+        moments.keys().collect::<Vec<_>>()
+    );
 }
 
 #[test]
