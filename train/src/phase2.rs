@@ -1412,7 +1412,7 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
                 Some(ck) => ck,
                 None => init.clone(),
             };
-            load_params(&named, &ck.join("trainable.safetensors"))
+            init_params(&named, &ck)
                 .with_context(|| format!("dynamics.init = {}", init.display()))?;
         }
         std::fs::create_dir_all(run_dir.join("checkpoints"))?;
@@ -1670,9 +1670,43 @@ fn save_checkpoint(
     Ok(())
 }
 
+/// `dynamics.init`'s weights from a phase-2 checkpoint (`trainable.safetensors`)
+/// or, where there is none, from an agent folder as `scripts/ship_model.sh`
+/// writes it (`dynamics.safetensors`, and `dynamics_encoder.safetensors` for a
+/// trainable encoder: the same tensors under the models crate's names).
+fn init_params(named: &[(String, Tensor)], ck: &Path) -> anyhow::Result<()> {
+    let trainable = ck.join("trainable.safetensors");
+    if trainable.exists() || !ck.join("dynamics.safetensors").exists() {
+        return load_params(named, &trainable);
+    }
+    let mut file = std::collections::HashMap::new();
+    for part in ["dynamics", "dynamics_encoder"] {
+        let path = ck.join(format!("{part}.safetensors"));
+        let wanted = named
+            .iter()
+            .any(|(n, _)| n.starts_with(&format!("{part}/")));
+        if wanted {
+            for (k, t) in Tensor::read_safetensors(&path)
+                .with_context(|| format!("{}: the agent's {part} weights", path.display()))?
+            {
+                file.insert(format!("{part}/{k}"), t);
+            }
+        }
+    }
+    copy_params(named, &file, &ck.join("dynamics.safetensors"))
+}
+
 fn load_params(named: &[(String, Tensor)], path: &Path) -> anyhow::Result<()> {
     let file: std::collections::HashMap<String, Tensor> =
         Tensor::read_safetensors(path)?.into_iter().collect();
+    copy_params(named, &file, path)
+}
+
+fn copy_params(
+    named: &[(String, Tensor)],
+    file: &std::collections::HashMap<String, Tensor>,
+    path: &Path,
+) -> anyhow::Result<()> {
     tch::no_grad(|| -> anyhow::Result<()> {
         for (name, p) in named {
             let t = file

@@ -272,6 +272,32 @@ fn dynamics_init_warm_starts_from_a_phase2_run_and_anneal_lr_lowers_the_rate_per
         "{lrs:?}"
     );
 
+    // an agent folder as scripts/ship_model.sh writes it (no trainable.safetensors)
+    // warm-starts the same weights
+    let agent = tmp.path().join("agent");
+    std::fs::create_dir_all(&agent).unwrap();
+    let ck_a = latest_checkpoint(&a).unwrap().unwrap();
+    for f in std::fs::read_dir(&ck_a).unwrap() {
+        let f = f.unwrap().path();
+        let name = f.file_name().unwrap().to_string_lossy().to_string();
+        if name.starts_with("policy.")
+            || name.starts_with("encoder.")
+            || name.starts_with("dynamics")
+        {
+            std::fs::copy(&f, agent.join(&name)).unwrap();
+        }
+    }
+    std::fs::copy(ck1.join("config.toml"), agent.join("phase1_config.toml")).unwrap();
+    assert!(!agent.join("trainable.safetensors").exists());
+    warm.dynamics.init = Some(agent.clone());
+    let g = tmp.path().join("g");
+    phase2::train(&warm, &opts(&g, false)).unwrap();
+    let d = max_diff(&read(&g), &wa);
+    assert!(
+        d < 1e-6,
+        "warm-started from the agent folder, weights moved by {d}"
+    );
+
     // the same run without init starts elsewhere
     warm.dynamics.init = None;
     let e = tmp.path().join("e");
