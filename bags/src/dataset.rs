@@ -76,7 +76,8 @@ pub struct Window {
     pub height: usize,
     /// Image width, px.
     pub width: usize,
-    /// `N * 3`: per frame, the velocity target (world ENU, m/s) taken at the
+    /// `N * 3`: per frame, the velocity target (m/s, in the policy's frame as
+    /// recorded: world ENU or heading, the target's `frame_id`) taken at the
     /// frame before it; oldest first.
     pub actions: Vec<f32>,
     /// The action taken for the newest frame (the label), when recorded.
