@@ -190,23 +190,7 @@ fn photometric_jitter_on_a_dinov2_policys_stored_features_is_refused_before_any_
     let tmp = tempfile::tempdir().unwrap();
     // a phase-1 folder whose policy reads a tiny random DINOv2 (2 layers, 32
     // wide, written as safetensors): its frames are stored as features
-    let dcfg = visdyn_models::Dinov2Config {
-        hidden_size: 32,
-        num_hidden_layers: 2,
-        num_attention_heads: 2,
-        mlp_ratio: 4,
-        patch_size: 14,
-        pretrained_image_size: 518,
-        image_size: 56,
-        layer_norm_eps: 1e-6,
-        token_pool: 1,
-    };
-    let weights = tmp.path().join("dinov2_tiny.safetensors");
-    {
-        let vs = tch::nn::VarStore::new(Device::Cpu);
-        visdyn_models::Dinov2::new(&vs.root(), &dcfg).unwrap();
-        vs.save(&weights).unwrap();
-    }
+    let (dcfg, weights) = common::tiny_dinov2(tmp.path());
     let mut cfg = TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml")).unwrap();
     cfg.model.dinov2_weights = Some(weights);
     cfg.model.dinov2 = Some(dcfg);

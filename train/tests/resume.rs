@@ -316,25 +316,9 @@ fn smoke_variants_train_end_to_end() {
 #[test]
 fn frozen_dinov2_tokens_are_stored_and_the_run_trains() {
     common::python();
-    // a tiny random DINOv2 (2 layers, 32 wide) written as safetensors
-    let dcfg = visdyn_models::Dinov2Config {
-        hidden_size: 32,
-        num_hidden_layers: 2,
-        num_attention_heads: 2,
-        mlp_ratio: 4,
-        patch_size: 14,
-        pretrained_image_size: 518,
-        image_size: 56,
-        layer_norm_eps: 1e-6,
-        token_pool: 1,
-    };
     let tmp = tempfile::tempdir().unwrap();
-    let weights = tmp.path().join("dinov2_tiny.safetensors");
-    {
-        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-        visdyn_models::Dinov2::new(&vs.root(), &dcfg).unwrap();
-        vs.save(&weights).unwrap();
-    }
+    // a tiny random DINOv2 (2 layers, 32 wide) written as safetensors
+    let (dcfg, weights) = common::tiny_dinov2(tmp.path());
     let mut cfg = smoke(2);
     cfg.model.dinov2_weights = Some(weights);
     cfg.model.dinov2 = Some(dcfg);

@@ -126,3 +126,24 @@ pub fn assert_same_files(a: &std::path::Path, b: &std::path::Path, files: &[&str
         );
     }
 }
+
+/// A tiny random DINOv2 (2 layers, 32 wide, 56 px, 4 x 4 tokens) written as
+/// safetensors into `dir`: its config and the weights file.
+pub fn tiny_dinov2(dir: &std::path::Path) -> (visdyn_models::Dinov2Config, PathBuf) {
+    let dcfg = visdyn_models::Dinov2Config {
+        hidden_size: 32,
+        num_hidden_layers: 2,
+        num_attention_heads: 2,
+        mlp_ratio: 4,
+        patch_size: 14,
+        pretrained_image_size: 518,
+        image_size: 56,
+        layer_norm_eps: 1e-6,
+        token_pool: 1,
+    };
+    let weights = dir.join("dinov2_tiny.safetensors");
+    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    visdyn_models::Dinov2::new(&vs.root(), &dcfg).unwrap();
+    vs.save(&weights).unwrap();
+    (dcfg, weights)
+}
