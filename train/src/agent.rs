@@ -156,15 +156,47 @@ impl Agent {
         prev_action: &Tensor,
         noise: f64,
     ) -> PolicyOutput {
+        self.forward_noisy(hist, privileged, mask, prev_action, noise, None)
+    }
+
+    /// [`Self::forward_with_token_noise`] with the standard-normal draws taken from
+    /// `process` (one draw per call, per env), so the noise can be correlated over
+    /// a rollout's steps (`imitation.token_noise_corr`). With `process.rho` 0 it
+    /// draws exactly what [`Self::forward_with_token_noise`] draws.
+    pub fn forward_with_noise_process(
+        &self,
+        hist: Option<&Tensor>,
+        privileged: &Tensor,
+        mask: &Tensor,
+        prev_action: &Tensor,
+        noise: f64,
+        process: &mut NoiseProcess,
+    ) -> PolicyOutput {
+        self.forward_noisy(hist, privileged, mask, prev_action, noise, Some(process))
+    }
+
+    fn forward_noisy(
+        &self,
+        hist: Option<&Tensor>,
+        privileged: &Tensor,
+        mask: &Tensor,
+        prev_action: &Tensor,
+        noise: f64,
+        process: Option<&mut NoiseProcess>,
+    ) -> PolicyOutput {
         let img = hist.map(|h| self.image_tokens(h));
         let rows = mask.size()[1];
         let features = privileged.reshape([-1, rows, 9]);
         let uses_objects = self.policy.model.config().uses_objects();
         let noisy = match self.policy.model.privileged_encoder() {
-            Some(enc) if uses_objects && noise > 0.0 => Some(noisy_object_tokens(
-                &enc.forward_unchecked(&features),
-                noise,
-            )),
+            Some(enc) if uses_objects && noise > 0.0 => {
+                let tokens = enc.forward_unchecked(&features);
+                let z = match process {
+                    Some(p) => p.draw(&tokens),
+                    None => tokens.randn_like(),
+                };
+                Some(noisy_object_tokens_with(&tokens, noise, &z))
+            }
             _ => None,
         };
         let objects = match &noisy {
@@ -189,12 +221,81 @@ impl Agent {
 /// one). Drawn from libtorch's generator, which the trainer seeds per
 /// iteration, so runs and resumes repeat.
 pub fn noisy_object_tokens(tokens: &Tensor, noise: f64) -> Tensor {
+    noisy_object_tokens_with(tokens, noise, &tokens.randn_like())
+}
+
+/// [`noisy_object_tokens`] with the standard-normal draw `z` (`tokens`' shape) given.
+pub fn noisy_object_tokens_with(tokens: &Tensor, noise: f64, z: &Tensor) -> Tensor {
     let rms = tokens
         .detach()
         .square()
         .mean_dim([-1i64].as_slice(), true, Kind::Float)
         .sqrt();
-    tokens + rms * noise * tokens.randn_like()
+    tokens + rms * noise * z
+}
+
+/// Standard-normal draws correlated over a rollout's steps, per env: the AR(1)
+/// process `z_t = rho z_(t-1) + sqrt(1 - rho^2) e_t` (stationary: every `z_t`
+/// is N(0, 1), as an independent draw is, so only the correlation changes;
+/// `rho` per env step, 30 Hz: 0.97 decorrelates in about 1 s). An env whose
+/// episode ended ([`Self::restart`]) and the first draw start from an
+/// independent draw. Draws come from libtorch's generator, one `randn_like` per
+/// call, so a seeded iteration repeats; with `rho` 0 it is one independent draw
+/// per call.
+#[derive(Debug)]
+pub struct NoiseProcess {
+    pub rho: f64,
+    z: Option<Tensor>,
+    restart: Vec<bool>,
+}
+
+impl NoiseProcess {
+    pub fn new(rho: f64) -> Self {
+        assert!((0.0..1.0).contains(&rho), "rho in [0, 1), got {rho}");
+        Self {
+            rho,
+            z: None,
+            restart: Vec::new(),
+        }
+    }
+
+    /// Envs whose episode ended this step (`ended[i]`) start their next draw afresh.
+    pub fn restart(&mut self, ended: &[bool]) {
+        if self.restart.len() < ended.len() {
+            self.restart.resize(ended.len(), false);
+        }
+        for (r, &e) in self.restart.iter_mut().zip(ended) {
+            *r |= e;
+        }
+    }
+
+    /// The next draw, `like`'s shape `(n, ...)`.
+    pub fn draw(&mut self, like: &Tensor) -> Tensor {
+        let e = like.randn_like();
+        let z = match self.z.take() {
+            Some(prev) if self.rho > 0.0 && prev.size() == like.size() => {
+                let cont = prev * self.rho + &e * (1.0 - self.rho * self.rho).sqrt();
+                let n = like.size()[0] as usize;
+                let flags: Vec<bool> = (0..n)
+                    .map(|i| self.restart.get(i).copied().unwrap_or(false))
+                    .collect();
+                if flags.iter().any(|&f| f) {
+                    let mut shape = vec![1i64; like.dim()];
+                    shape[0] = n as i64;
+                    let fresh = Tensor::from_slice(&flags)
+                        .to_device(like.device())
+                        .view(shape.as_slice());
+                    e.where_self(&fresh, &cont)
+                } else {
+                    cont
+                }
+            }
+            _ => e,
+        };
+        self.restart.iter_mut().for_each(|r| *r = false);
+        self.z = Some(z.shallow_clone());
+        z
+    }
 }
 
 /// Per-env history of the last `frames` frame reps, oldest first; an episode's

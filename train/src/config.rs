@@ -224,6 +224,14 @@ pub struct ImitationConfig {
     /// iterations always see the clean tokens.
     #[serde(default)]
     pub token_noise: f64,
+    /// Correlation of that noise from one env step to the next in the student's
+    /// rollouts (`agent::NoiseProcess`, an AR(1) per env, restarted at every
+    /// episode and every iteration; 30 Hz steps: 0.97 lasts about 1 s), like the
+    /// phase-2 module's errors, which persist over many steps. The update's noise
+    /// stays independent (the same N(0, 1) per token either way). 0 (default):
+    /// independent per step; in [0, 1).
+    #[serde(default)]
+    pub token_noise_corr: f64,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -246,6 +254,7 @@ impl Default for ImitationConfig {
             loss: ImitationLoss::Nll,
             dodge_weight: one_f(),
             token_noise: 0.0,
+            token_noise_corr: 0.0,
         }
     }
 }
@@ -614,6 +623,18 @@ impl TrainConfig {
             return Err(err(
                 "imitation.token_noise",
                 format!("must be a finite number >= 0, got {}", im.token_noise),
+            ));
+        }
+        if !(im.token_noise_corr.is_finite() && (0.0..1.0).contains(&im.token_noise_corr)) {
+            return Err(err(
+                "imitation.token_noise_corr",
+                format!("must be in [0, 1), got {}", im.token_noise_corr),
+            ));
+        }
+        if im.token_noise_corr > 0.0 && im.token_noise == 0.0 {
+            return Err(err(
+                "imitation.token_noise_corr",
+                "has nothing to correlate without imitation.token_noise > 0",
             ));
         }
         if im.token_noise > 0.0 && !self.policy_config().uses_objects() {

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use tch::{Device, Kind, Tensor};
 
-use crate::agent::{Agent, Encoder, FrameHistory};
+use crate::agent::{Agent, Encoder, FrameHistory, NoiseProcess};
 use crate::config::TrainConfig;
 use crate::env_pool::{check_sim_config, default_python, EnvPool, EpisodeStats, PoolSpec};
 use crate::ppo::{
@@ -456,6 +456,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         let mut truncs: Vec<bool> = Vec::with_capacity(batch_size);
         let mut final_values: Vec<f32> = Vec::with_capacity(batch_size);
         let mut finished: Vec<EpisodeStats> = Vec::new();
+        // the student's token noise, restarted every iteration (resumes repeat)
+        let mut token_noise = NoiseProcess::new(cfg.imitation.token_noise_corr);
         for _step in 0..num_steps {
             global_step += num_envs as u64;
             if let Some(h) = &history.hist {
@@ -466,7 +468,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             b_prev.push(obs.prev_action.shallow_clone());
             let (action, logp, value, policy_mean) = tch::no_grad(|| {
                 // DAgger's student flies on noisy object tokens (imitation.token_noise)
-                let out = agent.forward_with_token_noise(
+                let out = agent.forward_with_noise_process(
                     history.hist.as_ref(),
                     &obs.privileged,
                     &obs.mask,
@@ -476,6 +478,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                     } else {
                         0.0
                     },
+                    &mut token_noise,
                 );
                 let std = out.log_std.exp();
                 let action = &out.mean + &std * out.mean.randn_like();
@@ -511,6 +514,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                 .map(|i| out.terminated[i] || out.truncated[i])
                 .collect();
             ends.extend(&step_ends);
+            token_noise.restart(&step_ends);
             truncs.extend(&out.truncated);
             // a truncated episode is bootstrapped from the value of its final observation
             let mut fv = vec![0.0f32; num_envs];

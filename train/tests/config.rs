@@ -146,6 +146,19 @@ fn impossible_values_name_the_key() {
             "[imitation]\niterations = 2\ntoken_noise = nan\n",
             "imitation.token_noise",
         ),
+        (
+            "[imitation]\niterations = 2\ntoken_noise = 0.5\ntoken_noise_corr = 1.0\n",
+            "imitation.token_noise_corr",
+        ),
+        (
+            "[imitation]\niterations = 2\ntoken_noise = 0.5\ntoken_noise_corr = -0.5\n",
+            "imitation.token_noise_corr",
+        ),
+        // correlation without noise would silently do nothing
+        (
+            "[imitation]\niterations = 2\ntoken_noise_corr = 0.9\n",
+            "imitation.token_noise_corr",
+        ),
         // 64 steps / 32 per batch = 2 iterations: imitation must leave PPO some
         ("[imitation]\niterations = 2\n", "imitation.iterations"),
         ("[imitation]\niteratons = 2\n", "iteratons"),

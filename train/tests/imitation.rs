@@ -90,6 +90,7 @@ fn on_policy_error_splits_the_squared_error_by_the_dodge_flag() {
 
 #[test]
 fn token_noise_is_relative_to_each_tokens_rms_and_leaves_the_gradient_clean() {
+    let _serial = common::serial(); // seeds and draws from the one libtorch RNG
     use visdyn_train::agent::noisy_object_tokens;
     tch::manual_seed(11);
     // tokens of very different scales: the noise follows each token's own RMS
@@ -116,6 +117,7 @@ fn token_noise_is_relative_to_each_tokens_rms_and_leaves_the_gradient_clean() {
 
 #[test]
 fn forward_without_token_noise_is_the_plain_forward_and_draws_nothing() {
+    let _serial = common::serial(); // seeds and draws from the one libtorch RNG
     use visdyn_train::agent::Agent;
     let cfg =
         visdyn_train::TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml"))
@@ -143,4 +145,102 @@ fn forward_without_token_noise_is_the_plain_forward_and_draws_nothing() {
     });
     let moved = (&noisy.mean - &plain.mean).abs().max().double_value(&[]);
     assert!(moved > 1e-4, "the noise did not reach the action ({moved})");
+}
+
+#[test]
+fn noise_process_is_an_ar1_of_independent_draws_restarted_per_env() {
+    let _serial = common::serial(); // seeds and draws from the one libtorch RNG
+    use visdyn_train::agent::NoiseProcess;
+    let like = Tensor::zeros([2, 4, 8], (Kind::Float, tch::Device::Cpu));
+    let rho = 0.9f64;
+    let mut p = NoiseProcess::new(rho);
+    tch::manual_seed(7);
+    let z1 = p.draw(&like);
+    p.restart(&[true, false]); // env 0's episode ended
+    let z2 = p.draw(&like);
+    let z3 = p.draw(&like);
+    tch::manual_seed(7);
+    let (e1, e2, e3) = (like.randn_like(), like.randn_like(), like.randn_like());
+    let c = (1.0 - rho * rho).sqrt();
+    assert!(z1.equal(&e1), "the first draw is an independent one");
+    assert!(z2.get(0).equal(&e2.get(0)), "a restarted env draws afresh");
+    let cont = e1.get(1) * rho + e2.get(1) * c;
+    assert!(z2.get(1).allclose(&cont, 1e-6, 1e-6, false));
+    // the restart is used once: env 0 continues from its fresh draw
+    let cont0 = e2.get(0) * rho + e3.get(0) * c;
+    assert!(z3.get(0).allclose(&cont0, 1e-6, 1e-6, false));
+
+    // rho 0: one independent draw per call, exactly what randn_like gives
+    let mut p0 = NoiseProcess::new(0.0);
+    tch::manual_seed(3);
+    let a = (p0.draw(&like), p0.draw(&like));
+    tch::manual_seed(3);
+    assert!(a.0.equal(&like.randn_like()) && a.1.equal(&like.randn_like()));
+
+    // stationary N(0, 1) with lag-1 correlation rho
+    let big = Tensor::zeros([1, 4, 64], (Kind::Float, tch::Device::Cpu));
+    let mut p = NoiseProcess::new(rho);
+    tch::manual_seed(13);
+    let draws: Vec<Tensor> = (0..3000).map(|_| p.draw(&big).view(-1)).collect();
+    let z = Tensor::stack(&draws, 0); // (steps, 256)
+    let var = z.square().mean(Kind::Float).double_value(&[]);
+    let lag1 = (z.narrow(0, 1, 2999) * z.narrow(0, 0, 2999))
+        .mean(Kind::Float)
+        .double_value(&[]);
+    assert!((var - 1.0).abs() < 0.05, "variance {var}");
+    assert!((lag1 - rho).abs() < 0.02, "lag-1 correlation {lag1}");
+}
+
+#[test]
+fn forward_with_an_uncorrelated_noise_process_is_forward_with_token_noise() {
+    let _serial = common::serial(); // seeds and draws from the one libtorch RNG
+    use visdyn_train::agent::{Agent, NoiseProcess};
+    let cfg =
+        visdyn_train::TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml"))
+            .unwrap();
+    tch::manual_seed(5);
+    let agent = Agent::new(&cfg, tch::Device::Cpu).unwrap();
+    let opts = (Kind::Float, tch::Device::Cpu);
+    let rows = cfg.policy_config().privileged.rows();
+    let frames = Tensor::randint(255, [2, 1, 64, 64, 3], (Kind::Uint8, tch::Device::Cpu));
+    let privileged = Tensor::randn([2, rows * 9], opts);
+    let mask = Tensor::ones([2, rows], opts);
+    let prev = Tensor::randn([2, 3], opts);
+    let steps = |process: Option<f64>| -> Vec<Tensor> {
+        tch::manual_seed(17);
+        let mut p = process.map(NoiseProcess::new);
+        (0..3)
+            .map(|_| {
+                tch::no_grad(|| match p.as_mut() {
+                    Some(p) => agent.forward_with_noise_process(
+                        Some(&frames),
+                        &privileged,
+                        &mask,
+                        &prev,
+                        0.5,
+                        p,
+                    ),
+                    None => agent.forward_with_token_noise(
+                        Some(&frames),
+                        &privileged,
+                        &mask,
+                        &prev,
+                        0.5,
+                    ),
+                })
+                .mean
+            })
+            .collect()
+    };
+    let (plain, rho0, rho9) = (steps(None), steps(Some(0.0)), steps(Some(0.9)));
+    for (a, b) in plain.iter().zip(&rho0) {
+        let d = (a - b).abs().max().double_value(&[]);
+        assert!(
+            a.equal(b),
+            "rho 0 is the independent noise, bit for bit ({d})"
+        );
+    }
+    // correlated: the first step is the same draw, the later ones are not
+    assert!(rho9[0].equal(&plain[0]));
+    assert!(!rho9[1].equal(&plain[1]) && !rho9[2].equal(&plain[2]));
 }

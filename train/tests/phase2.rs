@@ -17,13 +17,9 @@ use visdyn_train::phase2::{self, Phase2Config};
 use visdyn_train::run::latest_checkpoint;
 use visdyn_train::TrainConfig;
 
-/// libtorch's RNG is one per process: the tests of this file take turns, so a
-/// run's initialization is its own.
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
+// libtorch's RNG is one per process: the tests of this file take turns
+// (`common::serial`), so a run's initialization is its own.
+use common::serial;
 
 /// A phase-1 checkpoint folder of the smoke config's (untrained) agent.
 fn phase1_folder(dir: &Path) -> PathBuf {

@@ -4,6 +4,14 @@ use std::time::Duration;
 
 use visdyn_train::env_pool::{default_python, PoolSpec};
 
+/// libtorch's RNG is one per process: tests that seed it and draw from it take
+/// turns (`let _serial = common::serial();`), so their draws are their own.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 pub fn repo_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .parent()
