@@ -39,6 +39,14 @@ class Flight:
     #: (stamp, x, y) of every projectile in flight, per truth message
     projectiles: list[tuple[int, float, float]] = field(default_factory=list)
     events: list[tuple[int, str]] = field(default_factory=list)
+    #: (stamp, gates passed, hits): the running totals every episode event carries
+    totals: list[tuple[int, int, int]] = field(default_factory=list)
+
+    def score_at(self, stamp: int) -> tuple[int, int]:
+        """Gates passed and hits by ``stamp``, from the events' running totals
+        (a DONE event whose outcome is "hit" is not another hit)."""
+        done = [(g, h) for s, g, h in self.totals if s <= stamp]
+        return done[-1] if done else (0, 0)
 
 
 def _ns(t) -> int:
@@ -74,6 +82,9 @@ def read_flight(bag: Path, episode: int = 0) -> Flight:
                             or ["reset", "gate", "hit", "crash", "done"][min(msg.event, 4)]
                         )
                         fl.events.append((_ns(msg.header.stamp), what))
+                        fl.totals.append(
+                            (_ns(msg.header.stamp), int(msg.gates_passed), int(msg.hits))
+                        )
                     continue
                 if current != episode:
                     continue
@@ -133,8 +144,7 @@ def render(fl: Flight, every: int = 2, scale: int = 4, hold: int = 8) -> list[np
         if near:
             px, py = zip(*near, strict=True)
             ax.plot(px, py, "r.", ms=4)  # the last 0.1 s of each projectile in flight
-        gates = sum(1 for s, w in fl.events if s <= stamp and w == "gate_passed")
-        hits = sum(1 for s, w in fl.events if s <= stamp and w == "hit")
+        gates, hits = fl.score_at(stamp)
         t = (stamp - fl.frame_stamps[0]) * 1e-9
         ax.set_title(f"t {t:4.1f} s  gates {gates}  hits {hits}", fontsize=8)
         ax.set_xlim(cx - span, cx + span)
