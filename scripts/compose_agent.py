@@ -6,7 +6,7 @@ policy: docs/training.md, "A policy that tolerates the estimate").
     python scripts/compose_agent.py POLICY_CHECKPOINT MODULE_AGENT OUT
     python scripts/compose_agent.py \\
         runs/phase1_privileged_tolerant/checkpoints/imitation-final \\
-        models/shipped/vision runs/agents/tolerant_shipped_module
+        models/rma/vision runs/agents/tolerant_shipped_module
 
 Copies ``policy.*`` and ``encoder.*`` from POLICY_CHECKPOINT and
 ``dynamics.*`` / ``dynamics_encoder.*`` from MODULE_AGENT into OUT, after

@@ -12,10 +12,11 @@
 # CHECKPOINT: a folder name under RUN_DIR/checkpoints (default: the latest).
 #
 # A phase-1 run gives phase1_{config.toml,metrics.csv,eval.csv} and curves.png;
-# a phase-2 run gives phase2_{config.toml,metrics.csv,eval.csv}. Optimizer
+# a phase-2 run gives phase2_{config.toml,metrics.csv,eval.csv}, plus its
+# policy's phase-1 files when policy.checkpoint is in a run folder. Optimizer
 # state and trainer state are not shipped (resume from the run folder).
 set -euo pipefail
-[ $# -eq 2 ] || [ $# -eq 3 ] || { sed -n 2,16p "$0"; exit 2; }
+[ $# -eq 2 ] || [ $# -eq 3 ] || { sed -n 2,17p "$0"; exit 2; }
 run=$1 dest=$2
 if [ $# -eq 3 ]; then
   latest="$run/checkpoints/$3"
@@ -36,4 +37,17 @@ for f in metrics.csv eval.csv; do
   [ -f "$run/$f" ] && cp "$run/$f" "$dest/${phase}_$f"
 done
 [ -f "$run/curves.png" ] && cp "$run/curves.png" "$dest/curves.png"
+if [ "$phase" = phase2 ]; then
+  # the policy's own training files, when it came from a run folder
+  # (policy.checkpoint = "runs/NAME/checkpoints/CK"): phase1_*, curves.png
+  ck=$(python3 -c 'import sys, tomllib; print(tomllib.load(open(sys.argv[1], "rb"))["policy"]["checkpoint"])' "$run/config.toml")
+  p1=$(dirname "$(dirname "$ck")")
+  if [ "$(basename "$(dirname "$ck")")" = checkpoints ] && [ -f "$p1/config.toml" ]; then
+    cp "$p1/config.toml" "$dest/phase1_config.toml"
+    for f in metrics.csv eval.csv; do
+      [ -f "$p1/$f" ] && cp "$p1/$f" "$dest/phase1_$f"
+    done
+    [ -f "$p1/curves.png" ] && cp "$p1/curves.png" "$dest/curves.png"
+  fi
+fi
 echo "ship_model: $latest -> $dest ($(du -sh "$dest" | cut -f1))"

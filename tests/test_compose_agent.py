@@ -12,21 +12,33 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import compose_agent  # noqa: E402
 
 SHIPPED = ROOT / "models" / "shipped"
+# the RMA agent: the shipped privileged policy, frozen, with its module
+RMA = ROOT / "models" / "rma" / "vision"
 
 
 def _digests(d):
     return {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in d.glob("*.safetensors")}
 
 
-def test_the_privileged_policy_and_the_vision_module_compose_into_the_vision_agent(tmp_path):
-    # the shipped vision agent is exactly its frozen policy plus its module
+def test_the_privileged_policy_and_the_rma_module_compose_into_the_rma_agent(tmp_path):
+    # the RMA agent is exactly its frozen policy plus its module
     out = tmp_path / "agent"
-    compose_agent.compose(SHIPPED / "privileged", SHIPPED / "vision", out)
-    assert _digests(out) == _digests(SHIPPED / "vision")
-    assert {f.name for f in out.glob("*.json")} == {
-        f.name for f in (SHIPPED / "vision").glob("*.json")
-    }
+    compose_agent.compose(SHIPPED / "privileged", RMA, out)
+    assert _digests(out) == _digests(RMA)
+    assert {f.name for f in out.glob("*.json")} == {f.name for f in (RMA).glob("*.json")}
     assert "privileged" in (out / "COMPOSED.txt").read_text()
+
+
+def test_the_shipped_vision_agent_keeps_the_privileged_policys_token_space(tmp_path):
+    # its policy was fine-tuned on noisy tokens with the patch encoder and the
+    # privileged MLP frozen: the module predicts the privileged policy's tokens
+    out = tmp_path / "agent"
+    compose_agent.compose(SHIPPED / "vision", SHIPPED / "vision", out)
+    assert _digests(out) == _digests(SHIPPED / "vision")
+    compose_agent.compose(SHIPPED / "privileged", SHIPPED / "vision", tmp_path / "p")
+    shipped, privileged = _digests(SHIPPED / "vision"), _digests(SHIPPED / "privileged")
+    assert shipped["encoder.safetensors"] == privileged["encoder.safetensors"]
+    assert shipped["policy.safetensors"] != privileged["policy.safetensors"]
 
 
 def test_a_policy_with_another_privileged_mlp_is_refused_naming_it(tmp_path):
@@ -36,7 +48,7 @@ def test_a_policy_with_another_privileged_mlp_is_refused_naming_it(tmp_path):
     assert not (tmp_path / "x").exists()
     # a module folder without its encoder copy is refused too
     module = tmp_path / "module"
-    shutil.copytree(SHIPPED / "vision", module)
+    shutil.copytree(RMA, module)
     (module / "dynamics_encoder.safetensors").unlink()
     with pytest.raises(SystemExit, match="dynamics_encoder"):
         compose_agent.compose(SHIPPED / "privileged", module, tmp_path / "y")
