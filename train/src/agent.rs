@@ -141,41 +141,17 @@ impl Agent {
         mask: &Tensor,
         prev_action: &Tensor,
     ) -> PolicyOutput {
-        self.forward_with_token_noise(hist, privileged, mask, prev_action, 0.0)
+        self.forward_with_token_noise(hist, privileged, mask, prev_action, 0.0, None)
     }
 
     /// [`Self::forward`] with `imitation.token_noise`: the privileged MLP's object
-    /// tokens get [`noisy_object_tokens`] before the policy reads them (the MLP
-    /// still learns through them). `noise` 0 is exactly [`Self::forward`] and
-    /// draws nothing from libtorch's generator.
+    /// tokens get [`noisy_object_tokens_with`] before the policy reads them (the
+    /// MLP still learns through them). The standard-normal draws come from
+    /// `process` when given (one draw per call, per env: noise correlated over a
+    /// rollout's steps, `imitation.token_noise_corr`), else one independent
+    /// `randn_like`, which is what a `process` with `rho` 0 draws too. `noise` 0 is
+    /// exactly [`Self::forward`] and draws nothing from libtorch's generator.
     pub fn forward_with_token_noise(
-        &self,
-        hist: Option<&Tensor>,
-        privileged: &Tensor,
-        mask: &Tensor,
-        prev_action: &Tensor,
-        noise: f64,
-    ) -> PolicyOutput {
-        self.forward_noisy(hist, privileged, mask, prev_action, noise, None)
-    }
-
-    /// [`Self::forward_with_token_noise`] with the standard-normal draws taken from
-    /// `process` (one draw per call, per env), so the noise can be correlated over
-    /// a rollout's steps (`imitation.token_noise_corr`). With `process.rho` 0 it
-    /// draws exactly what [`Self::forward_with_token_noise`] draws.
-    pub fn forward_with_noise_process(
-        &self,
-        hist: Option<&Tensor>,
-        privileged: &Tensor,
-        mask: &Tensor,
-        prev_action: &Tensor,
-        noise: f64,
-        process: &mut NoiseProcess,
-    ) -> PolicyOutput {
-        self.forward_noisy(hist, privileged, mask, prev_action, noise, Some(process))
-    }
-
-    fn forward_noisy(
         &self,
         hist: Option<&Tensor>,
         privileged: &Tensor,

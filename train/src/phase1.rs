@@ -468,7 +468,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             b_prev.push(obs.prev_action.shallow_clone());
             let (action, logp, value, policy_mean) = tch::no_grad(|| {
                 // DAgger's student flies on noisy object tokens (imitation.token_noise)
-                let out = agent.forward_with_noise_process(
+                let out = agent.forward_with_token_noise(
                     history.hist.as_ref(),
                     &obs.privileged,
                     &obs.mask,
@@ -478,7 +478,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                     } else {
                         0.0
                     },
-                    &mut token_noise,
+                    Some(&mut token_noise),
                 );
                 let std = out.log_std.exp();
                 let action = &out.mean + &std * out.mean.randn_like();
@@ -647,6 +647,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                         &mb_data.mask,
                         &mb_data.prev,
                         cfg.imitation.token_noise,
+                        None,
                     );
                     let weights = dodge_weights(&mb_data.dodge, cfg.imitation.dodge_weight);
                     let parts = imitation_loss_parts(

@@ -28,6 +28,23 @@ fn batch() -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor) {
     (mean, expert, log_std, value, returns, dodge)
 }
 
+/// The smoke config's agent (seed 5) and a batch of 2 random inputs for it:
+/// frames, privileged rows, mask, previous action.
+fn smoke_agent_and_inputs() -> (visdyn_train::agent::Agent, Tensor, Tensor, Tensor, Tensor) {
+    let cfg =
+        visdyn_train::TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml"))
+            .unwrap();
+    tch::manual_seed(5);
+    let agent = visdyn_train::agent::Agent::new(&cfg, tch::Device::Cpu).unwrap();
+    let opts = (Kind::Float, tch::Device::Cpu);
+    let rows = cfg.policy_config().privileged.rows();
+    let frames = Tensor::randint(255, [2, 1, 64, 64, 3], (Kind::Uint8, tch::Device::Cpu));
+    let privileged = Tensor::randn([2, rows * 9], opts);
+    let mask = Tensor::ones([2, rows], opts);
+    let prev = Tensor::randn([2, 3], opts);
+    (agent, frames, privileged, mask, prev)
+}
+
 fn scalar(x: &Tensor) -> f64 {
     x.double_value(&[])
 }
@@ -118,22 +135,12 @@ fn token_noise_is_relative_to_each_tokens_rms_and_leaves_the_gradient_clean() {
 #[test]
 fn forward_without_token_noise_is_the_plain_forward_and_draws_nothing() {
     let _serial = common::serial(); // seeds and draws from the one libtorch RNG
-    use visdyn_train::agent::Agent;
-    let cfg =
-        visdyn_train::TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml"))
-            .unwrap();
-    tch::manual_seed(5);
-    let agent = Agent::new(&cfg, tch::Device::Cpu).unwrap();
     let opts = (Kind::Float, tch::Device::Cpu);
-    let rows = cfg.policy_config().privileged.rows();
-    let frames = Tensor::randint(255, [2, 1, 64, 64, 3], (Kind::Uint8, tch::Device::Cpu));
-    let privileged = Tensor::randn([2, rows * 9], opts);
-    let mask = Tensor::ones([2, rows], opts);
-    let prev = Tensor::randn([2, 3], opts);
+    let (agent, frames, privileged, mask, prev) = smoke_agent_and_inputs();
     let plain = tch::no_grad(|| agent.forward(Some(&frames), &privileged, &mask, &prev));
     tch::manual_seed(9);
     let zero = tch::no_grad(|| {
-        agent.forward_with_token_noise(Some(&frames), &privileged, &mask, &prev, 0.0)
+        agent.forward_with_token_noise(Some(&frames), &privileged, &mask, &prev, 0.0, None)
     });
     let after_zero = Tensor::randn([4], opts);
     tch::manual_seed(9);
@@ -141,7 +148,7 @@ fn forward_without_token_noise_is_the_plain_forward_and_draws_nothing() {
     assert!(zero.mean.equal(&plain.mean) && zero.value.equal(&plain.value));
     assert!(after_zero.equal(&fresh), "noise 0 drew from the generator");
     let noisy = tch::no_grad(|| {
-        agent.forward_with_token_noise(Some(&frames), &privileged, &mask, &prev, 0.5)
+        agent.forward_with_token_noise(Some(&frames), &privileged, &mask, &prev, 0.5, None)
     });
     let moved = (&noisy.mean - &plain.mean).abs().max().double_value(&[]);
     assert!(moved > 1e-4, "the noise did not reach the action ({moved})");
@@ -194,39 +201,22 @@ fn noise_process_is_an_ar1_of_independent_draws_restarted_per_env() {
 #[test]
 fn forward_with_an_uncorrelated_noise_process_is_forward_with_token_noise() {
     let _serial = common::serial(); // seeds and draws from the one libtorch RNG
-    use visdyn_train::agent::{Agent, NoiseProcess};
-    let cfg =
-        visdyn_train::TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml"))
-            .unwrap();
-    tch::manual_seed(5);
-    let agent = Agent::new(&cfg, tch::Device::Cpu).unwrap();
-    let opts = (Kind::Float, tch::Device::Cpu);
-    let rows = cfg.policy_config().privileged.rows();
-    let frames = Tensor::randint(255, [2, 1, 64, 64, 3], (Kind::Uint8, tch::Device::Cpu));
-    let privileged = Tensor::randn([2, rows * 9], opts);
-    let mask = Tensor::ones([2, rows], opts);
-    let prev = Tensor::randn([2, 3], opts);
+    use visdyn_train::agent::NoiseProcess;
+    let (agent, frames, privileged, mask, prev) = smoke_agent_and_inputs();
     let steps = |process: Option<f64>| -> Vec<Tensor> {
         tch::manual_seed(17);
         let mut p = process.map(NoiseProcess::new);
         (0..3)
             .map(|_| {
-                tch::no_grad(|| match p.as_mut() {
-                    Some(p) => agent.forward_with_noise_process(
+                tch::no_grad(|| {
+                    agent.forward_with_token_noise(
                         Some(&frames),
                         &privileged,
                         &mask,
                         &prev,
                         0.5,
-                        p,
-                    ),
-                    None => agent.forward_with_token_noise(
-                        Some(&frames),
-                        &privileged,
-                        &mask,
-                        &prev,
-                        0.5,
-                    ),
+                        p.as_mut(),
+                    )
                 })
                 .mean
             })
