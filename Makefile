@@ -3,7 +3,7 @@
 SHELL := /bin/bash
 ENV := source scripts/env.sh &&
 
-.PHONY: evaluate demo test setup build gen-msgs golden fmt lint help bench-sim bench-inference bench-latency expert-eval pictures bags bench-bags
+.PHONY: evaluate demo test setup build gen-msgs golden fmt lint help bench-sim bench-inference bench-latency expert-eval pictures bags bench-bags bench-demo
 
 help:
 	@echo "make demo      headless demo of what exists (see README)"
@@ -21,6 +21,7 @@ help:
 	@echo "make train-phase1 CONFIG=train/configs/phase1_reduced.toml [NAME=...] [ARGS=...]  phase-1 PPO (docs/training.md)"
 	@echo "make bench-ppo  phase-1 PPO steps/s vs the raw env and SB3 (bench/results/ppo.json)"
 	@echo "make bags      re-record the small test/demo bags in bags/ (lockstep graph + recorder_node)"
+	@echo "make bench-demo  wall time of `make demo` (set-up warm) vs a 180 s budget, x3 (bench/results/demo.json)"
 	@echo "make bench-bags  recorder drops at 224x224/30 Hz, writer and reader MB/s vs rosbags, player jitter (bench/results/bags.json)"
 
 demo:
@@ -47,6 +48,9 @@ fmt: setup
 lint: setup
 	@$(ENV) cargo fmt --all --check && ruff check . && ruff format --check . && \
 	  cargo clippy --workspace --all-targets --locked -- -D warnings
+
+bench-demo: setup
+	@$(ENV) python bench/bench_demo.py
 
 bench-sim: setup
 	@$(ENV) python bench/bench_sim.py

@@ -15,7 +15,7 @@
 # models/shipped/reduced/vision on the reduced task (one gate, no
 # projectiles); without weights the scripted expert; the screen says which. VISDYN_DEMO_POLICY=expert forces
 # the expert on the full task. Everything stays on loopback, in a network namespace of
-# its own where possible.
+# its own where possible. VISDYN_DEMO_OUT moves the output folder (bench/bench_demo.py).
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -26,7 +26,7 @@ echo "==> building the Rust nodes"
 cargo build --workspace --bins --locked --quiet
 seed=${VISDYN_DEMO_SEED:-3}
 episodes=${VISDYN_DEMO_EPISODES:-1}
-out=runs/demo
+out=${VISDYN_DEMO_OUT:-runs/demo}
 mkdir -p "$out"
 rm -rf "$out/bag"
 vision=(objects:=predicted dynamics_model:=learned policy:=learned)
