@@ -124,35 +124,44 @@ def render(fl: Flight, every: int = 2, scale: int = 4, hold: int = 8) -> list[np
     pad = 1.5
     span = max(max(xs) - min(xs), max(ys) - min(ys)) / 2 + pad
     cx, cy = (max(xs) + min(xs)) / 2, (max(ys) + min(ys)) / 2
-    out = []
     path = np.array([(s, x, y) for s, x, y in fl.path])
     shown = [(k, fl.frame_stamps[k]) for k in range(0, len(fl.frames), every)]
     # the episode's end comes after its last image (no image for the final state):
     # hold the last view with the final score for a moment
     end = max([s for s, _ in fl.events] + [s for s, _, _ in fl.path])
     shown += [(len(fl.frames) - 1, end)] * hold
+    # the static part (gates, axes, layout) is laid out once; per frame only the
+    # path, the drone, the projectiles and the title are drawn over it (blitting)
+    for gx, gy, yaw in fl.gates.values():
+        dx, dy = -math.sin(yaw) * 0.4, math.cos(yaw) * 0.4
+        ax.plot([gx - dx, gx + dx], [gy - dy, gy + dy], "k-", lw=3)
+    (trail,) = ax.plot([], [], "b-", lw=1.5, animated=True)
+    (drone,) = ax.plot([], [], "bo", ms=5, animated=True)
+    # the last 0.1 s of each projectile in flight
+    (shots,) = ax.plot([], [], "r.", ms=4, animated=True)
+    title = ax.set_title("t 00.0 s  gates 0  hits 0", fontsize=8, animated=True)
+    ax.set_xlim(cx - span, cx + span)
+    ax.set_ylim(cy - span, cy + span)
+    ax.set_aspect("equal")
+    ax.tick_params(labelsize=6)
+    fig.tight_layout(pad=0.3)
+    fig.canvas.draw()
+    static = fig.canvas.copy_from_bbox(fig.bbox)  # everything not animated, drawn once
+    shot_s = np.array([s for s, _, _ in fl.projectiles], dtype=np.int64)
+    shot_xy = np.array([(x, y) for _, x, y in fl.projectiles], dtype=float).reshape(-1, 2)
+    out = []
     for k, stamp in shown:
-        ax.clear()
-        for gx, gy, yaw in fl.gates.values():
-            dx, dy = -math.sin(yaw) * 0.4, math.cos(yaw) * 0.4
-            ax.plot([gx - dx, gx + dx], [gy - dy, gy + dy], "k-", lw=3)
         upto = path[path[:, 0] <= stamp]
-        if len(upto):
-            ax.plot(upto[:, 1], upto[:, 2], "b-", lw=1.5)
-            ax.plot(upto[-1, 1], upto[-1, 2], "bo", ms=5)
-        near = [(x, y) for s, x, y in fl.projectiles if stamp - 100_000_000 <= s <= stamp]
-        if near:
-            px, py = zip(*near, strict=True)
-            ax.plot(px, py, "r.", ms=4)  # the last 0.1 s of each projectile in flight
+        trail.set_data(upto[:, 1], upto[:, 2])
+        drone.set_data(upto[-1:, 1], upto[-1:, 2])
+        near = shot_xy[(shot_s >= stamp - 100_000_000) & (shot_s <= stamp)]
+        shots.set_data(near[:, 0], near[:, 1])
         gates, hits = fl.score_at(stamp)
         t = (stamp - fl.frame_stamps[0]) * 1e-9
-        ax.set_title(f"t {t:4.1f} s  gates {gates}  hits {hits}", fontsize=8)
-        ax.set_xlim(cx - span, cx + span)
-        ax.set_ylim(cy - span, cy + span)
-        ax.set_aspect("equal")
-        ax.tick_params(labelsize=6)
-        fig.tight_layout(pad=0.3)
-        fig.canvas.draw()
+        title.set_text(f"t {t:4.1f} s  gates {gates}  hits {hits}")
+        fig.canvas.restore_region(static)
+        for artist in (trail, drone, shots, title):
+            ax.draw_artist(artist)
         plot = np.asarray(fig.canvas.buffer_rgba())[..., :3]
         view = np.repeat(np.repeat(fl.frames[k], scale, axis=0), scale, axis=1)
         h = min(view.shape[0], plot.shape[0])
