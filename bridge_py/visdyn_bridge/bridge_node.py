@@ -12,7 +12,9 @@ Modes:
 - `lockstep`: after publishing the state of control step k the world waits
   for the next `/cmd_vel` (or `lockstep_timeout_s`, then hovers for that
   step) and advances one step with it, so a run is deterministic and as fast
-  as the nodes allow;
+  as the nodes allow; before the first step it waits (`peer_wait_s`) for a
+  subscriber to the camera and a `/cmd_vel` publisher, so a bridge started
+  before the other nodes loses no frame;
 - `realtime`: the world advances at wall-clock speed times
   `realtime_factor` (1.0; 0.5 is half speed, for a human pilot), applying
   the latest command (none yet: hover).
@@ -68,6 +70,9 @@ DEFAULTS: dict[str, Any] = {
     "episodes": 1,
     "condition": "nominal",
     "lockstep_timeout_s": 1.0,
+    #: lockstep: wait up to this long before the first step for a subscriber to
+    #: the camera and a /cmd_vel publisher (0: do not wait); see wait_for_peers
+    "peer_wait_s": 10.0,
     "camera_width": 64,
     "camera_height": 64,
     "gates": 5,
@@ -251,6 +256,18 @@ class EpisodeRecord:
     commands: list[tuple[float, float, float]] = field(default_factory=list)
 
 
+def matched_peers(endpoint) -> int | None:
+    """How many remote endpoints a writer or reader is matched with (Cyclone
+    DDS or the rclpy transport); None when the transport cannot tell."""
+    if hasattr(endpoint, "get_matched_subscriptions"):  # Cyclone DataWriter
+        return len(endpoint.get_matched_subscriptions())
+    if hasattr(endpoint, "get_matched_publications"):  # Cyclone DataReader
+        return len(endpoint.get_matched_publications())
+    if hasattr(endpoint, "matched_count"):  # rclpy_transport
+        return int(endpoint.matched_count())
+    return None
+
+
 class BridgeNode:
     """The bridge: one world, one ROS node."""
 
@@ -432,7 +449,44 @@ class BridgeNode:
                 self.clock_offset_s = self._now() + dt
                 return record
 
+    def wait_for_peers(self, timeout_s: float, settle_s: float = 0.3) -> bool:
+        """Lockstep's start: the camera is best effort, so a frame published
+        before the nodes that act on it have matched the bridge's writer is
+        lost, and the step times out (and hovers: not reproducible). Waits
+        until the camera writer has a subscriber and the /cmd_vel reader a
+        publisher, then until the match counts have been unchanged for
+        `settle_s` (the other nodes of the graph match within that, and the
+        remote side's own matching completes). False, with a warning, when
+        they do not show up within `timeout_s`; the run then goes on."""
+        deadline = time.monotonic() + timeout_s
+        last, since = None, time.monotonic()
+        while True:
+            counts = (matched_peers(self.pub_image), matched_peers(self.sub_cmd))
+            now = time.monotonic()
+            if None in counts:
+                return True  # the transport cannot tell: nothing to wait for
+            if counts != last:
+                last, since = counts, now
+            if min(counts) >= 1 and now - since >= settle_s:
+                return True
+            if now >= deadline:
+                missing = []
+                if counts[0] < 1:
+                    missing.append(f"no subscriber to {topics.CAMERA_IMAGE.name}")
+                if counts[1] < 1:
+                    missing.append(f"no publisher of {topics.CMD_VEL.name}")
+                what = ", ".join(missing) or "match counts still changing"
+                print(
+                    f"visdyn_bridge: {what} after {timeout_s:g} s (peer_wait_s); flying anyway,"
+                    " steps without a command time out and hover",
+                    file=sys.stderr,
+                )
+                return False
+            time.sleep(0.01)
+
     def run(self) -> list[EpisodeRecord]:
+        if self.params["mode"] == "lockstep" and float(self.params["peer_wait_s"]) > 0:
+            self.wait_for_peers(float(self.params["peer_wait_s"]))
         seed0 = int(self.params["seed"])
         return [self.run_episode(i, seed0 + i) for i in range(int(self.params["episodes"]))]
 
@@ -506,6 +560,9 @@ def main(argv: list[str] | None = None) -> int:
             raise RosArgsError(
                 f"parameter mode: expected lockstep or realtime, got {params['mode']!r}"
             )
+        wait = float(params["peer_wait_s"])
+        if not (math.isfinite(wait) and 0.0 <= wait <= 600.0):
+            raise RosArgsError(f"parameter peer_wait_s: must be in [0, 600], got {wait!r}")
         factor = float(params["realtime_factor"])
         if not (math.isfinite(factor) and 0.05 <= factor <= 10.0):
             raise RosArgsError(

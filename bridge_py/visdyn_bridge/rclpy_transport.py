@@ -71,6 +71,9 @@ class _Writer:
         set_message_fields(ros_msg, _plain_for_ros(to_plain(msg)))
         self._pub.publish(ros_msg)
 
+    def matched_count(self) -> int:
+        return self._pub.get_subscription_count()
+
 
 class _Reader:
     def __init__(self, cls, depth: int):
@@ -79,6 +82,10 @@ class _Reader:
         self._lock = threading.Lock()
         #: Called (in the executor thread) as each sample arrives.
         self.on_arrival = None
+        self.subscription = None  # set by RclpyNode.create_reader
+
+    def matched_count(self) -> int:
+        return self.subscription.get_publisher_count() if self.subscription else 0
 
     def _callback(self, ros_msg) -> None:
         if self.on_arrival is not None:
@@ -129,7 +136,7 @@ class RclpyNode:
         if cls is not None and cls is not ALL_TYPES[spec.type_name]:
             raise TypeError(f"topic {spec.name} carries {spec.type_name}, not {cls.__name__}")
         reader = _Reader(ALL_TYPES[spec.type_name], spec.qos.depth)
-        self._node.create_subscription(
+        reader.subscription = self._node.create_subscription(
             self._ros_class(spec), name or spec.name, reader._callback, _qos(spec.qos)
         )
         return reader
