@@ -10,7 +10,7 @@
 # The policy: a shipped vision-only agent (a phase-1 policy on the
 # dynamics module's predictions; no privileged input reaches the policy):
 # models/shipped/vision on the full task (5 gates, projectiles; in the
-# heading frame, read from its policy.json; it passes 61% of the gates at
+# heading frame, read from its policy.json; it passes 64% of the gates at
 # nominal, seed 3 four of five), or with VISDYN_DEMO_TASK=reduced
 # models/shipped/reduced/vision on the reduced task (one gate, no
 # projectiles); without weights the scripted expert; the screen says which. VISDYN_DEMO_POLICY=expert forces
@@ -35,7 +35,7 @@ if [ "${VISDYN_DEMO_POLICY:-auto}" = expert ]; then
   what="the scripted expert (VISDYN_DEMO_POLICY=expert)"
 elif [ "${VISDYN_DEMO_TASK:-full}" = full ] && [ -f models/shipped/vision/dynamics.safetensors ]; then
   policy_args=("${vision[@]}" checkpoint:=models/shipped/vision)
-  what="the shipped vision-only agent of the full task (models/shipped/vision, heading frame; 61% of the gates and 38% of the episodes at nominal in the README's table)"
+  what="the shipped vision-only agent of the full task (models/shipped/vision, heading frame; 64% of the gates and 40% of the episodes at nominal in the README's table)"
 elif [ -f models/shipped/reduced/vision/dynamics.safetensors ]; then
   policy_args=("${vision[@]}" checkpoint:=models/shipped/reduced/vision
     gates:=1 projectiles:=false time_limit_s:=8.0)
