@@ -43,6 +43,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from report import Stamp
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
@@ -285,11 +287,10 @@ def main() -> None:
     for b in ("recorder_node", "player_node", "bench_bags", "bag_info"):
         if not bin_path(b).exists():
             raise SystemExit(f"{bin_path(b)} missing: cargo build --release -p visdyn-bags --bins")
-    load_start = os.getloadavg()
-    started = time.time()
+    stamp = Stamp()
     tmp = Path(tempfile.mkdtemp(prefix="visdyn_bench_bags_"))
     try:
-        load = f"load {load_start[0]:.2f} (1 min avg), {os.cpu_count()} cpus"
+        load = f"load {stamp.load_1min_start:.2f} (1 min avg), {os.cpu_count()} cpus"
         print(f"bench-bags: reps {args.reps}, {load}")
         print(
             f"(i) sustained recording: 224x224 rgb8 at 30 Hz + 9 topics, {args.seconds:.0f} s, zstd"
@@ -312,7 +313,6 @@ def main() -> None:
         pj = play_jitter(short, args.reps, args.play_seconds, 92, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    load_end = os.getloadavg()
     result = {
         "write_mb_per_s": round(w["zstd"]["mb_per_s"], 1),
         "write_compression": "zstd",
@@ -338,15 +338,8 @@ def main() -> None:
         "reps": args.reps,
         "sustained_seconds": args.seconds,
         "image": "224x224 rgb8",
-        "load_1min_start": round(load_start[0], 2),
-        "load_1min_end": round(load_end[0], 2),
-        "cpus": os.cpu_count(),
-        "wall_s": round(time.time() - started, 1),
     }
-    out = ROOT / "bench" / "results" / "bags.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps(result))
+    stamp.finish("bags", result)
 
 
 if __name__ == "__main__":

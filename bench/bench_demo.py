@@ -38,6 +38,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from report import Stamp
+
 ROOT = Path(__file__).resolve().parents[1]
 BUDGET_S = 180.0
 
@@ -98,11 +100,10 @@ def main() -> None:
     args = ap.parse_args()
     if args.reps < 1:
         raise SystemExit("bench-demo: --reps must be >= 1")
-    load_start = os.getloadavg()
-    started = time.time()
+    stamp = Stamp()
     print(
         f"bench-demo: scripts/demo.sh x{args.reps}, seed {args.seed}, "
-        f"load {load_start[0]:.2f} (1 min avg), {os.cpu_count()} cpus"
+        f"load {stamp.load_1min_start:.2f} (1 min avg), {os.cpu_count()} cpus"
     )
     runs = []
     tmp = Path(tempfile.mkdtemp(prefix="visdyn_bench_demo_"))
@@ -117,16 +118,16 @@ def main() -> None:
             )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    load_end = os.getloadavg()
     # the same seed must fly the same episode every time (lockstep, seeded)
     first = runs[0]
     same = all(r["steps"] == first["steps"] and r["outcomes"] == first["outcomes"] for r in runs)
     wall = statistics.median(r["wall_s"] for r in runs)
-    names = list(runs[0]["phases"])
-    phases = {n: round(statistics.median(r["phases"].get(n, 0.0) for r in runs), 2) for n in names}
-    flight = statistics.median(r["phases"].get("flight", float("nan")) for r in runs)
-    sim_s = runs[0]["sim_s"]
-    print(runs[0]["policy"])
+    phases = {
+        n: round(statistics.median(r["phases"].get(n, 0.0) for r in runs), 2)
+        for n in first["phases"]
+    }
+    flight, sim_s = phases["flight"], first["sim_s"]
+    print(first["policy"])
     print(
         f"median {wall:.1f} s per demo = {wall / BUDGET_S:.2f} x the {BUDGET_S:.0f} s budget; "
         f"the flight {flight:.1f} s wall for {sim_s:.1f} s simulated "
@@ -136,31 +137,24 @@ def main() -> None:
         "demo_wall_s": round(wall, 2),
         "budget_s": BUDGET_S,
         "ratio_vs_budget": round(wall / BUDGET_S, 3),
-        "flight_wall_s": round(flight, 2),
+        "flight_wall_s": flight,
         "flight_sim_s": round(sim_s, 2),
         "flight_wall_per_sim_s": round(flight / sim_s, 3),
         "phases_s": phases,
         "per_rep_wall_s": [round(r["wall_s"], 2) for r in runs],
         "episode": {
             "seed": args.seed,
-            "steps": runs[0]["steps"],
-            "gates_passed": runs[0]["gates_passed"],
-            "outcomes": runs[0]["outcomes"],
+            "steps": first["steps"],
+            "gates_passed": first["gates_passed"],
+            "outcomes": first["outcomes"],
             "identical_across_reps": same,
         },
-        "policy": runs[0]["policy"].removeprefix("policy: "),
-        "gif_bytes": runs[0]["gif_bytes"],
+        "policy": first["policy"].removeprefix("policy: "),
+        "gif_bytes": first["gif_bytes"],
         "setup": "warm (venv, libtorch and the Rust build already in place)",
         "reps": args.reps,
-        "load_1min_start": round(load_start[0], 2),
-        "load_1min_end": round(load_end[0], 2),
-        "cpus": os.cpu_count(),
-        "wall_s": round(time.time() - started, 1),
     }
-    out = ROOT / "bench" / "results" / "demo.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps(result))
+    stamp.finish("demo", result)
 
 
 if __name__ == "__main__":

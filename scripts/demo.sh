@@ -10,8 +10,8 @@
 # The policy: a shipped vision-only agent (a phase-1 policy on the
 # dynamics module's predictions; no privileged input reaches the policy):
 # models/shipped/vision on the full task (5 gates, projectiles; in the
-# heading frame, read from its policy.json; it passes 64% of the gates at
-# nominal, seed 3 four of five), or with VISDYN_DEMO_TASK=reduced
+# heading frame, read from its policy.json; its scores are the README's
+# table), or with VISDYN_DEMO_TASK=reduced
 # models/shipped/reduced/vision on the reduced task (one gate, no
 # projectiles); without weights the scripted expert; the screen says which. VISDYN_DEMO_POLICY=expert forces
 # the expert on the full task. Everything stays on loopback, in a network namespace of
@@ -35,7 +35,7 @@ if [ "${VISDYN_DEMO_POLICY:-auto}" = expert ]; then
   what="the scripted expert (VISDYN_DEMO_POLICY=expert)"
 elif [ "${VISDYN_DEMO_TASK:-full}" = full ] && [ -f models/shipped/vision/dynamics.safetensors ]; then
   policy_args=("${vision[@]}" checkpoint:=models/shipped/vision)
-  what="the shipped vision-only agent of the full task (models/shipped/vision, heading frame; 64% of the gates and 40% of the episodes at nominal in the README's table)"
+  what="the shipped vision-only agent of the full task (models/shipped/vision, heading frame; its scores: the README's table)"
 elif [ -f models/shipped/reduced/vision/dynamics.safetensors ]; then
   policy_args=("${vision[@]}" checkpoint:=models/shipped/reduced/vision
     gates:=1 projectiles:=false time_limit_s:=8.0)

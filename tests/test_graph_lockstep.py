@@ -146,3 +146,20 @@ def test_without_peers_the_bridge_says_so_and_flies_on(domain_id):
     msg = err.getvalue()
     assert "no subscriber to /camera/image_raw" in msg and "no publisher of /cmd_vel" in msg
     assert "flying anyway" in msg
+
+
+@pytest.mark.parametrize(
+    ("param", "message"),
+    [
+        ("peer_wait_s:=-1.0", "parameter peer_wait_s: must be in [0, 600]"),
+        ("peer_wait_s:=1000.0", "parameter peer_wait_s: must be in [0, 600]"),
+        ("peer_wait_s:=nan", "parameter peer_wait_s: expected float"),
+        ("mode:=sometimes", "parameter mode: expected lockstep or realtime"),
+        ("realtime_factor:=0.0", "parameter realtime_factor: must be in [0.05, 10]"),
+    ],
+)
+def test_a_bad_bridge_parameter_is_refused_before_anything_starts(param, message, capsys):
+    from visdyn_bridge.bridge_node import main
+
+    assert main(["--ros-args", "-p", param]) == 2
+    assert message in capsys.readouterr().err

@@ -256,18 +256,6 @@ class EpisodeRecord:
     commands: list[tuple[float, float, float]] = field(default_factory=list)
 
 
-def matched_peers(endpoint) -> int | None:
-    """How many remote endpoints a writer or reader is matched with (Cyclone
-    DDS or the rclpy transport); None when the transport cannot tell."""
-    if hasattr(endpoint, "get_matched_subscriptions"):  # Cyclone DataWriter
-        return len(endpoint.get_matched_subscriptions())
-    if hasattr(endpoint, "get_matched_publications"):  # Cyclone DataReader
-        return len(endpoint.get_matched_publications())
-    if hasattr(endpoint, "matched_count"):  # rclpy_transport
-        return int(endpoint.matched_count())
-    return None
-
-
 class BridgeNode:
     """The bridge: one world, one ROS node."""
 
@@ -458,13 +446,12 @@ class BridgeNode:
         `settle_s` (the other nodes of the graph match within that, and the
         remote side's own matching completes). False, with a warning, when
         they do not show up within `timeout_s`; the run then goes on."""
-        deadline = time.monotonic() + timeout_s
-        last, since = None, time.monotonic()
+        since = time.monotonic()
+        deadline = since + timeout_s
+        last = None
         while True:
-            counts = (matched_peers(self.pub_image), matched_peers(self.sub_cmd))
+            counts = tuple(self.node.matched_count(e) for e in (self.pub_image, self.sub_cmd))
             now = time.monotonic()
-            if None in counts:
-                return True  # the transport cannot tell: nothing to wait for
             if counts != last:
                 last, since = counts, now
             if min(counts) >= 1 and now - since >= settle_s:

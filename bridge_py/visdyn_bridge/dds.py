@@ -182,6 +182,16 @@ class RosNode:
         self.announce()
         return reader
 
+    @staticmethod
+    def matched_count(endpoint) -> int:
+        """How many remote endpoints a writer (its subscribers) or a reader (its
+        publishers) of this node is matched with."""
+        from cyclonedds.pub import DataWriter
+
+        if isinstance(endpoint, DataWriter):
+            return len(endpoint.get_matched_subscriptions())
+        return len(endpoint.get_matched_publications())
+
     # -- graph
 
     def entities_info(self) -> rmw_dds_common.ParticipantEntitiesInfo:

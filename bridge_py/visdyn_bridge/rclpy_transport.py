@@ -141,6 +141,11 @@ class RclpyNode:
         )
         return reader
 
+    @staticmethod
+    def matched_count(endpoint) -> int:
+        """`dds.RosNode.matched_count` for this transport's writers and readers."""
+        return endpoint.matched_count()
+
     def discovered_nodes(self) -> set[str]:
         own = f"{self.namespace.rstrip('/')}/{self.name}"
         names = self._node.get_node_names_and_namespaces()
