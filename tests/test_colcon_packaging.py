@@ -14,7 +14,12 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = [ROOT / "bridge_py", ROOT / "nodes" / "visdyn_nodes", ROOT / "ros_ws/src/visdyn_bringup"]
+PACKAGES = [
+    ROOT / "bridge_py",
+    ROOT / "nodes" / "visdyn_nodes",
+    ROOT / "nodes" / "visdyn_bag_tools",
+    ROOT / "ros_ws/src/visdyn_bringup",
+]
 
 
 @pytest.fixture(scope="module")
@@ -43,14 +48,23 @@ def install(tmp_path_factory):
         cwd=tmp_path_factory.mktemp("ws"),
     )
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
-    for name in ("visdyn_bridge", "visdyn_nodes", "visdyn_bringup"):
+    for name in ("visdyn_bridge", "visdyn_nodes", "visdyn_bag_tools", "visdyn_bringup"):
         assert f"Finished <<< {name}" in res.stdout, res.stdout[-3000:]
     return install_base
 
 
-@pytest.mark.parametrize("exe", ["cmd_vel_node", "policy_node", "dynamics_node"])
-def test_every_rust_node_runs_from_where_ros2_run_looks(install, exe):
-    path = install / "visdyn_nodes" / "lib" / "visdyn_nodes" / exe
+@pytest.mark.parametrize(
+    "pkg,exe",
+    [
+        ("visdyn_nodes", "cmd_vel_node"),
+        ("visdyn_nodes", "policy_node"),
+        ("visdyn_nodes", "dynamics_node"),
+        ("visdyn_bag_tools", "recorder_node"),
+        ("visdyn_bag_tools", "player_node"),
+    ],
+)
+def test_every_rust_node_runs_from_where_ros2_run_looks(install, pkg, exe):
+    path = install / pkg / "lib" / pkg / exe
     assert path.is_file() and os.access(path, os.X_OK), path
     # It starts, parses its ROS args and refuses an unknown parameter by name.
     res = subprocess.run(

@@ -37,7 +37,7 @@ use std::collections::VecDeque;
 use std::path::PathBuf;
 
 use visdyn_msgs::{geometry_msgs, msg, privileged, sensor_msgs, topics};
-use visdyn_nodes::truth::LatestTruth;
+use visdyn_msgs::truth::LatestTruth;
 
 use crate::reader::{BagReader, RawMessage, ReadError};
 

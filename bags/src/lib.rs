@@ -1,5 +1,8 @@
-//! visdyn's ROS 2 bags: mcap files as rosbag2 writes them, and the tools
-//! around them.
+//! visdyn's ROS 2 bag format: mcap files as rosbag2 writes them. This crate
+//! depends on the messages and mcap only (no DDS, no node logic, no
+//! libtorch; `scripts/check-deps.sh`): the trainer reads bags through it.
+//! The recorder, the player and the replay evaluation are in
+//! `visdyn_bag_tools`.
 //!
 //! - [`writer::BagWriter`]: a bag directory (`<bag>/<bag>_N.mcap` +
 //!   `metadata.yaml`), profile `ros2`, `ros2msg` schemas, `cdr` messages as on
@@ -14,16 +17,10 @@
 //! - [`dataset::WindowReader`]: training windows of the last N
 //!   (image, action) pairs with the newest frame's privileged truth, per
 //!   episode, as plain `Vec<u8>` / `Vec<f32>` (no libtorch here).
-//! - [`eval::Replay`]: a bag replayed through the dynamics and policy logic
-//!   of the nodes, scored against the recorded truth and actions.
-//! - [`dds`]: raw CDR samples on DDS for the recorder and player nodes
-//!   (`src/bin/recorder_node.rs`, `src/bin/player_node.rs`).
 //!
 //! See docs/bags.md for formats, parameters and guarantees.
 
 pub mod dataset;
-pub mod dds;
-pub mod eval;
 pub mod metadata;
 pub mod qos;
 pub mod reader;

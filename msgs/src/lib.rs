@@ -20,7 +20,9 @@ pub mod cdr;
 mod generated;
 pub mod privileged;
 mod semantics;
+pub mod time;
 pub mod topic;
+pub mod truth;
 mod validate;
 
 pub use generated::*;

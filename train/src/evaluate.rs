@@ -274,7 +274,7 @@ struct EnvState {
 fn twist(a: [f32; 3], t_secs: f64) -> TwistStamped {
     TwistStamped {
         header: Header {
-            stamp: visdyn_ros::clock::time_from_secs(t_secs),
+            stamp: visdyn_msgs::time::time_from_secs(t_secs),
             frame_id: "world".into(),
         },
         twist: Twist {

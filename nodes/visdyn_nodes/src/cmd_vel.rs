@@ -160,7 +160,7 @@ impl CmdVelSafety {
             self.stats.rejected_non_finite += 1;
             return Err(TargetRejected::NonFinite(v));
         }
-        let stamp = visdyn_ros::clock::time_secs(&msg.header.stamp);
+        let stamp = visdyn_msgs::time::time_secs(&msg.header.stamp);
         let unstamped = msg.header.stamp.sec == 0 && msg.header.stamp.nanosec == 0;
         let valid_at_secs = if unstamped { now_secs } else { stamp };
         self.target = Some(Target {
@@ -280,7 +280,7 @@ impl CmdVelSafety {
 mod tests {
     use super::*;
     use proptest::prelude::*;
-    use visdyn_ros::clock::time_from_secs;
+    use visdyn_msgs::time::time_from_secs;
 
     fn target(v: [f64; 3], stamp_secs: f64) -> TwistStamped {
         let mut t = TwistStamped::default();

@@ -18,7 +18,8 @@ use std::collections::VecDeque;
 
 use visdyn_msgs::{geometry_msgs, msg, sensor_msgs};
 
-use crate::truth::{header_secs, LatestTruth};
+use visdyn_msgs::time::header_secs;
+use visdyn_msgs::truth::LatestTruth;
 
 /// Features per token row (the simulator's `TOKEN_WIDTH`).
 pub use visdyn_msgs::privileged::ROW_FEATURES;

@@ -9,4 +9,3 @@ pub mod expert;
 #[cfg(feature = "learned")]
 pub mod learned;
 pub mod policy;
-pub mod truth;

@@ -12,7 +12,8 @@
 use visdyn_msgs::{geometry_msgs, msg, sensor_msgs, std_msgs};
 
 use crate::expert::{Expert, ExpertConfig, GateView, ProjectileView, Situation};
-use crate::truth::{header_secs, LatestTruth};
+use visdyn_msgs::time::header_secs;
+use visdyn_msgs::truth::LatestTruth;
 
 /// What a policy sees at one control step.
 #[derive(Debug, Clone, Copy)]

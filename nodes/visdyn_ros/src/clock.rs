@@ -10,26 +10,8 @@ use std::time::{SystemTime, UNIX_EPOCH};
 
 use visdyn_msgs::{builtin_interfaces::Time, rosgraph_msgs};
 
-/// Seconds of a `builtin_interfaces/Time`.
-pub fn time_secs(t: &Time) -> f64 {
-    f64::from(t.sec) + f64::from(t.nanosec) * 1e-9
-}
-
-/// A `builtin_interfaces/Time` from seconds (non-negative, finite).
-pub fn time_from_secs(secs: f64) -> Time {
-    let secs = if secs.is_finite() { secs.max(0.0) } else { 0.0 };
-    let whole = secs.floor();
-    let mut nanosec = ((secs - whole) * 1e9).round() as u32;
-    let mut sec = whole as i64;
-    if nanosec >= 1_000_000_000 {
-        nanosec -= 1_000_000_000;
-        sec += 1;
-    }
-    Time {
-        sec: sec.min(i64::from(i32::MAX)) as i32,
-        nanosec,
-    }
-}
+// The stamp arithmetic lives in the message crate (no DDS needed for it).
+pub use visdyn_msgs::time::{time_from_secs, time_secs};
 
 /// Wall time or simulated time (`use_sim_time`).
 #[derive(Debug, Clone, Default)]

@@ -56,7 +56,7 @@ fn main() -> Result<()> {
         while let Some(e) = rt.take(&episodes, topics::EPISODE.name) {
             if e.event == msg::EpisodeEvent::RESET {
                 // a new episode starts from rest (unless its first target came first)
-                safety.reset_at(visdyn_ros::clock::time_secs(&e.header.stamp));
+                safety.reset_at(visdyn_msgs::time::time_secs(&e.header.stamp));
                 last_publish = None;
             }
         }
@@ -106,6 +106,6 @@ fn main() -> Result<()> {
     }
     let stats = safety.stats();
     tracing::info!(?stats, "cmd_vel_node done");
-    rt.stop();
+    rt.stop((targets, episodes, cmd_pub));
     Ok(())
 }

@@ -76,7 +76,7 @@ fn main() -> Result<()> {
         while let Some(e) = rt.take(&episodes, topics::EPISODE.name) {
             if e.event == msg::EpisodeEvent::RESET {
                 // order-independent: the new episode's first frame may be in already
-                node.reset_at(visdyn_nodes::truth::header_secs(&e.header));
+                node.reset_at(visdyn_msgs::time::header_secs(&e.header));
             }
         }
         while let Some(t) = rt.take(&targets, topics::VELOCITY_TARGET.name) {
@@ -102,6 +102,6 @@ fn main() -> Result<()> {
         }
     }
     tracing::info!(published = node.published, "dynamics node done");
-    rt.stop();
+    rt.stop((images, targets, projectiles, gates, episodes, out));
     Ok(())
 }

@@ -102,7 +102,7 @@ fn main() -> Result<()> {
         while let Some(e) = rt.take(&episodes, topics::EPISODE.name) {
             if e.event == msg::EpisodeEvent::RESET {
                 // order-independent: the new episode's first frame may be in already
-                node.reset_at(visdyn_nodes::truth::header_secs(&e.header));
+                node.reset_at(visdyn_msgs::time::header_secs(&e.header));
             }
         }
         while let Some(p) = rt.take(&projectiles, topics::PROJECTILES.name) {
@@ -148,6 +148,6 @@ fn main() -> Result<()> {
         pct(0.5),
         pct(0.99)
     );
-    rt.stop();
+    rt.stop((images, projectiles, gates, episodes, dynamics, target_pub));
     Ok(())
 }

@@ -27,7 +27,7 @@ launch:
 - arg: {name: command_frame, default: "world"}
 
 - node:
-    pkg: visdyn_bags
+    pkg: visdyn_bag_tools
     exec: recorder_node
     name: recorder_node
     if: "$(var record)"

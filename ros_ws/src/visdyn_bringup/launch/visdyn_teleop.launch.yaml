@@ -26,7 +26,7 @@ launch:
     - {name: use_sim_time, value: true}
 
 - node:
-    pkg: visdyn_bags
+    pkg: visdyn_bag_tools
     exec: recorder_node
     name: recorder_node
     param:

@@ -23,10 +23,10 @@ use visdyn_nodes::dynamics::{
 };
 use visdyn_nodes::expert::ExpertConfig;
 use visdyn_nodes::policy::{ExpertPolicy, HoverPolicy, Policy, PolicyNode};
-use visdyn_nodes::truth::LatestTruth;
+use visdyn_msgs::truth::LatestTruth;
 
-use crate::dataset::stamp_nanos;
-use crate::reader::{RawMessage, ReadError};
+use visdyn_bags::dataset::stamp_nanos;
+use visdyn_bags::reader::{RawMessage, ReadError};
 
 /// The dynamics models available by name.
 pub const DYNAMICS_MODELS: &[&str] = &["passthrough"];

@@ -25,7 +25,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use anyhow::{bail, Context as _, Result};
 use rustdds::no_key::SimpleDataReader;
 use rustdds::{QosPolicies, TopicKind};
-use visdyn_bags::dds::{RawAdapter, RawSample};
+use visdyn_bag_tools::dds::{RawAdapter, RawSample};
 use visdyn_bags::writer::{BagWriter, Compression, TopicId, TopicInfo, WriterOptions};
 use visdyn_msgs::topics;
 use visdyn_ros::qos::qos_profile;
@@ -288,7 +288,7 @@ fn main() -> Result<()> {
     let result = writer_thread
         .join()
         .map_err(|_| anyhow::anyhow!("bag writer thread panicked"))?;
-    rt.stop();
+    rt.stop((readers, subscriber));
     match result {
         Ok(summary) => {
             println!(

@@ -27,7 +27,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context as _, Result};
 use rustdds::no_key::DataWriter;
 use rustdds::{QosPolicies, TopicKind};
-use visdyn_bags::dds::{RawAdapter, RawSample};
+use visdyn_bag_tools::dds::{RawAdapter, RawSample};
 use visdyn_bags::reader::BagReader;
 use visdyn_msgs::{builtin_interfaces, rosgraph_msgs, topics, QosProfileKind};
 use visdyn_ros::qos::qos_profile;
@@ -381,8 +381,7 @@ fn main() -> Result<()> {
             .with_context(|| format!("writing {timing_report}"))?;
     }
     println!("{report}");
-    drop(keep_writers);
-    rt.stop();
+    rt.stop((keep_writers, clock_pub, publisher));
     if failed > 0 {
         bail!("{failed} messages could not be published");
     }

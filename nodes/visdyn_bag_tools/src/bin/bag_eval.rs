@@ -1,5 +1,5 @@
 //! `bag_eval`: replays a recorded bag through the dynamics and policy logic
-//! (visdyn_bags::eval) and scores them against the bag's privileged truth
+//! (visdyn_bag_tools::eval) and scores them against the bag's privileged truth
 //! and recorded actions. Writes `<out>/frames.csv` (one row per frame) and
 //! `<out>/summary.json`, and prints the summary as one JSON line.
 //! `bench/plot_bag_eval.py <out>` draws the plots.
@@ -9,7 +9,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context as _, Result};
 use clap::Parser;
-use visdyn_bags::eval::{dynamics_model, policy, Replay};
+use visdyn_bag_tools::eval::{dynamics_model, policy, Replay};
 use visdyn_bags::BagReader;
 
 /// Replay a bag through a dynamics model and a policy; report the errors.

@@ -1,12 +1,8 @@
 //! The privileged truth of the latest step, matched to a camera frame by
 //! stamp (the bridge stamps a step's truth and image alike).
 
-use visdyn_msgs::{msg, std_msgs};
-
-/// Seconds of a header's stamp.
-pub fn header_secs(h: &std_msgs::Header) -> f64 {
-    visdyn_ros::clock::time_secs(&h.stamp)
-}
+use crate::time::header_secs;
+use crate::{msg, std_msgs};
 
 /// The newest `/visdyn/projectiles` and `/visdyn/target_gate` heard.
 #[derive(Debug, Clone, Default)]
