@@ -29,6 +29,7 @@ pub struct NodeRuntime {
     /// Wall or simulated time.
     pub clock: NodeClock,
     clock_sub: Option<Subscription<rosgraph_msgs::Clock>>,
+    spinner: Option<std::thread::JoinHandle<()>>,
     shutdown: Arc<AtomicBool>,
     // Keeps the DomainParticipant alive as long as the node.
     _context: Context,
@@ -66,9 +67,13 @@ impl NodeRuntime {
             .new_node(node_name, NodeOptions::new())
             .context("creating the node")?;
         let spinner = node.spinner().context("node spinner")?;
-        std::thread::Builder::new()
+        let spinner = std::thread::Builder::new()
             .name("ros2-spinner".into())
-            .spawn(move || smol::block_on(spinner.spin()))
+            .spawn(move || {
+                if let Err(e) = smol::block_on(spinner.spin()) {
+                    tracing::error!("the ros2-client spinner stopped: {e:?}");
+                }
+            })
             .context("spinner thread")?;
         let clock_sub = if use_sim_time {
             Some(create_subscription::<rosgraph_msgs::Clock>(
@@ -95,6 +100,7 @@ impl NodeRuntime {
             node,
             clock: NodeClock::new(use_sim_time),
             clock_sub,
+            spinner: Some(spinner),
             shutdown,
             _context: context,
             dropped: DropCounter {
@@ -161,10 +167,33 @@ impl NodeRuntime {
         std::thread::sleep(Duration::from_micros(500));
     }
 
-    /// Leaves the graph cleanly.
-    pub fn stop(self) {
+    /// Leaves the graph cleanly, in the order the DDS stack needs to log
+    /// nothing on a normal exit: first the node's own `endpoints` (its
+    /// publishers and subscriptions, any value holding them, e.g. a tuple),
+    /// while the participant that removes them still runs; then the node,
+    /// which tells the spinner to stop once; the spinner thread is joined;
+    /// the participant goes last (without waiting more than 2 s for the
+    /// spinner).
+    pub fn stop<E>(mut self, endpoints: E) {
         tracing::info!(node = %self.node.fully_qualified_name(), dropped = self.dropped.count, "node stopping");
-        self.node.stop_spinner();
+        drop(endpoints);
+        drop(self.clock_sub.take());
+        let Self { node, spinner, _context, .. } = self;
+        drop(node);
+        if let Some(handle) = spinner {
+            // Bounded: a spinner that does not stop must not hang the exit.
+            let deadline = Instant::now() + Duration::from_secs(2);
+            while !handle.is_finished() && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            if handle.is_finished() {
+                let _ = handle.join();
+            } else {
+                tracing::warn!("the ros2-client spinner did not stop within 2 s");
+            }
+        }
+        tracing::debug!(suppressed = crate::logging::suppressed(), "known DDS false alarms left out");
+        drop(_context);
     }
 }
 
