@@ -4,6 +4,7 @@ a pilot who has not flown never gets a number."""
 
 import csv
 import json
+from pathlib import Path
 
 import pytest
 
@@ -187,3 +188,46 @@ def test_reuse_takes_cached_flights_only_for_the_same_key(tmp_path, monkeypatch)
     ev.evaluate(["expert"], ["nominal"], [7, 8], out, workers=1,
                 overrides={**small, "time_limit_s": 3.0}, plots=False, reuse=True)  # fmt: skip
     assert flown == [[7, 9], [7, 8]]
+
+
+def test_the_cache_key_covers_the_simulator_the_packages_and_the_flying_binary(
+    tmp_path, monkeypatch
+):
+    """--reuse is keyed on everything that changes a flight, not on the weights
+    only: every simulator source, the pinned packages, the agent's files and
+    the train binary; changing any one of them changes the key."""
+    import visdyn_bridge.evaluation as ev
+
+    agent = tmp_path / "agent"
+    agent.mkdir()
+    (agent / "policy.json").write_text("{}")
+    (agent / "policy.safetensors").write_bytes(b"w")
+    fake_train = tmp_path / "train"
+    fake_train.write_bytes(b"binary v1")
+    monkeypatch.setattr(ev, "train_binary", lambda: fake_train)
+    names = [n for n, _ in ev.flight_inputs(agent)]
+    sim = Path(ev.__file__).resolve().parent / "sim"
+    for f in sim.rglob("*.py"):  # and the assets
+        assert f.relative_to(sim.parent).as_posix() in names, f
+    for n in ("sim/world.py", "sim/expert.py", "sim/shm_worker.py", "sim/assets/cf2x.urdf",
+              "requirements.lock",
+              "agent/policy.json", "agent/policy.safetensors", "train"):  # fmt: skip
+        assert n in names, n
+    assert "train" not in [n for n, _ in ev.flight_inputs(None)]
+
+    # Each input counts: a copy of the inputs, changed one file at a time.
+    copies = []
+    for i, (n, f) in enumerate(ev.flight_inputs(agent)):
+        c = tmp_path / "copies" / f"{i}"
+        c.parent.mkdir(exist_ok=True)
+        c.write_bytes(f.read_bytes())
+        copies.append((n, c))
+    monkeypatch.setattr(ev, "flight_inputs", lambda a: copies)
+    base = ev.fingerprint("vision", agent)
+    assert ev.fingerprint("vision", agent) == base
+    for n, c in copies:
+        old = c.read_bytes()
+        c.write_bytes(old + b"#")
+        assert ev.fingerprint("vision", agent) != base, n
+        c.write_bytes(old)
+    assert ev.fingerprint("b1", agent) != base

@@ -765,19 +765,38 @@ def evaluate(
     return episodes, rows, text
 
 
+def flight_inputs(agent: Path | None) -> list[tuple[str, Path]]:
+    """Everything besides seeds, conditions and overrides that can change a
+    variant's flights, as (name, file): the simulator's sources (every
+    ``visdyn_bridge/sim`` file: physics, controller, course, expert, the env
+    workers, the drone's URDF), the pinned Python packages (``python/requirements.lock``: pybullet,
+    numpy, torch's libtorch), and for a learned variant its agent folder's files
+    and the ``train`` binary that flies it (its bytes carry the nodes' logic,
+    the models and the trainer's rollout)."""
+    pkg = Path(__file__).resolve().parent
+    files = [
+        (f.relative_to(pkg).as_posix(), f)
+        for f in sorted((pkg / "sim").rglob("*"))
+        if f.is_file() and "__pycache__" not in f.parts
+    ]
+    lock = pkg.parents[1] / "python" / "requirements.lock"
+    if lock.exists():
+        files.append(("requirements.lock", lock))
+    if agent is not None:
+        for f in sorted(p for p in agent.iterdir() if p.suffix in (".safetensors", ".json")):
+            files.append((f"agent/{f.name}", f))
+        files.append(("train", train_binary()))
+    return files
+
+
 def fingerprint(variant: str, agent: Path | None) -> str:
-    """What a variant's episodes depend on besides seeds, conditions and overrides:
-    the agent folder's files (learned variants; the ``train`` binary's sources are
-    the repository's) or the expert's source, as a sha256."""
+    """The sha256 of the variant and of its :func:`flight_inputs`: a change to
+    any of them flies the variant anew under ``--reuse``."""
     import hashlib
 
     h = hashlib.sha256(variant.encode())
-    if agent is not None:
-        files = sorted(p for p in agent.iterdir() if p.suffix in (".safetensors", ".json"))
-    else:
-        files = [Path(__file__).resolve().parent / "sim" / "expert.py"]
-    for f in files:
-        h.update(f.name.encode())
+    for name, f in flight_inputs(agent):
+        h.update(name.encode())
         h.update(f.read_bytes())
     return h.hexdigest()
 
