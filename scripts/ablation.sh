@@ -3,8 +3,8 @@
 # on the evaluation table's seeds: which part of the dynamics module's
 # estimate limits the vision-only agent. Usage:
 #   scripts/ablation.sh [WEIGHTS] [OUT_DIR] [CONDITION] [EPISODES] [SEED0]
-#   scripts/ablation.sh models/world results/ablation/world     # the world-frame agents
-#   scripts/ablation.sh models/shipped results/ablation/heading # the shipped ones
+#   scripts/ablation.sh                                        # the shipped agents, nominal
+#   scripts/ablation.sh models/shipped runs/ablation lighting
 # WEIGHTS holds privileged/ and vision/ agent folders. Writes
 # OUT_DIR/<condition>-<row>.jsonl per row (kept when there: delete to refly)
 # and OUT_DIR/summary.csv + summary.md (python -m visdyn_bridge.ablation).
@@ -12,7 +12,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 weights=${1:-models/shipped}
-out=${2:-results/ablation/heading}
+out=${2:-runs/ablation}
 condition=${3:-nominal}
 episodes=${4:-100}
 seed0=${5:-1000}

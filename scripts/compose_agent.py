@@ -1,12 +1,12 @@
 """A vision-only agent folder from a phase-1 policy and another agent's phase-2
 module, for a policy whose token space is the module's (phase 1 with
 ``model.freeze = ["encoder", "privileged"]`` and ``init_from`` the module's
-policy: docs/training.md, "A policy that tolerates the estimate").
+policy: docs/training.md, "Checking a policy against a module").
 
     python scripts/compose_agent.py POLICY_CHECKPOINT MODULE_AGENT OUT
     python scripts/compose_agent.py \\
-        runs/phase1_privileged_tolerant/checkpoints/imitation-final \\
-        models/rma/vision runs/agents/tolerant_shipped_module
+        runs/phase1_privileged_tolerant1c/checkpoints/imitation-final \\
+        models/shipped/rma runs/agents/tolerant1c_rma_module
 
 Copies ``policy.*`` and ``encoder.*`` from POLICY_CHECKPOINT and
 ``dynamics.*`` / ``dynamics_encoder.*`` from MODULE_AGENT into OUT, after

@@ -4,7 +4,7 @@
 # preset, for comparing phase-2 modules without selecting on the table. Usage:
 #   scripts/validate.sh NAME AGENT [OUT_DIR] [EPISODES] [SEED0] [VARIANT]
 #   scripts/validate.sh shipped models/shipped/vision
-#   scripts/validate.sh patchpos runs/phase2_vision_patchpos/checkpoints/iter-000030
+#   scripts/validate.sh round10 runs/phase2_vision_tolerant1c/checkpoints/iter-000010
 # Writes OUT_DIR/<condition>/<condition>-NAME.jsonl (kept when there: delete
 # to refly) and, per condition, summary.md / summary.csv with the paired gate
 # difference to the row `<condition>-shipped` when it is there
@@ -14,7 +14,7 @@ cd "$(dirname "$0")/.."
 source scripts/env.sh
 name=${1:?usage: scripts/validate.sh NAME AGENT [OUT_DIR] [EPISODES] [SEED0] [VARIANT]}
 agent=${2:?usage: scripts/validate.sh NAME AGENT [OUT_DIR] [EPISODES] [SEED0] [VARIANT]}
-out=${3:-results/validation}
+out=${3:-runs/validation}
 episodes=${4:-100}
 seed0=${5:-5000}
 variant=${6:-vision}

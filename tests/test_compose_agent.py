@@ -12,8 +12,9 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import compose_agent  # noqa: E402
 
 SHIPPED = ROOT / "models" / "shipped"
-# the RMA agent: the shipped privileged policy, frozen, with its module
-RMA = ROOT / "models" / "rma" / "vision"
+# the RMA agent (the shipped privileged policy, frozen, with its module): the
+# warm start of the shipped vision agent's module
+RMA = SHIPPED / "rma"
 
 
 def _digests(d):

@@ -131,7 +131,7 @@ def test_fly_expert_steps_the_expert_until_the_episode_ends_and_refuses_noise_wi
 @pytest.mark.parametrize("rule,band", [("escape", 0.0), ("up", 0.0), ("steer", 0.0), ("up", 0.4)])
 @pytest.mark.parametrize("side", [3.0, -3.0])
 def test_the_other_dodge_rules_dodge_the_same_throw(rule, band, side):
-    # scripts/dodge_dagger.py's expert variants: the throw that hits a
+    # the expert's dodge variants (research/0021): the throw that hits a
     # steering-only drone is dodged by each of them too
     outcome, hits = outcome_with(lambda cfg: Expert(cfg, dodge_rule=rule, dodge_band_m=band), side)
     assert hits == 0 and outcome in ("flying", "success")

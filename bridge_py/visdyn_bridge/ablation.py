@@ -7,7 +7,7 @@ the same statistics as the results table (``visdyn_bridge.evaluation``):
 gate success rate with its 95% bootstrap interval, episode success, hit rate,
 crash rate, and the paired difference to a reference row on the same seeds.
 
-    python -m visdyn_bridge.ablation results/ablation --reference nominal-vision
+    python -m visdyn_bridge.ablation runs/ablation --reference nominal-vision
 """
 
 from __future__ import annotations

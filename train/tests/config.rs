@@ -49,9 +49,9 @@ fn the_policy_acts_in_the_sim_configs_command_frame() {
     )
     .unwrap();
     assert_eq!(heading.policy_config().frame, CommandFrame::Heading);
+    // the reduced task's policy (models/shipped/reduced) predates the heading frame
     let world =
-        TrainConfig::load(&common::repo_root().join("train/configs/phase1_privileged.toml"))
-            .unwrap();
+        TrainConfig::load(&common::repo_root().join("train/configs/phase1_reduced.toml")).unwrap();
     assert_eq!(world.policy_config().frame, CommandFrame::World);
 }
 

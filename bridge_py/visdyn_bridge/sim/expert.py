@@ -19,7 +19,7 @@ A classical baseline (and later the source of demonstrations):
   penalty for coming near a gate frame, the ground or the ceiling; a
   quarter of the gate-steering command is kept.
 
-Variants of the dodge for ablations (``scripts/dodge_dagger.py``; the graph's
+Variants of the dodge for ablations (research/0021; the graph's
 Rust port, ``visdyn_nodes::expert``, flies the default): ``dodge_rule``
 "escape" (away from the nearest threat's closest approach), "up" or "steer"
 (the component of world up, or of the gate-steering command, perpendicular
