@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The whole test suite (README's `make test`; .ci/run calls exactly that).
 # Sets everything up first (scripts/setup.sh), then: generated code and
-# golden files current, formatting, lints, dependency rules, Rust tests,
-# Python tests (unit, cross-implementation, live DDS on loopback).
+# golden files current, the README's results block current, formatting,
+# lints, dependency rules, Rust tests, Python tests (unit,
+# cross-implementation, live DDS on loopback).
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -17,6 +18,9 @@ source scripts/env.sh
 
 step "generated code matches the .msg files"
 python msgs/codegen/gen_msgs.py --check
+
+step "the README's results block matches results/eval*"
+python scripts/readme_results.py --check
 
 step "formatting and lints"
 cargo fmt --all --check
