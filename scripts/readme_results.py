@@ -74,7 +74,7 @@ def section_text(root: Path, section: Section) -> str:
         config = json.loads((d / "eval.json").read_text())["config"]
     except (OSError, json.JSONDecodeError, KeyError) as e:
         raise ReadmeError(f"{section.out}: not a complete evaluation output ({e})") from e
-    flown = datetime.datetime.fromtimestamp(config["unix_s"], datetime.timezone.utc)
+    flown = datetime.datetime.fromtimestamp(config["unix_s"], datetime.UTC)
     lines = [
         f"**{section.title}**: {config['episodes_per_condition']} seeded episodes per preset"
         f" (seeds {config['seeds'][0]}..{config['seeds'][-1]}), flown"

@@ -28,7 +28,7 @@ def test_a_stale_readme_fails_the_check_naming_the_line_and_is_regenerated(tmp_p
     # the vision-only row's nominal cell, edited by hand
     cell = "| vision-only (policy + dynamics module) | 64% [58%-71%]"
     assert real.count(cell) == 1
-    readme.write_text(real.replace(cell, "| vision-only (policy + dynamics module) | 70% [58%-71%]"))
+    readme.write_text(real.replace(cell, cell.replace("64%", "70%")))
     r = run("--check", "--readme", str(readme))
     assert r.returncode == 1
     line = 1 + real[: real.index(cell)].count("\n")
