@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Phase-2 data (docs/training.md, "Phase 2"): the whole graph flies a phase-1
+# Phase-2 data (docs/training.md): the whole graph flies a phase-1
 # policy on the privileged truth in lockstep (PyBullet, seeded) while
 # recorder_node records every topic; one bag per condition preset.
 #

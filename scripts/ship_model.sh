@@ -5,9 +5,9 @@
 # metrics, evaluation rows and curves.
 #
 #   scripts/ship_model.sh RUN_DIR DEST [CHECKPOINT]
-#   scripts/ship_model.sh runs/phase1_privileged models/shipped/privileged
-#   scripts/ship_model.sh runs/phase2_vision models/shipped/vision
-#   scripts/ship_model.sh runs/phase1_b2 models/shipped/b2 imitation-final
+#   scripts/ship_model.sh runs/phase1_privileged_heading models/shipped/privileged imitation-final
+#   scripts/ship_model.sh runs/phase2_vision_tolerant1c models/shipped/vision
+#   (the recipe of every shipped agent: docs/training.md)
 #
 # CHECKPOINT: a folder name under RUN_DIR/checkpoints (default: the latest).
 #

@@ -167,8 +167,7 @@ class ControlConfig(_Config):
     #: rotated by the drone's measured yaw into ENU before the velocity loop,
     #: and the rows' relative positions and velocities are rotated by minus
     #: the yaw, the gate yaw taken relative to it. Only the heading frame is
-    #: observable from the body-fixed camera (docs/training.md, "Why the
-    #: vision-only agent fails").
+    #: observable from the body-fixed camera (research/0004-heading-frame.md).
     command_frame: str = "world"
 
     def _check(self, path: str) -> None:

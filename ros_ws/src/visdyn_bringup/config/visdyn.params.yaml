@@ -17,5 +17,5 @@ dynamics_node:
     max_projectiles: 3
     match_timeout_secs: 0.25
     # model learned: weight of the newest gate estimate in an exponential
-    # average over the episode, in (0, 1]; 1: off (docs/training.md, "Gate smoothing")
+    # average over the episode, in (0, 1]; 1: off (research/0015-gate-smoothing.md)
     gate_smoothing: 1.0
