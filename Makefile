@@ -72,11 +72,11 @@ evaluate: setup
 	@$(ENV) python -m visdyn_bridge.evaluation --episodes $(EPISODES) --out results/eval
 
 bags: setup
-	@$(ENV) cargo build --locked -p visdyn_bag_tools -p visdyn_nodes --bins && \
+	@$(ENV) cargo build --locked -p visdyn_bag_tools -p visdyn-bags -p visdyn_nodes --bins && \
 	  scripts/isolated.sh python scripts/record_bags.py
 
 bench-bags: setup
-	@$(ENV) cargo build --locked --release -p visdyn_bag_tools --bins && \
+	@$(ENV) cargo build --locked --release -p visdyn_bag_tools -p visdyn-bags --bins && \
 	  scripts/isolated.sh python bench/bench_bags.py
 
 .PHONY: train-phase1 bench-ppo

@@ -286,7 +286,10 @@ def main() -> None:
     args = ap.parse_args()
     for b in ("recorder_node", "player_node", "bench_bags", "bag_info"):
         if not bin_path(b).exists():
-            raise SystemExit(f"{bin_path(b)} missing: cargo build --release -p visdyn_bag_tools --bins")
+            raise SystemExit(
+                f"{bin_path(b)} missing: "
+                "cargo build --release -p visdyn_bag_tools -p visdyn-bags --bins"
+            )
     stamp = Stamp()
     tmp = Path(tempfile.mkdtemp(prefix="visdyn_bench_bags_"))
     try:

@@ -36,8 +36,8 @@
 use std::collections::VecDeque;
 use std::path::PathBuf;
 
-use visdyn_msgs::{geometry_msgs, msg, privileged, sensor_msgs, topics};
 use visdyn_msgs::truth::LatestTruth;
+use visdyn_msgs::{geometry_msgs, msg, privileged, sensor_msgs, topics};
 
 use crate::reader::{BagReader, RawMessage, ReadError};
 

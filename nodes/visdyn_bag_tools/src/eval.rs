@@ -17,13 +17,13 @@
 
 use std::collections::VecDeque;
 
+use visdyn_msgs::truth::LatestTruth;
 use visdyn_msgs::{geometry_msgs, msg, privileged, sensor_msgs, topics};
 use visdyn_nodes::dynamics::{
     DynamicsError, DynamicsInput, DynamicsModel, DynamicsNode, Estimate, PrivilegedPassthrough,
 };
 use visdyn_nodes::expert::ExpertConfig;
 use visdyn_nodes::policy::{ExpertPolicy, HoverPolicy, Policy, PolicyNode};
-use visdyn_msgs::truth::LatestTruth;
 
 use visdyn_bags::dataset::stamp_nanos;
 use visdyn_bags::reader::{RawMessage, ReadError};

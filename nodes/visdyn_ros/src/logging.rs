@@ -164,7 +164,10 @@ mod tests {
             tracing::error!(target: "ros2_client::node", "Simulated clock receive error Foo");
             tracing::error!(target: "ros2_client::node", "Cannot create a reader");
         });
-        assert_eq!(*seen.lock().unwrap(), vec!["Cannot create a reader".to_string()]);
+        assert_eq!(
+            *seen.lock().unwrap(),
+            vec!["Cannot create a reader".to_string()]
+        );
         assert_eq!(suppressed() - before, 1);
     }
 }

@@ -178,7 +178,12 @@ impl NodeRuntime {
         tracing::info!(node = %self.node.fully_qualified_name(), dropped = self.dropped.count, "node stopping");
         drop(endpoints);
         drop(self.clock_sub.take());
-        let Self { node, spinner, _context, .. } = self;
+        let Self {
+            node,
+            spinner,
+            _context,
+            ..
+        } = self;
         drop(node);
         if let Some(handle) = spinner {
             // Bounded: a spinner that does not stop must not hang the exit.
@@ -192,7 +197,10 @@ impl NodeRuntime {
                 tracing::warn!("the ros2-client spinner did not stop within 2 s");
             }
         }
-        tracing::debug!(suppressed = crate::logging::suppressed(), "known DDS false alarms left out");
+        tracing::debug!(
+            suppressed = crate::logging::suppressed(),
+            "known DDS false alarms left out"
+        );
         drop(_context);
     }
 }

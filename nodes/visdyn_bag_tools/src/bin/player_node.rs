@@ -381,7 +381,7 @@ fn main() -> Result<()> {
             .with_context(|| format!("writing {timing_report}"))?;
     }
     println!("{report}");
-    rt.stop((keep_writers, clock_pub, publisher));
+    rt.stop((keep_writers, publisher));
     if failed > 0 {
         bail!("{failed} messages could not be published");
     }
