@@ -21,7 +21,7 @@ help:
 	@echo "make train-phase1 CONFIG=train/configs/phase1_reduced.toml [NAME=...] [ARGS=...]  phase-1 PPO (docs/training.md)"
 	@echo "make bench-ppo  phase-1 PPO steps/s vs the raw env and SB3 (bench/results/ppo.json)"
 	@echo "make bags      re-record the small test/demo bags in bags/ (lockstep graph + recorder_node)"
-	@echo "make bench-demo  wall time of `make demo` (set-up warm) vs a 180 s budget, x3 (bench/results/demo.json)"
+	@echo "make bench-demo  wall time of 'make demo' (set-up warm) vs a 180 s budget, x3 (bench/results/demo.json)"
 	@echo "make bench-bags  recorder drops at 224x224/30 Hz, writer and reader MB/s vs rosbags, player jitter (bench/results/bags.json)"
 
 demo:

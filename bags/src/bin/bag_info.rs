@@ -1,17 +1,29 @@
 //! `bag_info <bag>`: reads a bag (directory or `.mcap`) to its end with the
 //! streaming reader and prints one JSON line: messages per topic, messages
 //! that do not decode as their type, how each file ended, and whether the
-//! bag is complete. Exit status 1 with `error: ...` on a corrupt bag.
+//! bag is complete. Exit status 1 with `error: ...` on a corrupt bag;
+//! `--help` and `--version` print and exit 0, a missing or extra argument is
+//! a usage error (exit status 2).
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 
 use anyhow::{Context as _, Result};
+use clap::Parser;
 use visdyn_bags::{BagReader, FileEnd};
 
+/// Read a bag to its end and print one JSON line: messages per topic,
+/// undecodable messages, how each file ended, whether the bag is complete.
+#[derive(Parser, Debug)]
+#[command(name = "bag_info", version)]
+struct Args {
+    /// Bag directory or .mcap file.
+    bag: PathBuf,
+}
+
 fn main() -> Result<()> {
-    let path = std::env::args()
-        .nth(1)
-        .context("usage: bag_info <bag directory or .mcap>")?;
+    let args = Args::parse();
+    let path = args.bag.display().to_string();
     let mut reader = BagReader::open(&path).with_context(|| format!("opening {path}"))?;
     let mut per_topic: BTreeMap<String, u64> = BTreeMap::new();
     let mut undecodable = 0u64;
@@ -70,5 +82,42 @@ fn main() -> Result<()> {
     match error {
         Some(e) => Err(anyhow::Error::new(e).context(format!("reading {path}"))),
         None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Args;
+    use clap::error::ErrorKind;
+    use clap::{CommandFactory as _, Parser as _};
+
+    #[test]
+    fn the_cli_is_well_formed() {
+        Args::command().debug_assert();
+    }
+
+    #[test]
+    fn help_and_version_are_flags_not_paths() {
+        let help = Args::try_parse_from(["bag_info", "--help"]).unwrap_err();
+        assert_eq!(help.kind(), ErrorKind::DisplayHelp);
+        let text = help.to_string();
+        assert!(text.contains("Usage: bag_info <BAG>"), "{text}");
+        assert!(text.contains("Bag directory or .mcap file"), "{text}");
+        let version = Args::try_parse_from(["bag_info", "--version"]).unwrap_err();
+        assert_eq!(version.kind(), ErrorKind::DisplayVersion);
+        assert!(
+            version.to_string().contains(env!("CARGO_PKG_VERSION")),
+            "{version}"
+        );
+    }
+
+    #[test]
+    fn a_path_is_taken_and_a_missing_one_is_a_usage_error() {
+        let a = Args::try_parse_from(["bag_info", "bags/fake_seed3"]).unwrap();
+        assert_eq!(a.bag, std::path::PathBuf::from("bags/fake_seed3"));
+        let missing = Args::try_parse_from(["bag_info"]).unwrap_err();
+        assert_eq!(missing.kind(), ErrorKind::MissingRequiredArgument);
+        let extra = Args::try_parse_from(["bag_info", "a", "b"]).unwrap_err();
+        assert_eq!(extra.kind(), ErrorKind::UnknownArgument);
     }
 }
