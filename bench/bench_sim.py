@@ -35,7 +35,36 @@ from visdyn_bridge.sim import SimConfig, VisdynEnv, make_vec_env, with_overrides
 from visdyn_bridge.sim.world import ActionClampWarning
 
 ROOT = Path(__file__).resolve().parents[1]
-GPD_CAMERA_FPS = (70.0, 95.0)  # gym-pybullet-drones' RGB env on this machine (issue 3)
+#: A peer's figure that this benchmark does NOT measure: gym-pybullet-drones'
+#: RGB env (camera frames/s) as issue 21 reports it measured on this machine by
+#: the session that filed it (the issue is from after commit fe2d18e,
+#: 2026-12-18). Reported apart from the measurements, labelled as such.
+PEER_REFERENCE = {
+    "what": "gym-pybullet-drones RGB env, camera frames/s",
+    "frames_per_s": 131.0,
+    "frames_per_s_range": [117.0, 157.0],
+    "source": "issue 21 (measured by the session that filed it, not by this run)",
+    "date": "2026-12 (after commit fe2d18e of 2026-12-18)",
+}
+
+
+def peer_reference(frames_per_s: float, ref: dict = PEER_REFERENCE) -> tuple[str, dict]:
+    """The peer comparison as (a printed line, the ``reference_not_measured``
+    JSON entry): the peer's figure with its source and date, and this run's
+    frames/s over it, marked as not measured in this run."""
+    lo, hi = ref["frames_per_s_range"]
+    ratio = frames_per_s / ref["frames_per_s"]
+    entry = {
+        **ref,
+        "measured_in_this_run": False,
+        "this_run_frames_per_s_over_it": round(ratio, 2),
+    }
+    line = (
+        f"reference, NOT measured in this run: {ref['what']} {ref['frames_per_s']:.0f}"
+        f" ({lo:.0f}-{hi:.0f}; {ref['source']}, {ref['date']}): this run is"
+        f" {ratio:.1f}x that figure"
+    )
+    return line, entry
 
 
 def bench_config(extra: dict | None = None) -> SimConfig:
@@ -240,11 +269,8 @@ def main() -> int:
         f"vec env: 1 worker {v1:.0f} env steps/s, 2 workers {v2:.0f} env steps/s, "
         f"speed-up {speedup:.2f}x (target >= 1.7x on 2 cores)"
     )
-    gpd_ratio = (frames_per_s / GPD_CAMERA_FPS[1], frames_per_s / GPD_CAMERA_FPS[0])
-    print(
-        f"vs gym-pybullet-drones camera frames/s ({GPD_CAMERA_FPS[0]:.0f}-"
-        f"{GPD_CAMERA_FPS[1]:.0f}, issue 3): {gpd_ratio[0]:.1f}-{gpd_ratio[1]:.1f}x (target >= 5x)"
-    )
+    ref_line, ref_entry = peer_reference(frames_per_s)
+    print(ref_line)
     result = {
         "bench": "sim",
         "frames_per_s": round(frames_per_s, 1),
@@ -254,7 +280,6 @@ def main() -> int:
         "vec_speedup": round(speedup, 3),
         "vec_1_worker_steps_per_s": round(v1, 1),
         "vec_2_workers_steps_per_s": round(v2, 1),
-        "vs_gpd_camera_fps_ratio_min": round(gpd_ratio[0], 2),
         "targets": {"overhead_ratio_max": 1.3, "vec_speedup_min": 1.7, "frames_per_s_min": 450},
         "targets_met": {
             "overhead_ratio": overhead <= 1.3,
@@ -271,6 +296,7 @@ def main() -> int:
         "repetitions": args.reps,
         "steps_per_rep": args.steps,
         "vec_steps_per_rep": args.vec_steps,
+        "reference_not_measured": ref_entry,
         "config": {
             "camera_px": [cfg.camera.width, cfg.camera.height],
             "renderer": cfg.camera.renderer,
