@@ -17,6 +17,7 @@ source scripts/env.sh
 
 step "generated code matches the .msg files"
 python msgs/codegen/gen_msgs.py --check
+python train/codegen/gen_shm_layout.py --check
 
 step "formatting and lints"
 cargo fmt --all --check

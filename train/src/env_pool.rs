@@ -2,8 +2,10 @@
 //! `VisdynEnv` each, driven through one shared-memory file under `/dev/shm`.
 //!
 //! The layout (header, per-env control records, struct-of-arrays observation
-//! blocks) is documented in `bridge_py/visdyn_bridge/sim/shm_worker.py`; this file
-//! writes it and the worker checks it field by field. A step: write the N actions
+//! blocks) is `train/shm_layout.toml`; both sides take its named constants
+//! generated from it ([`shm_layout`] here, `visdyn_bridge.sim.shm_layout` in the
+//! worker; `train/codegen/gen_shm_layout.py --check`). This file writes the
+//! header and the worker checks it field by field. A step: write the N actions
 //! in place, bump each env's `seq_cmd` and futex-wake it, then futex-wait on each
 //! `seq_done`; the observation blocks are then read straight into tensors (one copy
 //! per block). No pipes, no pickling, no Python in the trainer's process.
@@ -24,18 +26,13 @@ use std::time::{Duration, Instant};
 
 use tch::{Kind, Tensor};
 
-pub const MAGIC: &[u8; 8] = b"VDSHM\0\0\x01";
-/// 2: episode time and mean time between gates; 3: the expert's action; 4: the
-/// expert's dodge flag.
-pub const VERSION: u32 = 4;
-pub const HEADER_BYTES: usize = 4096;
-pub const RECORD_BYTES: usize = 256;
-pub const ERROR_BYTES: usize = 4096;
-const CMD_RESET: u32 = 1;
-const CMD_STEP: u32 = 2;
-const CMD_CLOSE: u32 = 3;
-const STATUS_READY: u32 = 1;
-const STATUS_ERROR: u32 = 2;
+/// The shared-memory layout, generated from `train/shm_layout.toml`.
+#[path = "shm_layout.rs"]
+pub mod shm_layout;
+
+use shm_layout::{block, hdr, rec, BLOCKS, CMD_CLOSE, CMD_RESET, CMD_STEP};
+use shm_layout::{STATUS_ERROR, STATUS_READY};
+pub use shm_layout::{ERROR_BYTES, HEADER_BYTES, MAGIC, RECORD_BYTES, VERSION};
 /// `world.OUTCOMES` in the simulator, by the index the worker writes.
 pub const OUTCOMES: [&str; 5] = ["success", "crash", "hit", "out_of_bounds", "timeout"];
 
@@ -156,59 +153,66 @@ pub struct EnvCursor {
     pub actions: Vec<[f32; 3]>,
 }
 
+/// Where each block starts (indexed by [`block`]) and the file's size.
 #[derive(Debug, Clone, Copy)]
 struct Layout {
-    records: usize,
-    actions: usize,
-    image: usize,
-    privileged: usize,
-    mask: usize,
-    prev_action: usize,
-    final_image: usize,
-    final_privileged: usize,
-    final_mask: usize,
-    final_prev_action: usize,
-    errors: usize,
+    offsets: [usize; BLOCKS.len()],
     total: usize,
 }
 
 fn align(x: usize) -> usize {
-    x.div_ceil(64) * 64
+    x.div_ceil(shm_layout::ALIGN) * shm_layout::ALIGN
 }
 
 impl Layout {
     fn new(n: usize, h: usize, w: usize, plen: usize, mlen: usize) -> Self {
+        // one env's row of each block, bytes
+        let mut row = [0usize; BLOCKS.len()];
+        row[block::RECORDS] = RECORD_BYTES;
+        row[block::ACTIONS] = 3 * 4;
+        row[block::IMAGE] = h * w * 3;
+        row[block::PRIVILEGED] = plen * 4;
+        row[block::MASK] = mlen * 4;
+        row[block::PREV_ACTION] = 3 * 4;
+        row[block::FINAL_IMAGE] = h * w * 3;
+        row[block::FINAL_PRIVILEGED] = plen * 4;
+        row[block::FINAL_MASK] = mlen * 4;
+        row[block::FINAL_PREV_ACTION] = 3 * 4;
+        row[block::ERRORS] = ERROR_BYTES;
+        let mut offsets = [0usize; BLOCKS.len()];
         let mut off = HEADER_BYTES;
-        let mut take = |bytes: usize| {
-            let o = off;
-            off = align(off + bytes);
-            o
-        };
-        let records = take(n * RECORD_BYTES);
-        let actions = take(n * 3 * 4);
-        let image = take(n * h * w * 3);
-        let privileged = take(n * plen * 4);
-        let mask = take(n * mlen * 4);
-        let prev_action = take(n * 3 * 4);
-        let final_image = take(n * h * w * 3);
-        let final_privileged = take(n * plen * 4);
-        let final_mask = take(n * mlen * 4);
-        let final_prev_action = take(n * 3 * 4);
-        let errors = take(n * ERROR_BYTES);
+        for (o, r) in offsets.iter_mut().zip(row) {
+            *o = off;
+            off = align(off + n * r);
+        }
         Layout {
-            records,
-            actions,
-            image,
-            privileged,
-            mask,
-            prev_action,
-            final_image,
-            final_privileged,
-            final_mask,
-            final_prev_action,
-            errors,
+            offsets,
             total: off,
         }
+    }
+
+    fn at(&self, b: usize) -> usize {
+        self.offsets[b]
+    }
+
+    /// The header the workers check ([`hdr`]).
+    fn header(&self, n: usize, h: usize, w: usize, plen: usize, mlen: usize) -> Vec<u8> {
+        let mut out = vec![0u8; HEADER_BYTES];
+        let mut put = |off: usize, bytes: &[u8]| out[off..off + bytes.len()].copy_from_slice(bytes);
+        put(hdr::MAGIC, MAGIC);
+        put(hdr::VERSION, &VERSION.to_le_bytes());
+        put(hdr::NUM_ENVS, &(n as u32).to_le_bytes());
+        put(hdr::HEIGHT, &(h as u32).to_le_bytes());
+        put(hdr::WIDTH, &(w as u32).to_le_bytes());
+        put(hdr::PRIV_LEN, &(plen as u32).to_le_bytes());
+        put(hdr::MASK_LEN, &(mlen as u32).to_le_bytes());
+        put(hdr::ACTION_DIM, &3u32.to_le_bytes());
+        put(hdr::RECORD_SIZE, &(RECORD_BYTES as u32).to_le_bytes());
+        for (k, o) in self.offsets.iter().enumerate() {
+            put(hdr::OFFSETS + 8 * k, &(*o as u64).to_le_bytes());
+        }
+        put(hdr::TOTAL_SIZE, &(self.total as u64).to_le_bytes());
+        out
     }
 }
 
@@ -421,40 +425,7 @@ impl EnvPool {
             .unwrap_or(0);
         let shm_path = shm_dir.join(format!("visdyn-pool-{}-{stamp}", std::process::id()));
         let shm = Shm::create(&shm_path, layout.total)?;
-        // header
-        let mut hdr = Vec::with_capacity(136);
-        hdr.extend_from_slice(MAGIC);
-        for v in [
-            VERSION,
-            n as u32,
-            h as u32,
-            w as u32,
-            plen as u32,
-            mlen as u32,
-            3,
-            RECORD_BYTES as u32,
-        ] {
-            hdr.extend_from_slice(&v.to_le_bytes());
-        }
-        let l = &layout;
-        for v in [
-            l.records,
-            l.actions,
-            l.image,
-            l.privileged,
-            l.mask,
-            l.prev_action,
-            l.final_image,
-            l.final_privileged,
-            l.final_mask,
-            l.final_prev_action,
-            l.errors,
-        ] {
-            hdr.extend_from_slice(&(v as u64).to_le_bytes());
-        }
-        hdr.resize(128, 0);
-        hdr.extend_from_slice(&(l.total as u64).to_le_bytes());
-        shm.write(0, &hdr);
+        shm.write(0, &layout.header(n, h, w, plen, mlen));
 
         let cfg_path = tmp.join("sim.json");
         let io = |what: &str, e| EnvError::Io(what.to_string(), e);
@@ -542,17 +513,17 @@ impl EnvPool {
     }
 
     fn rec(&self, i: usize) -> usize {
-        self.layout.records + i * RECORD_BYTES
+        self.layout.at(block::RECORDS) + i * RECORD_BYTES
     }
 
     fn status(&self, i: usize) -> u32 {
-        self.shm.atomic(self.rec(i) + 72).load(Ordering::Acquire)
+        self.shm.atomic(self.rec(i) + rec::STATUS).load(Ordering::Acquire)
     }
 
     fn error_text(&self, i: usize) -> String {
         let b = self
             .shm
-            .bytes(self.layout.errors + i * ERROR_BYTES, ERROR_BYTES);
+            .bytes(self.layout.at(block::ERRORS) + i * ERROR_BYTES, ERROR_BYTES);
         let end = b.iter().position(|&c| c == 0).unwrap_or(b.len());
         String::from_utf8_lossy(&b[..end]).trim_end().to_string()
     }
@@ -603,7 +574,7 @@ impl EnvPool {
                     timeout_s: self.spec.start_timeout.as_secs_f64(),
                 });
             }
-            let done = self.shm.atomic(self.rec(i) + 64);
+            let done = self.shm.atomic(self.rec(i) + rec::SEQ_DONE);
             futex_wait(
                 done,
                 done.load(Ordering::Acquire),
@@ -614,9 +585,9 @@ impl EnvPool {
 
     fn send(&mut self, i: usize, cmd: u32) {
         let r = self.rec(i);
-        self.shm.put::<u32>(r + 68, cmd);
+        self.shm.put::<u32>(r + rec::CMD, cmd);
         self.seq[i] = self.seq[i].wrapping_add(1);
-        let w = self.shm.atomic(r);
+        let w = self.shm.atomic(r + rec::SEQ_CMD);
         w.store(self.seq[i], Ordering::Release);
         futex_wake(w);
     }
@@ -626,7 +597,7 @@ impl EnvPool {
         let want = self.seq[i];
         let r = self.rec(i);
         loop {
-            let done = self.shm.atomic(r + 64);
+            let done = self.shm.atomic(r + rec::SEQ_DONE);
             let cur = done.load(Ordering::Acquire);
             if cur == want {
                 return Ok(());
@@ -662,8 +633,8 @@ impl EnvPool {
     /// stream `VisdynEnv.reset(seed=first_seed)` starts).
     fn send_reset(&mut self, i: usize, first_seed: u64, skip: u64) {
         let r = self.rec(i);
-        self.shm.put::<u64>(r + 80, first_seed);
-        self.shm.put::<u64>(r + 88, skip);
+        self.shm.put::<u64>(r + rec::RESET_FIRST_SEED, first_seed);
+        self.shm.put::<u64>(r + rec::RESET_SKIP, skip);
         self.send(i, CMD_RESET);
     }
 
@@ -671,8 +642,8 @@ impl EnvPool {
         let r = self.rec(i);
         self.cursors[i] = EnvCursor {
             first_seed,
-            episode_index: self.shm.read::<i64>(r + 120) as u64,
-            episode_seed: self.shm.read::<i64>(r + 112),
+            episode_index: self.shm.read::<i64>(r + rec::EPISODE_INDEX) as u64,
+            episode_seed: self.shm.read::<i64>(r + rec::EPISODE_SEED),
             actions: Vec::new(),
         };
     }
@@ -729,7 +700,7 @@ impl EnvPool {
                 self.send(i, CMD_STEP);
                 self.wait(i, "step")?;
                 let r = self.rec(i);
-                if self.shm.read::<u8>(r + 104) != 0 || self.shm.read::<u8>(r + 105) != 0 {
+                if self.shm.read::<u8>(r + rec::TERMINATED) != 0 || self.shm.read::<u8>(r + rec::TRUNCATED) != 0 {
                     return Err(EnvError::Setup(format!(
                         "restore: env {i} ended its episode during the replay"
                     )));
@@ -747,7 +718,7 @@ impl EnvPool {
         for k in 0..3 {
             b[k * 4..k * 4 + 4].copy_from_slice(&a[k].to_le_bytes());
         }
-        self.shm.write(self.layout.actions + i * 12, &b);
+        self.shm.write(self.layout.at(block::ACTIONS) + i * 12, &b);
     }
 
     /// One step of every env with `actions` (n x 3, m/s; the simulator clamps).
@@ -771,9 +742,9 @@ impl EnvPool {
         for i in 0..n {
             self.wait(i, "step")?;
             let r = self.rec(i);
-            reward[i] = self.shm.read::<f64>(r + 96);
-            terminated[i] = self.shm.read::<u8>(r + 104) != 0;
-            truncated[i] = self.shm.read::<u8>(r + 105) != 0;
+            reward[i] = self.shm.read::<f64>(r + rec::REWARD);
+            terminated[i] = self.shm.read::<u8>(r + rec::TERMINATED) != 0;
+            truncated[i] = self.shm.read::<u8>(r + rec::TRUNCATED) != 0;
             if terminated[i] || truncated[i] {
                 episodes.push(self.episode_stats(i));
                 let first = self.cursors[i].first_seed;
@@ -795,26 +766,26 @@ impl EnvPool {
 
     fn episode_stats(&self, i: usize) -> EpisodeStats {
         let r = self.rec(i);
-        let outcome = self.shm.read::<i32>(r + 144);
-        let cond = self.shm.bytes(r + 168, 32);
+        let outcome = self.shm.read::<i32>(r + rec::EP_OUTCOME);
+        let cond = self.shm.bytes(r + rec::EP_CONDITION, 32);
         let end = cond.iter().position(|&c| c == 0).unwrap_or(32);
         EpisodeStats {
             env_index: i,
-            episode_return: self.shm.read::<f64>(r + 128),
-            length: self.shm.read::<i64>(r + 136),
+            episode_return: self.shm.read::<f64>(r + rec::EP_RETURN),
+            length: self.shm.read::<i64>(r + rec::EP_LENGTH),
             outcome: usize::try_from(outcome)
                 .ok()
                 .and_then(|k| OUTCOMES.get(k))
                 .unwrap_or(&"unknown")
                 .to_string(),
-            gates_passed: self.shm.read::<i32>(r + 148),
-            hits: self.shm.read::<i32>(r + 152),
-            gate_count: self.shm.read::<i32>(r + 156),
-            seed: self.shm.read::<i64>(r + 160),
+            gates_passed: self.shm.read::<i32>(r + rec::EP_GATES_PASSED),
+            hits: self.shm.read::<i32>(r + rec::EP_HITS),
+            gate_count: self.shm.read::<i32>(r + rec::EP_GATE_COUNT),
+            seed: self.shm.read::<i64>(r + rec::EP_SEED),
             condition: String::from_utf8_lossy(&cond[..end]).into_owned(),
-            actions_clamped: self.shm.read::<i64>(r + 200),
-            time_s: self.shm.read::<f64>(r + 208),
-            mean_time_between_gates_s: Some(self.shm.read::<f64>(r + 216))
+            actions_clamped: self.shm.read::<i64>(r + rec::EP_ACTIONS_CLAMPED),
+            time_s: self.shm.read::<f64>(r + rec::EP_TIME_S),
+            mean_time_between_gates_s: Some(self.shm.read::<f64>(r + rec::EP_MEAN_TIME_BETWEEN_GATES_S))
                 .filter(|t| t.is_finite()),
         }
     }
@@ -837,13 +808,18 @@ impl EnvPool {
         let l = &self.layout;
         let (img, prv, msk, pa) = if final_obs {
             (
-                l.final_image,
-                l.final_privileged,
-                l.final_mask,
-                l.final_prev_action,
+                l.at(block::FINAL_IMAGE),
+                l.at(block::FINAL_PRIVILEGED),
+                l.at(block::FINAL_MASK),
+                l.at(block::FINAL_PREV_ACTION),
             )
         } else {
-            (l.image, l.privileged, l.mask, l.prev_action)
+            (
+                l.at(block::IMAGE),
+                l.at(block::PRIVILEGED),
+                l.at(block::MASK),
+                l.at(block::PREV_ACTION),
+            )
         };
         let ni = n as i64;
         Obs {
@@ -861,27 +837,27 @@ impl EnvPool {
         let img_row = h * w * 3;
         Obs {
             image: self.block(
-                l.image + i * img_row,
+                l.at(block::IMAGE) + i * img_row,
                 1,
                 img_row,
                 Kind::Uint8,
                 &[1, h as i64, w as i64, 3],
             ),
             privileged: self.block(
-                l.privileged + i * self.plen * 4,
+                l.at(block::PRIVILEGED) + i * self.plen * 4,
                 1,
                 self.plen * 4,
                 Kind::Float,
                 &[1, self.plen as i64],
             ),
             mask: self.block(
-                l.mask + i * self.mlen * 4,
+                l.at(block::MASK) + i * self.mlen * 4,
                 1,
                 self.mlen * 4,
                 Kind::Float,
                 &[1, self.mlen as i64],
             ),
-            prev_action: self.block(l.prev_action + i * 12, 1, 12, Kind::Float, &[1, 3]),
+            prev_action: self.block(l.at(block::PREV_ACTION) + i * 12, 1, 12, Kind::Float, &[1, 3]),
         }
     }
 
@@ -912,8 +888,8 @@ impl EnvPool {
             }
             self.wait(i, "step")?;
             let r = self.rec(i);
-            let term = self.shm.read::<u8>(r + 104) != 0;
-            let trunc = self.shm.read::<u8>(r + 105) != 0;
+            let term = self.shm.read::<u8>(r + rec::TERMINATED) != 0;
+            let trunc = self.shm.read::<u8>(r + rec::TRUNCATED) != 0;
             let stats = (term || trunc).then(|| self.episode_stats(i));
             if stats.is_some() {
                 let first = self.cursors[i].first_seed;
@@ -921,7 +897,7 @@ impl EnvPool {
             } else {
                 self.cursors[i].actions.push(actions[i]);
             }
-            out.push(Some((self.shm.read::<f64>(r + 96), term, trunc, stats)));
+            out.push(Some((self.shm.read::<f64>(r + rec::REWARD), term, trunc, stats)));
         }
         Ok(out)
     }
@@ -936,7 +912,7 @@ impl EnvPool {
         for i in 0..n {
             let r = self.rec(i);
             for k in 0..3 {
-                let a = self.shm.read::<f32>(r + 224 + 4 * k);
+                let a = self.shm.read::<f32>(r + rec::EXPERT_ACTION + 4 * k);
                 if !a.is_finite() {
                     return Err(EnvError::Setup(format!(
                         "expert_actions: env {i} has no finite label ({a})"
@@ -956,7 +932,7 @@ impl EnvPool {
         let n = self.num_envs();
         let mut v = Vec::with_capacity(n);
         for i in 0..n {
-            let d = self.shm.read::<f32>(self.rec(i) + 236);
+            let d = self.shm.read::<f32>(self.rec(i) + rec::EXPERT_DODGING);
             if d != 0.0 && d != 1.0 {
                 return Err(EnvError::Setup(format!(
                     "expert_dodging: env {i} has no dodge flag ({d})"

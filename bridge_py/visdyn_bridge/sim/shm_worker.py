@@ -11,38 +11,11 @@ written in place; the only per-step handshake is a futex on two 32-bit
 sequence words of the env's control record (``seq_cmd`` written by the
 trainer, ``seq_done`` by the worker). No pipes, no pickling.
 
-Layout (all little-endian, offsets from the file start; the header is
-checked field by field, a mismatch is an error naming the field):
-
-header (4096 bytes)::
-
-    0   8s   magic b"VDSHM\\0\\0\\1"
-    8   u32  version (4)
-    12  u32  num_envs
-    16  u32  image height, 20 u32 image width
-    24  u32  privileged length ((P_max + 1) * 9), 28 u32 mask length (P_max + 1)
-    32  u32  action dim (3), 36 u32 record size (256)
-    40  u64  offsets: records, actions, image, privileged, mask, prev_action,
-             final image, final privileged, final mask, final prev_action, errors
-    128 u64  total size
-
-per env record (256 bytes, at records + i * 256)::
-
-    0   u32 seq_cmd   (trainer: bumped after writing a command)
-    64  u32 seq_done  (worker: set to seq_cmd when the command is done)
-    68  u32 cmd       (1 reset, 2 step, 3 close)
-    72  u32 status    (0 starting, 1 ready, 2 error; error text at errors + i * 4096)
-    80  u64 reset_first_seed   88 u64 reset_skip
-    96  f64 reward    104 u8 terminated  105 u8 truncated
-    112 i64 episode seed of the current episode   120 i64 its index in the stream
-    128 f64 finished episode: return   136 i64 length   144 i32 outcome index
-    148 i32 gates passed   152 i32 hits   156 i32 gate count   160 i64 seed
-    168 32s condition name (NUL padded)   200 i64 actions clamped
-    208 f64 episode time, s   216 f64 mean time between gates, s (NaN: no gate passed)
-    224 3f32 the scripted expert's action for the current observation (``--expert``;
-             NaN without it): the label of imitation (DAgger) iterations
-    236 f32  1.0 when that action is a dodge (the expert saw a projectile threat),
-             0.0 when it is gate steering only; NaN without ``--expert``
+The layout (header, one control record per env, struct-of-arrays blocks) is
+``train/shm_layout.toml``; ``train/codegen/gen_shm_layout.py`` generates the
+named constants of both sides from it (:mod:`.shm_layout` here,
+``train/src/shm_layout.rs`` in the trainer). The header is checked field by
+field, a mismatch is an error naming the field.
 
 Reset ``(first_seed, skip)``: the episode seed stream of a ``VisdynEnv``
 reset with ``seed=first_seed``, advanced ``skip`` episodes (``skip = 0`` is
@@ -61,9 +34,11 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import errno
 import json
 import mmap
 import os
+import platform
 import signal
 import struct
 import sys
@@ -72,55 +47,85 @@ import warnings
 
 import numpy as np
 
-MAGIC = b"VDSHM\x00\x00\x01"
-VERSION = 4  # 2: episode time and mean time between gates; 3: the expert's action;
-# 4: the expert's dodge flag
-HEADER_BYTES = 4096
-RECORD_BYTES = 256
-ERROR_BYTES = 4096
-OFFSET_NAMES = (
-    "records",
-    "actions",
-    "image",
-    "privileged",
-    "mask",
-    "prev_action",
-    "final_image",
-    "final_privileged",
-    "final_mask",
-    "final_prev_action",
-    "errors",
+from .shm_layout import (
+    BLOCKS,
+    CMD_CLOSE,
+    CMD_RESET,
+    CMD_STEP,
+    ERROR_BYTES,
+    HEADER_BYTES,
+    HEADER_FIELDS,
+    MAGIC,
+    REC_SEQ_CMD,
+    REC_SEQ_DONE,
+    RECORD_BYTES,
+    RECORD_FIELDS,
+    STATUS_ERROR,
+    STATUS_READY,
+    VERSION,
 )
-CMD_RESET, CMD_STEP, CMD_CLOSE = 1, 2, 3
-STATUS_STARTING, STATUS_READY, STATUS_ERROR = 0, 1, 2
+
 #: Outcome codes in the record (index into world.OUTCOMES, -1 = none).
 CONDITION_SALT = 0xC0D1  # the condition draw's own stream of the episode seed
 
-_SYS_FUTEX = 202  # x86_64
+#: The futex syscall's number per machine (``platform.machine()``): the
+#: numbers differ between architectures (on aarch64 202 is ``accept``).
+FUTEX_SYSCALLS = {"x86_64": 202, "aarch64": 98}
 _FUTEX_WAIT, _FUTEX_WAKE = 0, 1
+#: What a FUTEX_WAIT may answer in normal operation: the word already changed,
+#: the timeout passed, a signal came.
+_WAIT_ERRNOS = (errno.EAGAIN, errno.ETIMEDOUT, errno.EINTR)
 _libc = ctypes.CDLL(None, use_errno=True)
 _libc.syscall.restype = ctypes.c_long
+_sys_futex: int | None = None
 
 
 class _Timespec(ctypes.Structure):
     _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
 
 
-def futex_wait(addr: int, expected: int, timeout_s: float) -> None:
-    ts = _Timespec(int(timeout_s), int((timeout_s % 1.0) * 1e9))
-    _libc.syscall(
-        _SYS_FUTEX,
-        ctypes.c_void_p(addr),
-        _FUTEX_WAIT,
-        ctypes.c_uint32(expected),
-        ctypes.byref(ts),
-        None,
-        0,
+def futex_syscall_number(machine: str | None = None) -> int:
+    """The futex syscall's number on ``machine`` (default: this one); a
+    machine without a known number is refused (a wrong number would call some
+    other syscall and the workers would spin or worse)."""
+    m = platform.machine() if machine is None else machine
+    try:
+        return FUTEX_SYSCALLS[m]
+    except KeyError:
+        known = ", ".join(f"{k} ({v})" for k, v in FUTEX_SYSCALLS.items())
+        raise OSError(
+            f"shm_worker: no futex syscall number for machine {m!r} (known: {known});"
+            " add it to FUTEX_SYSCALLS in visdyn_bridge/sim/shm_worker.py"
+        ) from None
+
+
+def _futex(addr: int, op: int, val: int, timeout) -> int:
+    global _sys_futex
+    if _sys_futex is None:
+        _sys_futex = futex_syscall_number()
+    ctypes.set_errno(0)
+    ret = _libc.syscall(
+        _sys_futex, ctypes.c_void_p(addr), op, ctypes.c_uint32(val), timeout, None, 0
     )
+    if ret == -1:
+        err = ctypes.get_errno()
+        if op == _FUTEX_WAIT and err in _WAIT_ERRNOS:
+            return -1
+        what = "FUTEX_WAIT" if op == _FUTEX_WAIT else "FUTEX_WAKE"
+        raise OSError(err, f"futex {what} (syscall {_sys_futex}) failed: {os.strerror(err)}")
+    return ret
 
 
-def futex_wake(addr: int) -> None:
-    _libc.syscall(_SYS_FUTEX, ctypes.c_void_p(addr), _FUTEX_WAKE, 2**31 - 1, None, None, 0)
+def futex_wait(addr: int, expected: int, timeout_s: float) -> None:
+    """Sleeps while the u32 at ``addr`` is ``expected`` (at most ``timeout_s``);
+    an error other than a changed word, the timeout or a signal raises."""
+    ts = _Timespec(int(timeout_s), int((timeout_s % 1.0) * 1e9))
+    _futex(addr, _FUTEX_WAIT, expected, ctypes.byref(ts))
+
+
+def futex_wake(addr: int) -> int:
+    """Wakes every waiter on the u32 at ``addr``; the number woken (an error raises)."""
+    return _futex(addr, _FUTEX_WAKE, 2**31 - 1, None)
 
 
 class HeaderError(ValueError):
@@ -128,26 +133,30 @@ class HeaderError(ValueError):
 
 
 def read_header(buf) -> dict:
-    magic = bytes(buf[0:8])
+    if len(buf) < HEADER_BYTES:
+        raise HeaderError(f"shm header: the file has {len(buf)} bytes, the header {HEADER_BYTES}")
+
+    def get(name: str):
+        off, fmt = HEADER_FIELDS[name]
+        v = struct.unpack_from(fmt, buf, off)
+        return v[0] if len(v) == 1 else v
+
+    magic = get("magic")
     if magic != MAGIC:
         raise HeaderError(f"shm header.magic: expected {MAGIC!r}, got {magic!r}")
-    version, n, h, w, plen, mlen, adim, rec = struct.unpack_from("<8I", buf, 8)
+    version = get("version")
     if version != VERSION:
         raise HeaderError(f"shm header.version: expected {VERSION}, got {version}")
+    rec = get("record_size")
     if rec != RECORD_BYTES:
         raise HeaderError(f"shm header.record_size: expected {RECORD_BYTES}, got {rec}")
-    offsets = struct.unpack_from(f"<{len(OFFSET_NAMES)}Q", buf, 40)
-    (total,) = struct.unpack_from("<Q", buf, 128)
+    total = get("total_size")
     if total != len(buf):
         raise HeaderError(f"shm header.total_size: {total} but the file has {len(buf)} bytes")
     return {
-        "num_envs": n,
-        "height": h,
-        "width": w,
-        "priv_len": plen,
-        "mask_len": mlen,
-        "action_dim": adim,
-        **dict(zip(OFFSET_NAMES, offsets, strict=True)),
+        **{k: get(k) for k in ("num_envs", "height", "width", "priv_len", "mask_len")},
+        "action_dim": get("action_dim"),
+        **dict(zip(BLOCKS, get("offsets"), strict=True)),
     }
 
 
@@ -222,26 +231,31 @@ class Worker:
         self.rec = hdr["records"] + index * RECORD_BYTES
         self.err = hdr["errors"] + index * ERROR_BYTES
         base = ctypes.addressof(ctypes.c_char.from_buffer(buf))
-        self.seq_cmd_addr = base + self.rec
-        self.seq_done_addr = base + self.rec + 64
-        self.seq_cmd = ctypes.c_uint32.from_buffer(buf, self.rec)
-        self.seq_done = ctypes.c_uint32.from_buffer(buf, self.rec + 64)
+        self.seq_cmd_addr = base + self.rec + REC_SEQ_CMD
+        self.seq_done_addr = base + self.rec + REC_SEQ_DONE
+        self.seq_cmd = ctypes.c_uint32.from_buffer(buf, self.rec + REC_SEQ_CMD)
+        self.seq_done = ctypes.c_uint32.from_buffer(buf, self.rec + REC_SEQ_DONE)
         self.env = VisdynEnv(config)
         #: The scripted expert labels every observation when asked (imitation).
         self.expert = Expert(config) if expert else None
-        self._put("<4f", 224, *([float("nan")] * 4))
+        self._put("expert_action", *([float("nan")] * 3))
+        self._put("expert_dodging", float("nan"))
         self.seed_rng: np.random.Generator | None = None
         self.episode_index = 0
 
     # -------------------------------------------------------------- helpers
-    def _put(self, fmt: str, off: int, *values) -> None:
+    def _put(self, field: str, *values) -> None:
+        """Writes a field of this env's record (``train/shm_layout.toml``)."""
+        off, fmt = RECORD_FIELDS[field]
         struct.pack_into(fmt, self.buf, self.rec + off, *values)
 
-    def _get(self, fmt: str, off: int):
-        return struct.unpack_from(fmt, self.buf, self.rec + off)
+    def _get(self, field: str):
+        off, fmt = RECORD_FIELDS[field]
+        v = struct.unpack_from(fmt, self.buf, self.rec + off)
+        return v[0] if len(v) == 1 else v
 
     def set_status(self, status: int) -> None:
-        self._put("<I", 72, status)
+        self._put("status", status)
 
     def write_error(self, text: str) -> None:
         data = text.encode("utf-8", "replace")[: ERROR_BYTES - 1]
@@ -256,7 +270,8 @@ class Worker:
         obs, _info = self.env.reset(seed=seed, options={"condition": cond} if cond else None)
         for k, v in obs.items():
             self.obs[k][...] = v
-        self._put("<qq", 112, seed, self.episode_index)
+        self._put("episode_seed", seed)
+        self._put("episode_index", self.episode_index)
         self._label()
 
     def _label(self) -> None:
@@ -264,7 +279,8 @@ class Worker:
         if self.expert is not None:
             a = self.expert.act(self.env.world.truth())
             dodge = 1.0 if self.expert.dodging else 0.0
-            self._put("<4f", 224, float(a[0]), float(a[1]), float(a[2]), dodge)
+            self._put("expert_action", float(a[0]), float(a[1]), float(a[2]))
+            self._put("expert_dodging", dodge)
 
     def reset(self, first_seed: int, skip: int) -> None:
         from .env import next_seed
@@ -280,7 +296,9 @@ class Worker:
         from .env import next_seed
 
         obs, reward, term, trunc, info = self.env.step(self.action)
-        self._put("<dBB", 96, float(reward), bool(term), bool(trunc))
+        self._put("reward", float(reward))
+        self._put("terminated", bool(term))
+        self._put("truncated", bool(trunc))
         if term or trunc:
             for k, v in obs.items():
                 self.final[k][...] = v
@@ -288,21 +306,20 @@ class Worker:
             cond = str(ep["condition"]).encode()[:31].ljust(32, b"\0")
             outcome = self.outcomes.index(ep["outcome"]) if ep["outcome"] in self.outcomes else -1
             tbg = ep.get("mean_time_between_gates_s")
-            self._put(
-                "<dqiiiiq32sqdd",
-                128,
-                float(ep["return"]),
-                int(ep["steps"]),
-                outcome,
-                int(ep["gates_passed"]),
-                int(ep["hits"]),
-                int(ep["gate_count"]),
-                int(ep["seed"]),
-                cond,
-                int(ep["actions_clamped"]),
-                float(ep["time_s"]),
-                float("nan") if tbg is None else float(tbg),
-            )
+            for field, value in (
+                ("ep_return", float(ep["return"])),
+                ("ep_length", int(ep["steps"])),
+                ("ep_outcome", outcome),
+                ("ep_gates_passed", int(ep["gates_passed"])),
+                ("ep_hits", int(ep["hits"])),
+                ("ep_gate_count", int(ep["gate_count"])),
+                ("ep_seed", int(ep["seed"])),
+                ("ep_condition", cond),
+                ("ep_actions_clamped", int(ep["actions_clamped"])),
+                ("ep_time_s", float(ep["time_s"])),
+                ("ep_mean_time_between_gates_s", float("nan") if tbg is None else float(tbg)),
+            ):
+                self._put(field, value)
             self.episode_index += 1
             self._start_episode(next_seed(self.seed_rng))
         else:
@@ -327,11 +344,11 @@ class Worker:
                     return  # the trainer is gone
                 continue
             last = seq
-            (cmd,) = self._get("<I", 68)
+            cmd = self._get("cmd")
             if cmd == CMD_STEP:
                 self.step()
             elif cmd == CMD_RESET:
-                first, skip = self._get("<QQ", 80)
+                first, skip = self._get("reset_first_seed"), self._get("reset_skip")
                 self.reset(int(first), int(skip))
             elif cmd == CMD_CLOSE:
                 self.seq_done.value = seq
@@ -373,6 +390,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.check_config:
         return check_config(args.check_config)
+    global _sys_futex
+    try:  # before anything else: on an unknown machine no worker starts
+        _sys_futex = futex_syscall_number()
+    except OSError as err:
+        print(err, file=sys.stderr)
+        return 2
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the trainer stops us
     try:  # die with the trainer (PR_SET_PDEATHSIG)
         _libc.prctl(1, signal.SIGTERM, 0, 0, 0)
@@ -408,9 +431,10 @@ def main(argv: list[str] | None = None) -> int:
             data = text.encode("utf-8", "replace")[: ERROR_BYTES - 1]
             buf[err : err + len(data)] = data
             buf[err + len(data)] = 0
-            struct.pack_into("<I", buf, rec + 72, STATUS_ERROR)
+            off, fmt = RECORD_FIELDS["status"]
+            struct.pack_into(fmt, buf, rec + off, STATUS_ERROR)
             base = ctypes.addressof(ctypes.c_char.from_buffer(buf))
-            futex_wake(base + rec + 64)
+            futex_wake(base + rec + REC_SEQ_DONE)
         except Exception:
             pass
         print(text, file=sys.stderr)
