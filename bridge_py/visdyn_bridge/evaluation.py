@@ -16,7 +16,7 @@ Where each variant's episodes come from (the table says it too):
 
 * ``expert``: the scripted expert (``visdyn_bridge.sim.expert``) flown
   directly on ``World`` in lockstep (no ROS graph; the graph's Rust port of the
-  expert is checked against it in the graph tests);
+  expert is held to its actions by a shared fixture, see docs/sim.md);
 * ``human``: every episode a person flew with ``visdyn_bridge.teleop``, read
   from its run logs (``*.jsonl`` under ``--human``), one line per episode as the
   teleop node wrote it from the bridge's episode events; until a person has

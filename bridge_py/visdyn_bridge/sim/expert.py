@@ -19,15 +19,13 @@ A classical baseline (and later the source of demonstrations):
   penalty for coming near a gate frame, the ground or the ceiling; a
   quarter of the gate-steering command is kept.
 
-Variants of the dodge for ablations (``scripts/dodge_dagger.py``; the graph's
-Rust port, ``visdyn_nodes::expert``, flies the default): ``dodge_rule``
-"escape" (away from the nearest threat's closest approach), "up" or "steer"
-(the component of world up, or of the gate-steering command, perpendicular
-to the threat's relative path) instead of the search, which stays the
-fallback when that direction would not clear or would hit a frame, the
-ground or the ceiling; ``dodge_band_m`` > 0 starts the dodge that far
-outside the safety radius and scales it by the threat's severity (0 at the
-band's edge, 1 at the safety radius) instead of all or nothing.
+The graph flies its Rust port, ``visdyn_nodes::expert``; the two are held
+to the same actions by a shared fixture of situations
+(``nodes/visdyn_nodes/tests/fixtures/expert_situations.json``, written from
+this expert by ``nodes/visdyn_nodes/tests/fixtures/gen_expert_fixture.py``,
+checked by ``nodes/visdyn_nodes/tests/expert_fixture.rs`` and
+``bridge_py/tests/test_expert_fixture.py``). Where the port differs (it sees
+only the target gate), the fixture says so (see the generator).
 """
 
 from __future__ import annotations
@@ -58,19 +56,7 @@ class Expert:
         horizon_s: float = 1.2,
         safety_margin_m: float = 0.22,
         dodge: bool = True,
-        dodge_rule: str = "search",
-        dodge_band_m: float = 0.0,
     ) -> None:
-        if not dodge_band_m >= 0.0:
-            raise ValueError(f"Expert: dodge_band_m must be >= 0, not {dodge_band_m}")
-        self.band = dodge_band_m
-        self._severity = 1.0
-        if dodge_rule not in ("search", "escape", "up", "steer"):
-            raise ValueError(
-                "Expert: dodge_rule must be 'search', 'escape', 'up' or 'steer', "
-                f"not {dodge_rule!r}"
-            )
-        self.dodge_rule = dodge_rule
         self.config = config if config is not None else SimConfig()
         self.cap = self.config.control.speed_cap_mps
         self.cruise = min(cruise_mps, self.cap)
@@ -86,18 +72,15 @@ class Expert:
 
     # ------------------------------------------------------------------
     def act(self, truth: Truth) -> np.ndarray:
+        """The velocity command (m/s, in the configured command frame), float32."""
+        return np.array(self.command(truth), dtype=np.float32)
+
+    def command(self, truth: Truth) -> tuple[float, float, float]:
+        """:meth:`act` before the float32 cast (sets :attr:`dodging`)."""
         v = self._steer(truth)
         dodge = self._dodge(truth) if self.dodge_enabled else None
         self.dodging = dodge is not None
-        if dodge is not None and self.band > 0.0:
-            w = self._severity
-            keep = 1.0 - 0.75 * w
-            v = (
-                w * dodge[0] * self.cap + keep * v[0],
-                w * dodge[1] * self.cap + keep * v[1],
-                w * dodge[2] * self.cap + keep * v[2],
-            )
-        elif dodge is not None:
+        if dodge is not None:
             v = (
                 dodge[0] * self.cap + 0.25 * v[0],
                 dodge[1] * self.cap + 0.25 * v[1],
@@ -110,7 +93,7 @@ class Expert:
             # the world's action frame: ENU -> the drone's yaw frame
             cy, sy = math.cos(truth.drone_yaw), math.sin(truth.drone_yaw)
             v = (cy * v[0] + sy * v[1], -sy * v[0] + cy * v[1], v[2])
-        return np.array(v, dtype=np.float32)
+        return v
 
     # ------------------------------------------------------------------
     def _steer(self, truth: Truth) -> tuple[float, float, float]:
@@ -161,14 +144,11 @@ class Expert:
         """Projectiles whose ballistic path comes within the safety radius of
         the drone's constant-velocity path within the horizon."""
         out = []
-        self._severity = 0.0
         for pr in truth.projectiles:
             safety = self.safety_radius(pr)
             dist, t = self.closest_approach(pr, truth)
-            if dist < safety + self.band:
+            if dist < safety:
                 out.append((pr, t, safety))
-                sev = 1.0 if self.band <= 0.0 else min(1.0, (safety + self.band - dist) / self.band)
-                self._severity = max(self._severity, sev)
         return out
 
     def safety_radius(self, pr) -> float:
@@ -221,15 +201,6 @@ class Expert:
         gn = truth.gate.normal
         cands += [gn, (-gn[0], -gn[1], -gn[2])]
         steer = self._steer(truth)
-        if self.dodge_rule != "search":
-            if self.dodge_rule == "escape":
-                d = self._escape(truth, pr0, t0, u, e1, steer)
-            else:
-                ref = (0.0, 0.0, 1.0) if self.dodge_rule == "up" else steer
-                d = _perpendicular(ref, u, e1)
-            clear, hazard = self._predict(truth, d, threats, times)
-            if hazard <= 0.0 and clear >= 0.0:
-                return d
         sn = _norm(steer) or 1.0
         near_gates = [g for g in truth.gates if math.dist(g.centre, pd) < 3.0 + g.width_m] or [
             truth.gate
@@ -243,31 +214,11 @@ class Expert:
                 best, best_score = d, score
         return best
 
-    def _escape(self, truth: Truth, pr0, t0: float, u, e1, steer) -> tuple[float, float, float]:
-        """The "escape" rule: straight away from the nearest threat's closest
-        approach, perpendicular to its relative path (a smooth function of the
-        state, where the search's arg-max among ties is not); on a dead-centre
-        approach, the side of the plane the gate steering points to."""
-        pd, vd = truth.drone_position, truth.drone_velocity
-        r = (
-            pd[0] + vd[0] * t0 - (pr0.position[0] + pr0.velocity[0] * t0),
-            pd[1] + vd[1] * t0 - (pr0.position[1] + pr0.velocity[1] * t0),
-            pd[2] + vd[2] * t0 - (pr0.position[2] + (pr0.velocity[2] - 0.5 * GRAVITY * t0) * t0),
-        )
-        ru = r[0] * u[0] + r[1] * u[1] + r[2] * u[2]
-        if _norm((r[0] - ru * u[0], r[1] - ru * u[1], r[2] - ru * u[2])) < 0.02:
-            return _perpendicular(steer, u, e1)
-        return _perpendicular(r, u, e1)
-
-    def _predict(self, truth: Truth, d, threats, times, near_gates=None) -> tuple[float, float]:
+    def _predict(self, truth: Truth, d, threats, times, near_gates) -> tuple[float, float]:
         """Side-stepping along ``d`` at full speed (first-order velocity
         response): (least clearance from the threats, m; worst intrusion into
-        a frame, the ground or the ceiling, m)."""
+        a frame of ``near_gates``, the ground or the ceiling, m)."""
         pd, vd = truth.drone_position, truth.drone_velocity
-        if near_gates is None:
-            near_gates = [g for g in truth.gates if math.dist(g.centre, pd) < 3.0 + g.width_m] or [
-                truth.gate
-            ]
         tau = self.tau
         vc = (d[0] * self.cap, d[1] * self.cap, d[2] * self.cap)
         clear = math.inf
@@ -339,16 +290,6 @@ def fly_expert(
         obs = res.observation
         if res.terminated or res.truncated:
             return
-
-
-def _perpendicular(ref, u, fallback):
-    """The unit component of ``ref`` perpendicular to the unit vector ``u``."""
-    ru = ref[0] * u[0] + ref[1] * u[1] + ref[2] * u[2]
-    p = (ref[0] - ru * u[0], ref[1] - ru * u[1], ref[2] - ru * u[2])
-    n = _norm(p)
-    if n < 1e-6:
-        return fallback
-    return (p[0] / n, p[1] / n, p[2] / n)
 
 
 def _cross(a, b):

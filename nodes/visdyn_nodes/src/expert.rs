@@ -16,7 +16,11 @@
 //!
 //! Differences from the Python expert, because the ROS topics carry only the
 //! target gate: frame clearance is checked against the target gate alone,
-//! with the default bar size (0.1 m) and its post.
+//! with the default bar size (0.1 m) and its post; the answer is in the world
+//! frame. `tests/expert_fixture.rs` checks this port against the Python expert
+//! on a shared fixture of situations (`tests/fixtures/expert_situations.json`):
+//! the same actions within 1e-9 m/s, and where the other gates change the
+//! Python answer (dodges next to a second gate), exactly there.
 
 use std::f64::consts::PI;
 
