@@ -25,12 +25,13 @@ from typing import Any
 
 import numpy as np
 
+from .topics import SPEED_CAP_MPS  # the system's one cap (msgs/topics.toml)
+
 GRAVITY = 9.81
 SPACING_M = 3.0
 OPENING_M = 0.8
 HEIGHT_M = 1.0
 TAU_S = 0.1
-SPEED_CAP_MPS = 3.0
 HIT_RADIUS_M = 0.1
 
 

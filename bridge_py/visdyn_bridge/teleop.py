@@ -57,7 +57,7 @@ DEFAULTS: dict[str, Any] = {
     "input": "auto",  # auto | keyboard | gamepad | script
     "script_path": "",
     "speed_mps": 1.5,  # normal speed; Shift / the shoulder button gives max_speed_mps
-    "max_speed_mps": 3.0,
+    "max_speed_mps": topics.SPEED_CAP_MPS,  # the system's speed cap (msgs/topics.toml)
     "vertical_speed_mps": 1.0,
     "window_scale": 8,
     "realtime_factor": 1.0,  # what the bridge runs at: recorded with every run

@@ -68,3 +68,6 @@ ALL = [
     CMD_VEL,
     CLOCK,
 ]
+
+#: Speed cap of the velocity commands, m/s (each component and the norm). (``[limits]``)
+SPEED_CAP_MPS = 3.0

@@ -337,6 +337,23 @@ pub struct PolicyConfig {
     pub log_std_init: f64,
     /// The privileged encoder (used by `full` and `b3_no_image`).
     pub privileged: PrivilegedConfig,
+    /// The speed cap the policy was trained with, m/s (the sim config's
+    /// `control.speed_cap_mps`): its actions are clamped to it when it flies.
+    /// Checkpoints written before the field existed load with
+    /// [`SPEED_CAP_BEFORE_FIELD_MPS`], the cap every one of them was trained with.
+    #[serde(default = "speed_cap_before_field")]
+    pub speed_cap_mps: f64,
+}
+
+/// The speed cap of the policy checkpoints written before
+/// `PolicyConfig::speed_cap_mps` existed: all were trained with the
+/// simulator's default then, 3 m/s. (A fact about those files, not the
+/// current default, which is `visdyn_msgs::limits::SPEED_CAP_MPS`; the trainer
+/// writes the cap it trained with into every new checkpoint.)
+pub const SPEED_CAP_BEFORE_FIELD_MPS: f64 = 3.0;
+
+fn speed_cap_before_field() -> f64 {
+    SPEED_CAP_BEFORE_FIELD_MPS
 }
 
 impl Default for PolicyConfig {
@@ -353,6 +370,7 @@ impl Default for PolicyConfig {
             action_dim: 3,
             log_std_init: -0.5,
             privileged: PrivilegedConfig::default(),
+            speed_cap_mps: SPEED_CAP_BEFORE_FIELD_MPS,
         }
     }
 }
@@ -393,6 +411,12 @@ impl PolicyConfig {
             return Err(ConfigError::new(
                 format!("{f}.log_std_init"),
                 "must be finite",
+            ));
+        }
+        if !(self.speed_cap_mps.is_finite() && self.speed_cap_mps > 0.0) {
+            return Err(ConfigError::new(
+                format!("{f}.speed_cap_mps"),
+                format!("must be finite and > 0, got {}", self.speed_cap_mps),
             ));
         }
         self.privileged

@@ -25,7 +25,7 @@ pub mod privileged;
 pub use checkpoint::{Checkpoint, Model};
 pub use config::{
     CommandFrame, Dinov2Config, DynamicsConfig, Ordering, PatchEncoderConfig, PolicyConfig,
-    PolicyVariant, PrivilegedConfig,
+    PolicyVariant, PrivilegedConfig, SPEED_CAP_BEFORE_FIELD_MPS,
 };
 pub use dinov2::Dinov2;
 pub use dynamics::{Dynamics, DynamicsOutput};

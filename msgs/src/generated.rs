@@ -1645,3 +1645,9 @@ pub mod topics {
         CLOCK,
     ];
 }
+
+/// Limits of the velocity commands (from `msgs/topics.toml` `[limits]`).
+pub mod limits {
+    /// Speed cap of the velocity commands, m/s (each component and the norm).
+    pub const SPEED_CAP_MPS: f64 = 3.0;
+}

@@ -373,6 +373,7 @@ impl TrainConfig {
         };
         p.privileged.p_max = self.p_max() as i64;
         p.frame = self.command_frame();
+        p.speed_cap_mps = f64::from(crate::phase1::speed_cap(self)); // carried in the checkpoint
         p
     }
 

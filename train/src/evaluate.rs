@@ -315,7 +315,7 @@ pub fn evaluate_observed(
 ) -> anyhow::Result<Vec<EpisodeRecord>> {
     let variant = Variant::parse(spec.variant)?;
     let load_policy = || {
-        LearnedPolicy::load(spec.agent, variant.source(), spec.dinov2_weights, 3.0)
+        LearnedPolicy::load_trained(spec.agent, variant.source(), spec.dinov2_weights)
             .map_err(|e| anyhow::anyhow!("{}: {e}", spec.agent.display()))
     };
     let first = load_policy()?;

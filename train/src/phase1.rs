@@ -146,14 +146,15 @@ fn python(cfg: &TrainConfig) -> String {
     }
 }
 
-/// The speed cap of the sim config (`control.speed_cap_mps`, default 3 m/s).
+/// The speed cap of the sim config (`control.speed_cap_mps`, default the
+/// system's one cap, `visdyn_msgs::limits::SPEED_CAP_MPS`).
 pub fn speed_cap(cfg: &TrainConfig) -> f32 {
     cfg.sim
         .get("control")
         .and_then(|c| c.as_table())
         .and_then(|c| c.get("speed_cap_mps"))
         .and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64)))
-        .unwrap_or(3.0) as f32
+        .unwrap_or(visdyn_msgs::limits::SPEED_CAP_MPS) as f32
 }
 
 /// Validation before any work: the config itself and the sim table through the

@@ -19,6 +19,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..topics import SPEED_CAP_MPS
+
 # --------------------------------------------------------------------------
 # validation helpers
 
@@ -148,8 +150,9 @@ class ControlConfig(_Config):
     """The DSL PID velocity cascade and the action limits."""
 
     #: Speed cap, m/s: the action (vx, vy, vz) is clipped per axis to
-    #: +-speed_cap_mps and its norm to speed_cap_mps. See docs/sim.md.
-    speed_cap_mps: float = 3.0
+    #: +-speed_cap_mps and its norm to speed_cap_mps. See docs/sim.md. The
+    #: default is the system's one cap (``msgs/topics.toml`` ``[limits]``).
+    speed_cap_mps: float = SPEED_CAP_MPS
     #: Minimum attitude-loop rate, Hz: the loop runs every d physics steps, d
     #: the largest divisor of the sub-step count that gives at least this
     #: rate (240 / 2 = 120 Hz by default; rpm held in between). None = once

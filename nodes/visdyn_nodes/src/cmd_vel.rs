@@ -15,9 +15,11 @@
 //! the drone instead of stopping it dead.
 
 use visdyn_msgs::geometry_msgs::{Twist, TwistStamped, Vector3};
+use visdyn_msgs::limits::SPEED_CAP_MPS;
 
-/// Limits of the safety layer (ROS parameters of `cmd_vel_node`). The
-/// defaults mirror the simulated drone's own speed cap (3 m/s, docs/sim.md).
+/// Limits of the safety layer (ROS parameters of `cmd_vel_node`). The speed
+/// limits default to the system's one speed cap ([`SPEED_CAP_MPS`],
+/// `msgs/topics.toml` `[limits]`), the simulated drone's own (docs/sim.md).
 #[derive(Debug, Clone, PartialEq)]
 pub struct CmdVelConfig {
     /// Largest horizontal speed commanded, m/s.
@@ -35,8 +37,8 @@ pub struct CmdVelConfig {
 impl Default for CmdVelConfig {
     fn default() -> Self {
         Self {
-            max_speed_mps: 3.0,
-            max_vertical_speed_mps: 3.0,
+            max_speed_mps: SPEED_CAP_MPS,
+            max_vertical_speed_mps: SPEED_CAP_MPS,
             max_accel_mps2: 15.0,
             target_timeout_secs: 0.1,
             rate_hz: 30.0,

@@ -114,7 +114,8 @@ pub struct Situation {
 /// The expert's constants (the Python expert's defaults).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExpertConfig {
-    /// Speed cap of the simulator's velocity controller, m/s.
+    /// Speed cap of the simulator's velocity controller, m/s (default: the
+    /// system's one cap, `visdyn_msgs::limits::SPEED_CAP_MPS`).
     pub speed_cap_mps: f64,
     /// Cruise speed, m/s.
     pub cruise_mps: f64,
@@ -143,7 +144,7 @@ pub struct ExpertConfig {
 impl Default for ExpertConfig {
     fn default() -> Self {
         Self {
-            speed_cap_mps: 3.0,
+            speed_cap_mps: visdyn_msgs::limits::SPEED_CAP_MPS,
             cruise_mps: 2.5,
             lookahead_m: 1.2,
             horizon_s: 1.2,

@@ -162,6 +162,24 @@ pub struct Frame<'a> {
     pub prev_action: [f32; 3],
 }
 
+/// `policy_node`'s `speed_cap_mps` parameter (it defaults to the cap the
+/// policy was trained with) against that cap: a policy flies with the clamp it
+/// was trained with, so another value is refused, naming both.
+pub fn check_speed_cap(param_mps: f64, trained_mps: f64) -> Result<(), String> {
+    if !(param_mps.is_finite() && param_mps > 0.0) {
+        return Err(format!(
+            "parameter speed_cap_mps: must be finite and > 0, got {param_mps}"
+        ));
+    }
+    if (param_mps - trained_mps).abs() > 1e-9 {
+        return Err(format!(
+            "parameter speed_cap_mps: {param_mps} m/s, but the policy was trained with \
+             {trained_mps} m/s (its checkpoint's config.speed_cap_mps); leave it unset"
+        ));
+    }
+    Ok(())
+}
+
 /// The rows' frame ([`privileged_rows_in`]) of a policy acting in `frame`.
 pub fn row_frame(frame: CommandFrame) -> RowFrame {
     match frame {
@@ -186,12 +204,31 @@ pub struct LearnedPolicy {
 
 impl LearnedPolicy {
     /// Loads `dir/policy.*` (+ `dir/encoder.*`, or DINOv2 from `dinov2_weights`, for
-    /// the variants with images).
+    /// the variants with images), its actions clamped to the speed cap it was
+    /// trained with (the checkpoint's `config.speed_cap_mps`).
+    pub fn load_trained(
+        dir: &Path,
+        source: ObjectSource,
+        dinov2_weights: Option<&Path>,
+    ) -> Result<Self, LoadError> {
+        Self::load_with(dir, source, dinov2_weights, None)
+    }
+
+    /// As [`Self::load_trained`] with another clamp, `speed_cap_mps` (tests).
     pub fn load(
         dir: &Path,
         source: ObjectSource,
         dinov2_weights: Option<&Path>,
         speed_cap_mps: f32,
+    ) -> Result<Self, LoadError> {
+        Self::load_with(dir, source, dinov2_weights, Some(speed_cap_mps))
+    }
+
+    fn load_with(
+        dir: &Path,
+        source: ObjectSource,
+        dinov2_weights: Option<&Path>,
+        speed_cap_mps: Option<f32>,
     ) -> Result<Self, LoadError> {
         let base = require(dir, "policy", "the policy checkpoint (phase 1)")?;
         let policy = Checkpoint::<PolicyModel>::load(&base, Device::Cpu).map_err(model_err)?;
@@ -236,8 +273,19 @@ impl LearnedPolicy {
             encoder,
             source,
             history: VecDeque::new(),
-            speed_cap_mps,
+            speed_cap_mps: speed_cap_mps.unwrap_or(cfg.speed_cap_mps as f32),
         })
+    }
+
+    /// The speed cap the policy was trained with, m/s (its checkpoint's
+    /// `config.speed_cap_mps`; 3 m/s for checkpoints older than the field).
+    pub fn trained_speed_cap_mps(&self) -> f64 {
+        self.policy.model.config().speed_cap_mps
+    }
+
+    /// The clamp its actions get, m/s.
+    pub fn speed_cap_mps(&self) -> f64 {
+        f64::from(self.speed_cap_mps)
     }
 
     /// Where it takes its object tokens from.

@@ -8,7 +8,8 @@
 //! policy on the privileged truth, or `predicted`, the vision-only policy on
 //! the dynamics module's `/visdyn/dynamics`), `dinov2_weights` (a DINOv2
 //! safetensors file when the policy was trained on DINOv2 features),
-//! `speed_cap_mps` (the learned policy's output clamp, 3.0, as in training),
+//! `speed_cap_mps` (the learned policy's output clamp: the cap it was trained
+//! with, from its checkpoint; another value is refused at start),
 //! `match_timeout_secs` (how long a frame waits for its truth or estimate,
 //! wall time, default 0.25 s), `command_frame` (the frame the drone flies
 //! `/cmd_vel` in, the bridge's parameter of the same name: `world`, the
@@ -20,7 +21,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use visdyn_msgs::{geometry_msgs, msg, sensor_msgs, topics};
 use visdyn_nodes::expert::ExpertConfig;
-use visdyn_nodes::learned::{LearnedPolicy, ObjectSource};
+use visdyn_nodes::learned::{check_speed_cap, LearnedPolicy, ObjectSource};
 use visdyn_nodes::policy::{ExpertPolicy, HoverPolicy, Policy, PolicyNode};
 use visdyn_ros::runtime::NodeRuntime;
 
@@ -54,12 +55,11 @@ fn main() -> Result<()> {
             };
             let dinov2: String = rt.args.param("dinov2_weights", String::new())?;
             let dinov2 = (!dinov2.is_empty()).then(|| PathBuf::from(dinov2));
-            let cap: f64 = rt.args.param("speed_cap_mps", 3.0)?;
-            if !(cap.is_finite() && cap > 0.0) {
-                bail!("parameter speed_cap_mps: must be finite and > 0, got {cap}");
-            }
-            let p = LearnedPolicy::load(dir.as_ref(), source, dinov2.as_deref(), cap as f32)
+            let p = LearnedPolicy::load_trained(dir.as_ref(), source, dinov2.as_deref())
                 .with_context(|| format!("policy_node: loading the policy from {dir}"))?;
+            let trained = p.trained_speed_cap_mps();
+            let cap: f64 = rt.args.param("speed_cap_mps", trained)?;
+            check_speed_cap(cap, trained).map_err(anyhow::Error::msg)?;
             Box::new(p)
         }
         other => bail!(
