@@ -26,13 +26,13 @@ use std::time::{Duration, Instant};
 
 use tch::{Kind, Tensor};
 
-/// The shared-memory layout, generated from `train/shm_layout.toml`.
+// The shared-memory layout, generated from `train/shm_layout.toml`.
 #[path = "shm_layout.rs"]
 pub mod shm_layout;
 
 use shm_layout::{block, hdr, rec, BLOCKS, CMD_CLOSE, CMD_RESET, CMD_STEP};
-use shm_layout::{STATUS_ERROR, STATUS_READY};
 pub use shm_layout::{ERROR_BYTES, HEADER_BYTES, MAGIC, RECORD_BYTES, VERSION};
+use shm_layout::{STATUS_ERROR, STATUS_READY};
 /// `world.OUTCOMES` in the simulator, by the index the worker writes.
 pub const OUTCOMES: [&str; 5] = ["success", "crash", "hit", "out_of_bounds", "timeout"];
 
@@ -517,7 +517,9 @@ impl EnvPool {
     }
 
     fn status(&self, i: usize) -> u32 {
-        self.shm.atomic(self.rec(i) + rec::STATUS).load(Ordering::Acquire)
+        self.shm
+            .atomic(self.rec(i) + rec::STATUS)
+            .load(Ordering::Acquire)
     }
 
     fn error_text(&self, i: usize) -> String {
@@ -700,7 +702,9 @@ impl EnvPool {
                 self.send(i, CMD_STEP);
                 self.wait(i, "step")?;
                 let r = self.rec(i);
-                if self.shm.read::<u8>(r + rec::TERMINATED) != 0 || self.shm.read::<u8>(r + rec::TRUNCATED) != 0 {
+                if self.shm.read::<u8>(r + rec::TERMINATED) != 0
+                    || self.shm.read::<u8>(r + rec::TRUNCATED) != 0
+                {
                     return Err(EnvError::Setup(format!(
                         "restore: env {i} ended its episode during the replay"
                     )));
@@ -785,8 +789,10 @@ impl EnvPool {
             condition: String::from_utf8_lossy(&cond[..end]).into_owned(),
             actions_clamped: self.shm.read::<i64>(r + rec::EP_ACTIONS_CLAMPED),
             time_s: self.shm.read::<f64>(r + rec::EP_TIME_S),
-            mean_time_between_gates_s: Some(self.shm.read::<f64>(r + rec::EP_MEAN_TIME_BETWEEN_GATES_S))
-                .filter(|t| t.is_finite()),
+            mean_time_between_gates_s: Some(
+                self.shm.read::<f64>(r + rec::EP_MEAN_TIME_BETWEEN_GATES_S),
+            )
+            .filter(|t| t.is_finite()),
         }
     }
 
@@ -857,7 +863,13 @@ impl EnvPool {
                 Kind::Float,
                 &[1, self.mlen as i64],
             ),
-            prev_action: self.block(l.at(block::PREV_ACTION) + i * 12, 1, 12, Kind::Float, &[1, 3]),
+            prev_action: self.block(
+                l.at(block::PREV_ACTION) + i * 12,
+                1,
+                12,
+                Kind::Float,
+                &[1, 3],
+            ),
         }
     }
 
@@ -897,7 +909,12 @@ impl EnvPool {
             } else {
                 self.cursors[i].actions.push(actions[i]);
             }
-            out.push(Some((self.shm.read::<f64>(r + rec::REWARD), term, trunc, stats)));
+            out.push(Some((
+                self.shm.read::<f64>(r + rec::REWARD),
+                term,
+                trunc,
+                stats,
+            )));
         }
         Ok(out)
     }

@@ -195,15 +195,24 @@ fn a_policy_flies_with_the_speed_cap_its_checkpoint_carries() {
     let json = std::fs::read_to_string(dir.join("policy.json")).unwrap();
     assert!(json.contains("\"speed_cap_mps\": 0.05"), "{json}");
     let mut a = LearnedPolicy::load_trained(&dir, ObjectSource::Privileged, None).unwrap();
-    assert_eq!((a.trained_speed_cap_mps(), a.speed_cap_mps()), (0.05, 0.05f32 as f64));
+    assert_eq!(
+        (a.trained_speed_cap_mps(), a.speed_cap_mps()),
+        (0.05, 0.05f32 as f64)
+    );
     let (arr, gate) = truth(1);
-    let v = act_on_rows(&mut a, &visdyn_msgs::privileged::privileged_rows(&arr, &gate, 3));
+    let v = act_on_rows(
+        &mut a,
+        &visdyn_msgs::privileged::privileged_rows(&arr, &gate, 3),
+    );
     assert!(v.iter().all(|x| x.abs() <= 0.05), "{v:?}");
     assert!(v.iter().any(|x| x.abs() == 0.05), "{v:?}: the clamp bites");
     // policy_node's parameter may repeat the trained cap, not change it
     check_speed_cap(a.trained_speed_cap_mps(), a.trained_speed_cap_mps()).unwrap();
     let err = check_speed_cap(3.0, a.trained_speed_cap_mps()).unwrap_err();
-    assert!(err.contains("3 m/s") && err.contains("trained with 0.05 m/s"), "{err}");
+    assert!(
+        err.contains("3 m/s") && err.contains("trained with 0.05 m/s"),
+        "{err}"
+    );
     assert!(check_speed_cap(f64::NAN, 3.0).is_err());
 }
 
@@ -211,9 +220,15 @@ fn a_policy_flies_with_the_speed_cap_its_checkpoint_carries() {
 fn checkpoints_older_than_the_speed_cap_field_load_with_the_cap_they_were_trained_with() {
     let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/shipped/privileged");
     let json = std::fs::read_to_string(shipped.join("policy.json")).unwrap();
-    assert!(!json.contains("speed_cap_mps"), "the shipped agent predates the field");
+    assert!(
+        !json.contains("speed_cap_mps"),
+        "the shipped agent predates the field"
+    );
     let a = LearnedPolicy::load_trained(&shipped, ObjectSource::Privileged, None).unwrap();
-    assert_eq!(a.trained_speed_cap_mps(), visdyn_models::SPEED_CAP_BEFORE_FIELD_MPS);
+    assert_eq!(
+        a.trained_speed_cap_mps(),
+        visdyn_models::SPEED_CAP_BEFORE_FIELD_MPS
+    );
     assert_eq!(a.speed_cap_mps(), 3.0);
 }
 
