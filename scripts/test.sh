@@ -18,6 +18,7 @@ source scripts/env.sh
 
 step "generated code matches the .msg files"
 python msgs/codegen/gen_msgs.py --check
+python train/codegen/gen_shm_layout.py --check
 
 step "the README's results block matches results/eval*"
 python scripts/readme_results.py --check

@@ -16,7 +16,11 @@
 //!
 //! Differences from the Python expert, because the ROS topics carry only the
 //! target gate: frame clearance is checked against the target gate alone,
-//! with the default bar size (0.1 m) and its post.
+//! with the default bar size (0.1 m) and its post; the answer is in the world
+//! frame. `tests/expert_fixture.rs` checks this port against the Python expert
+//! on a shared fixture of situations (`tests/fixtures/expert_situations.json`):
+//! the same actions within 1e-9 m/s, and where the other gates change the
+//! Python answer (dodges next to a second gate), exactly there.
 
 use std::f64::consts::PI;
 
@@ -110,7 +114,8 @@ pub struct Situation {
 /// The expert's constants (the Python expert's defaults).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ExpertConfig {
-    /// Speed cap of the simulator's velocity controller, m/s.
+    /// Speed cap of the simulator's velocity controller, m/s (default: the
+    /// system's one cap, `visdyn_msgs::limits::SPEED_CAP_MPS`).
     pub speed_cap_mps: f64,
     /// Cruise speed, m/s.
     pub cruise_mps: f64,
@@ -139,7 +144,7 @@ pub struct ExpertConfig {
 impl Default for ExpertConfig {
     fn default() -> Self {
         Self {
-            speed_cap_mps: 3.0,
+            speed_cap_mps: visdyn_msgs::limits::SPEED_CAP_MPS,
             cruise_mps: 2.5,
             lookahead_m: 1.2,
             horizon_s: 1.2,
