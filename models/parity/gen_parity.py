@@ -307,9 +307,6 @@ class Dynamics(nn.Module):
         self.action_proj = nn.Linear(c["action_dim"], d)
         self.frame_embed = nn.Embedding(c["history_frames"], d)
         self.type_embed = nn.Embedding(NUM_TOKEN_TYPES, d)
-        # the module's own position embedding of the image tokens (image_tokens > 0)
-        n_img = c.get("image_tokens", 0)
-        self.patch_embed = nn.Embedding(n_img, d) if n_img > 0 else None
         self.encoder = nn.ModuleList([Block(d, h, r) for _ in range(c["num_encoder_layers"])])
         self.encoder_norm = nn.LayerNorm(d, eps=LN_EPS)
         self.query_embed = nn.Embedding(c["p_max"] + 1, d)
@@ -327,8 +324,6 @@ class Dynamics(nn.Module):
         te = self.type_embed.weight
         fe = self.frame_embed.weight[:, None, :]  # (f, 1, d)
         img = self.image_proj(image_tokens) + fe + te[TYPE_IMAGE]  # (b, f, n, d)
-        if self.patch_embed is not None:
-            img = img + self.patch_embed.weight  # (n, d)
         act = self.action_proj(actions)[:, :, None, :] + fe + te[TYPE_ACTION]  # (b, f, 1, d)
         memory = torch.cat([img, act], 2).reshape(b, f * (n + 1), -1)
         mem_mask = None
@@ -358,7 +353,7 @@ def permutation_matrices(p: int) -> torch.Tensor:
 
 
 def dynamics_loss(c, tokens, logits, target_tokens, target_mask):
-    """Mean over the batch of: gate_weight * gate-token MSE + (1/P) * sum over projectile queries of
+    """Mean over the batch of: gate-token MSE + (1/P) * sum over projectile queries of
     (present * token MSE + presence_weight * BCE), with queries assigned to target slots
     in canonical order (nearest first) or by the best permutation ("matched")."""
     p = c["p_max"]
@@ -375,7 +370,7 @@ def dynamics_loss(c, tokens, logits, target_tokens, target_mask):
     else:
         perms = permutation_matrices(p)  # (k, p, p)
         per_sample = (cost[:, None] * perms[None]).sum((2, 3)).min(1).values
-    return (c.get("gate_weight", 1.0) * gate + per_sample / p).mean()
+    return (gate + per_sample / p).mean()
 
 
 # -- DINOv2 (Hugging Face) ---------------------------------------------------------------
@@ -686,8 +681,6 @@ def generate(out: Path):
         }
 
     model("dynamics", "dynamics", c, 20, dyn_cases)
-    # with its own patch position embedding (6 image tokens per frame)
-    model("dynamics", "dynamics_patch_positions", dict(c, image_tokens=6), 21, dyn_cases)
 
     c = TINY_DINOV2
     m = model(

@@ -146,6 +146,16 @@ impl<M: Model> Checkpoint<M> {
         Ok(Self { vs, model })
     }
 
+    /// A copy of the weights in a var store of its own, on `device` (a
+    /// snapshot that flies while the original trains on). The fresh model's
+    /// initialization draws from libtorch's generator before the copy
+    /// overwrites it.
+    pub fn snapshot(&self, device: Device) -> Result<Self> {
+        let mut copy = Self::new(self.model.model_config(), device)?;
+        copy.vs.copy(&self.vs)?;
+        Ok(copy)
+    }
+
     /// Writes `NAME.safetensors` and `NAME.json`.
     pub fn save(&self, path: &Path) -> Result<()> {
         let (weights, json) = paths(path);

@@ -427,8 +427,14 @@ pub const MATCHED_MAX_P: i64 = 6;
 
 /// The dynamics module (phase 2): DETR-style encoder-decoder over the last N
 /// (image tokens, previous action) pairs predicting the privileged tokens.
+///
+/// Checkpoints written before `gate_weight` and `image_tokens` were retired
+/// (the shipped `models/shipped/vision/dynamics.json` among them) carry those
+/// keys; they read only at their neutral values (`gate_weight` 1,
+/// `image_tokens` 0), which is how every shipped module was trained: any
+/// other value is an error naming the key ([`DynamicsConfigOnDisk`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "DynamicsConfigOnDisk")]
 pub struct DynamicsConfig {
     /// N: (image, action) pairs in the input.
     pub history_frames: i64,
@@ -447,20 +453,64 @@ pub struct DynamicsConfig {
     pub ordering: Ordering,
     /// Weight of the presence (binary cross-entropy) term of the loss.
     pub presence_weight: f64,
-    /// Weight of the target gate's token error in the loss (the projectile
-    /// queries' mean weighs 1); 1 for modules saved before it existed.
-    #[serde(default = "unit_weight")]
-    pub gate_weight: f64,
-    /// Image tokens per frame when the module learns a position embedding of its
-    /// own for them (`patch_embed`, added to every frame's tokens as `frame_embed`
-    /// is); 0 = none, the module then sees only what position the encoder's tokens
-    /// carry (modules saved before it existed).
-    #[serde(default)]
-    pub image_tokens: i64,
 }
 
-fn unit_weight() -> f64 {
-    1.0
+/// [`DynamicsConfig`] as checkpoints hold it: the current keys plus the two
+/// retired ones, accepted only at their neutral values.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DynamicsConfigOnDisk {
+    history_frames: i64,
+    image_dim: i64,
+    d_model: i64,
+    num_encoder_layers: i64,
+    num_decoder_layers: i64,
+    num_heads: i64,
+    mlp_ratio: i64,
+    action_dim: i64,
+    p_max: i64,
+    token_dim: i64,
+    ordering: Ordering,
+    presence_weight: f64,
+    /// Retired: the gate token's loss weight (1 = the plain loss).
+    #[serde(default)]
+    gate_weight: Option<f64>,
+    /// Retired: the module's own patch position embedding (0 = none).
+    #[serde(default)]
+    image_tokens: Option<i64>,
+}
+
+impl TryFrom<DynamicsConfigOnDisk> for DynamicsConfig {
+    type Error = String;
+
+    fn try_from(d: DynamicsConfigOnDisk) -> std::result::Result<Self, String> {
+        if let Some(w) = d.gate_weight.filter(|w| *w != 1.0) {
+            return Err(format!(
+                "dynamics.gate_weight = {w}: retired (no shipped module uses it); only its \
+                 neutral value 1 is accepted"
+            ));
+        }
+        if let Some(n) = d.image_tokens.filter(|n| *n != 0) {
+            return Err(format!(
+                "dynamics.image_tokens = {n}: the module's own patch position embedding is \
+                 retired (no shipped module uses it); only its neutral value 0 is accepted"
+            ));
+        }
+        Ok(Self {
+            history_frames: d.history_frames,
+            image_dim: d.image_dim,
+            d_model: d.d_model,
+            num_encoder_layers: d.num_encoder_layers,
+            num_decoder_layers: d.num_decoder_layers,
+            num_heads: d.num_heads,
+            mlp_ratio: d.mlp_ratio,
+            action_dim: d.action_dim,
+            p_max: d.p_max,
+            token_dim: d.token_dim,
+            ordering: d.ordering,
+            presence_weight: d.presence_weight,
+        })
+    }
 }
 
 impl Default for DynamicsConfig {
@@ -478,8 +528,6 @@ impl Default for DynamicsConfig {
             token_dim: 64,
             ordering: Ordering::Matched,
             presence_weight: 1.0,
-            gate_weight: 1.0,
-            image_tokens: 0,
         }
     }
 }
@@ -510,21 +558,6 @@ impl DynamicsConfig {
             return Err(ConfigError::new(
                 format!("{f}.presence_weight"),
                 format!("must be finite and >= 0, got {}", self.presence_weight),
-            ));
-        }
-        if !(self.gate_weight.is_finite() && self.gate_weight >= 0.0) {
-            return Err(ConfigError::new(
-                format!("{f}.gate_weight"),
-                format!("must be finite and >= 0, got {}", self.gate_weight),
-            ));
-        }
-        if self.image_tokens < 0 {
-            return Err(ConfigError::new(
-                format!("{f}.image_tokens"),
-                format!(
-                    "must be >= 0 (0 = no patch position embedding), got {}",
-                    self.image_tokens
-                ),
             ));
         }
         Ok(())

@@ -5,11 +5,8 @@
 //! DETR-style encoder-decoder:
 //! - memory: per frame f (oldest first), its n image tokens `image_proj(x) +
 //!   frame_embed[f] + type_embed[IMAGE]` and one action token `action_proj(a_f) +
-//!   frame_embed[f] + type_embed[ACTION]`: `N * (n + 1)` tokens (with
-//!   `image_tokens = n > 0`, each image token also gets `patch_embed[t]`, the module's
-//!   own position embedding of patch t: the frozen policy encoder's position signal
-//!   is weak when the policy had the privileged tokens to steer by); frames marked invalid
-//!   by `history_mask` (an episode younger than N steps) are masked out of attention;
+//!   frame_embed[f] + type_embed[ACTION]`: `N * (n + 1)` tokens; frames marked invalid by
+//!   `history_mask` (an episode younger than N steps) are masked out of attention;
 //! - `num_encoder_layers` pre-LN self-attention blocks over the memory, `encoder_norm`;
 //! - P_max + 1 learned queries (`query_embed`: P_max projectile queries, then the gate
 //!   query) through `num_decoder_layers` decoder blocks (query self-attention,
@@ -18,7 +15,7 @@
 //!   `presence_head` on the projectile queries -> presence logits `(batch, p_max)`; the
 //!   predicted mask is `logit > 0` for projectiles and 1 for the gate.
 //!
-//! Loss ([`dynamics_loss`]): `gate_weight` * gate-token MSE + the mean over projectile queries of
+//! Loss ([`dynamics_loss`]): gate-token MSE + the mean over projectile queries of
 //! `present * token MSE + presence_weight * BCE(logit, present)`, with queries
 //! assigned to target slots either in the simulator's canonical order (nearest first)
 //! or by the best permutation (`matched`, the default). Why `matched`: the policy is
@@ -58,8 +55,6 @@ pub struct Dynamics {
     action_proj: nn::Linear,
     frame_embed: nn::Embedding,
     type_embed: nn::Embedding,
-    /// `(image_tokens, d_model)`, when `image_tokens > 0`.
-    patch_embed: Option<nn::Embedding>,
     encoder: Vec<Block>,
     encoder_norm: nn::LayerNorm,
     query_embed: nn::Embedding,
@@ -73,7 +68,7 @@ pub struct Dynamics {
 
 impl Dynamics {
     /// Variables under `p`: `image_proj.*`, `action_proj.*`, `frame_embed.weight`,
-    /// `type_embed.weight`, `patch_embed.weight` (when `image_tokens > 0`), `encoder.{i}.*` (as the policy's blocks), `encoder_norm.*`,
+    /// `type_embed.weight`, `encoder.{i}.*` (as the policy's blocks), `encoder_norm.*`,
     /// `query_embed.weight`, `decoder.{i}.{norm1,self_attn.qkv,self_attn.proj,norm2,
     /// cross_attn.q,cross_attn.kv,cross_attn.proj,norm3,mlp.fc1,mlp.fc2}.*`,
     /// `decoder_norm.*`, `token_head.*`, `presence_head.*`.
@@ -90,8 +85,6 @@ impl Dynamics {
             action_proj: nn::linear(p / "action_proj", c.action_dim, d, Default::default()),
             frame_embed: nn::embedding(p / "frame_embed", c.history_frames, d, Default::default()),
             type_embed: nn::embedding(p / "type_embed", NUM_TOKEN_TYPES, d, Default::default()),
-            patch_embed: (c.image_tokens > 0)
-                .then(|| nn::embedding(p / "patch_embed", c.image_tokens, d, Default::default())),
             encoder: (0..c.num_encoder_layers)
                 .map(|i| block(p / "encoder" / i))
                 .collect(),
@@ -129,14 +122,7 @@ impl Dynamics {
             &[
                 ("batch", Dim::Any),
                 ("history_frames", Dim::Is(n)),
-                (
-                    "tokens",
-                    if c.image_tokens > 0 {
-                        Dim::Is(c.image_tokens)
-                    } else {
-                        Dim::Any
-                    },
-                ),
+                ("tokens", Dim::Any),
                 ("image_dim", Dim::Is(c.image_dim)),
             ],
         )?;
@@ -186,10 +172,7 @@ impl Dynamics {
         let d = self.config.d_model;
         let te = &self.type_embed.ws;
         let fe = self.frame_embed.ws.unsqueeze(1); // (frames, 1, d)
-        let mut img = image_tokens.apply(&self.image_proj) + &fe + te.get(TYPE_IMAGE); // (b, f, n, d)
-        if let Some(pe) = &self.patch_embed {
-            img += &pe.ws; // (n, d)
-        }
+        let img = image_tokens.apply(&self.image_proj) + &fe + te.get(TYPE_IMAGE); // (b, f, n, d)
         let act = actions.apply(&self.action_proj).unsqueeze(2) + &fe + te.get(TYPE_ACTION); // (b, f, 1, d)
         let mut memory = Tensor::cat(&[img, act], 2).reshape([b, f * (n + 1), d]);
         let mask = history_mask.map(|m| {
@@ -332,5 +315,5 @@ pub fn dynamics_loss(
                 .0
         }
     };
-    (gate * config.gate_weight + per_sample / p as f64).mean(Kind::Float)
+    (gate + per_sample / p as f64).mean(Kind::Float)
 }

@@ -161,110 +161,35 @@ fn the_loss_backpropagates_into_the_dynamics_module() {
 }
 
 #[test]
-fn gate_weight_scales_only_the_gate_term_and_old_configs_read_as_one() {
-    tch::manual_seed(6);
+fn retired_keys_of_old_checkpoints_read_only_at_their_neutral_values() {
+    // modules saved before gate_weight and image_tokens were retired carry them
+    // (models/shipped/vision/dynamics.json does): 1 and 0 read as today's config
     let config = DynamicsConfig::default();
-    assert_eq!(config.gate_weight, 1.0);
-    let (out, targets, mask) = random_prediction(&config);
-    let loss = |w: f64, t: &Tensor| {
-        let c = DynamicsConfig {
-            gate_weight: w,
-            ..config.clone()
-        };
-        dynamics_loss(&c, None, &out, t, &mask).double_value(&[])
-    };
-    // the gate term by itself: the batch mean of the gate token's MSE
-    let gate = (out.tokens.select(1, 3) - targets.select(1, 3))
-        .square()
-        .mean(Kind::Float)
-        .double_value(&[]);
-    let (l1, l4, l0) = (
-        loss(1.0, &targets),
-        loss(4.0, &targets),
-        loss(0.0, &targets),
-    );
-    assert!(
-        (l4 - l1 - 3.0 * gate).abs() < 1e-5,
-        "{l4} vs {l1} + 3 * {gate}"
-    );
-    assert!((l1 - l0 - gate).abs() < 1e-5);
-    // with the gate predicted exactly, the weight changes nothing
-    let exact_gate = targets.copy();
-    exact_gate.select(1, 3).copy_(&out.tokens.select(1, 3));
-    assert!((loss(4.0, &exact_gate) - loss(1.0, &exact_gate)).abs() < 1e-6);
-
-    // a module saved before gate_weight existed reads as 1; negative is refused
     let mut json = serde_json::to_value(&config).unwrap();
-    json.as_object_mut().unwrap().remove("gate_weight");
-    let old: DynamicsConfig = serde_json::from_value(json).unwrap();
+    json["gate_weight"] = serde_json::json!(1.0);
+    json["image_tokens"] = serde_json::json!(0);
+    let old: DynamicsConfig = serde_json::from_value(json.clone()).unwrap();
     assert_eq!(old, config);
-    let bad = DynamicsConfig {
-        gate_weight: -1.0,
-        ..config
-    };
-    assert!(bad
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .contains("gate_weight"));
-}
-
-#[test]
-fn patch_embed_makes_the_module_see_where_a_patch_is() {
-    tch::manual_seed(7);
-    let tokens = Tensor::randn([2, 4, 16, 64], F32);
-    let actions = Tensor::randn([2, 4, 3], F32);
-    // the same permutation of the 16 patches in every frame
-    let order: Vec<i64> = (0..16).map(|i| (i * 5 + 3) % 16).collect();
-    let shuffled = tokens.index_select(2, &Tensor::from_slice(&order));
-    let gate = |d: &Checkpoint<Dynamics>, t: &Tensor| {
-        d.model
-            .forward(t, &actions, None)
-            .unwrap()
-            .tokens
-            .select(1, 3)
-    };
-
-    // without it the module is blind to patch order: a set of patches per frame
-    let blind = Checkpoint::<Dynamics>::new(&DynamicsConfig::default(), Device::Cpu).unwrap();
-    assert!(!blind.vs.variables().contains_key("patch_embed.weight"));
-    assert!(max_diff(&gate(&blind, &tokens), &gate(&blind, &shuffled)) < 1e-5);
-
-    // with it, moving the patches moves the estimate
-    let config = DynamicsConfig {
-        image_tokens: 16,
-        ..DynamicsConfig::default()
-    };
-    let seeing = Checkpoint::<Dynamics>::new(&config, Device::Cpu).unwrap();
-    assert_eq!(
-        seeing.vs.variables()["patch_embed.weight"].size(),
-        vec![16, 64]
-    );
-    assert!(max_diff(&gate(&seeing, &tokens), &gate(&seeing, &shuffled)) > 1e-3);
-
-    // a window with another token count is refused, naming the input
-    let err = seeing
-        .model
-        .forward(&Tensor::randn([2, 4, 9, 64], F32), &actions, None)
+    // and written back without them
+    let written = serde_json::to_value(&old).unwrap();
+    assert!(written.get("gate_weight").is_none() && written.get("image_tokens").is_none());
+    // any other value is refused, naming the key
+    for (key, value) in [
+        ("gate_weight", serde_json::json!(4.0)),
+        ("image_tokens", serde_json::json!(16)),
+    ] {
+        let mut j = json.clone();
+        j[key] = value;
+        let err = serde_json::from_value::<DynamicsConfig>(j)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(key) && err.contains("retired"), "{err}");
+    }
+    // unknown keys stay errors
+    let mut j = json;
+    j["colour"] = serde_json::json!(1);
+    let err = serde_json::from_value::<DynamicsConfig>(j)
         .unwrap_err()
         .to_string();
-    assert!(
-        err.contains("image_tokens") && err.contains("tokens=16"),
-        "{err}"
-    );
-
-    // modules saved before the field existed read as 0; negative is refused
-    let mut json = serde_json::to_value(&config).unwrap();
-    json.as_object_mut().unwrap().remove("image_tokens");
-    let old: DynamicsConfig = serde_json::from_value(json).unwrap();
-    assert_eq!(old, DynamicsConfig::default());
-    let bad = DynamicsConfig {
-        image_tokens: -1,
-        ..config
-    };
-    assert!(bad
-        .validate()
-        .unwrap_err()
-        .to_string()
-        .contains("image_tokens"));
+    assert!(err.contains("colour"), "{err}");
 }

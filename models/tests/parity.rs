@@ -78,18 +78,6 @@ fn the_dynamics_module_and_both_losses_match_pytorch() {
 }
 
 #[test]
-fn the_dynamics_module_with_its_own_patch_positions_matches_pytorch() {
-    let ck =
-        Checkpoint::<Dynamics>::load(&fixture("dynamics_patch_positions"), Device::Cpu).unwrap();
-    assert_eq!(ck.model.config().image_tokens, 6);
-    let cases = read_cases(&fixture("dynamics_patch_positions_io.safetensors"));
-    assert_eq!(cases.len(), 2);
-    for (name, case) in &cases {
-        assert_outputs(name, case, &run_dynamics(&ck.model, case));
-    }
-}
-
-#[test]
 fn dinov2_matches_hugging_face_transformers() {
     let ck = Checkpoint::<Dinov2>::load(&fixture("dinov2"), Device::Cpu).unwrap();
     let cases = read_cases(&fixture("dinov2_io.safetensors"));

@@ -1,28 +1,47 @@
-//! The one typed training config (TOML): `train/configs/*.toml`.
+//! The typed training configs (TOML, `train/configs/*.toml`), both phases:
+//! [`TrainConfig`] (phase 1, `phase1_*.toml`, `smoke.toml`, `bench_ppo.toml`) and
+//! [`Phase2Config`] (`phase2_*.toml`); they share [`EnvConfig`], [`DebugConfig`]
+//! and the `sim` table.
 //!
-//! Every table rejects unknown keys (`deny_unknown_fields`) and [`TrainConfig::validate`]
+//! Every table rejects unknown keys (`deny_unknown_fields`) and `validate`
 //! checks the values; both errors name the key (`ppo.clip_coef: must be > 0, got -1`).
 //! The `sim` table is the simulator's `SimConfig` as plain data; the workers' own
 //! `SimConfig.from_dict` validates it before any work starts
 //! ([`crate::env_pool::check_sim_config`]). The full config is written into the
 //! run folder (`config.toml`) and beside every checkpoint.
+//!
+//! Options whose experiment is over ([`RETIRED_PHASE1`], [`RETIRED_PHASE2`])
+//! are gone; configs written while they existed (run folders,
+//! `models/shipped/**`) still parse where they hold the option's neutral value,
+//! and any other value is an error naming the key.
 
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use visdyn_models::{CommandFrame, Dinov2Config, PatchEncoderConfig, PolicyConfig, PolicyVariant};
+use visdyn_models::{
+    CommandFrame, Dinov2Config, DynamicsConfig, Ordering, PatchEncoderConfig, PolicyConfig,
+    PolicyVariant,
+};
 
+/// Phase 1: PPO (with an optional DAgger warm start) of the policy and its encoders.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
+    /// Name, seed, budget, threads, checkpoints.
     pub run: RunConfig,
+    /// The simulator workers.
     pub env: EnvConfig,
+    /// PPO's hyperparameters.
     pub ppo: PpoConfig,
+    /// The policy variant, its sizes and its image encoder.
     pub model: ModelConfig,
+    /// Periodic deterministic evaluation flights ([`crate::rollout`]).
     #[serde(default)]
     pub eval: EvalConfig,
+    /// The DAgger warm start before PPO.
     #[serde(default)]
     pub imitation: ImitationConfig,
+    /// Test hooks.
     #[serde(default)]
     pub debug: DebugConfig,
     /// The simulator's SimConfig (bridge_py/visdyn_bridge/sim/config.py) as a table.
@@ -155,7 +174,8 @@ pub struct ModelConfig {
     pub freeze: Vec<String>,
 }
 
-/// Periodic evaluation on fixed seeds, deterministic (mean action).
+/// Periodic evaluation on fixed seeds: the policy flown as the nodes fly it
+/// ([`crate::rollout`]: the mean action, `cmd_vel` safety), `eval.csv`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EvalConfig {
@@ -185,8 +205,10 @@ impl Default for EvalConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ImitationConfig {
+    /// DAgger iterations before PPO (0: none).
     #[serde(default)]
     pub iterations: u64,
+    /// The expert's share of the flown actions at the first iteration.
     #[serde(default = "half")]
     pub beta_start: f64,
     /// Adam learning rate of the imitation iterations.
@@ -211,11 +233,6 @@ pub struct ImitationConfig {
     /// only, `log_std` stays at its initial value.
     #[serde(default)]
     pub loss: ImitationLoss,
-    /// Weight of the expert's dodge steps in the imitation loss (the rest weigh 1):
-    /// dodges are a few percent of the steps, and the ones a hit follows from.
-    /// 1 (default): the plain mean.
-    #[serde(default = "one_f")]
-    pub dodge_weight: f64,
     /// Gaussian noise on the privileged MLP's object tokens during the imitation
     /// iterations (the student's rollout actions and the imitation loss), of this
     /// many times each token's own RMS (`agent::noisy_object_tokens`): a policy
@@ -234,11 +251,14 @@ pub struct ImitationConfig {
     pub token_noise_corr: f64,
 }
 
+/// The imitation loss's policy term (see [`ImitationConfig::loss`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ImitationLoss {
+    /// The Gaussian's negative log-likelihood of the expert's action.
     #[default]
     Nll,
+    /// The squared error of the mean.
     Mse,
 }
 
@@ -252,7 +272,6 @@ impl Default for ImitationConfig {
             epochs: None,
             aggregate: true,
             loss: ImitationLoss::Nll,
-            dodge_weight: one_f(),
             token_noise: 0.0,
             token_noise_corr: 0.0,
         }
@@ -269,7 +288,7 @@ fn imitation_lr() -> f64 {
     1e-3
 }
 
-/// Debug knobs (documented in docs/training.md).
+/// Debug knobs (documented in docs/training.md), both phases.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DebugConfig {
@@ -309,15 +328,116 @@ fn err(key: &str, message: impl Into<String>) -> ConfigError {
     }
 }
 
-/// A TOML config file: parsed (unknown keys are errors naming the key), then
-/// validated; every error is prefixed with where the text came from.
+/// An option whose experiment is over: its key and the neutral value (the one
+/// every shipped config holds, which does what the code without it does).
+#[derive(Debug, Clone, Copy)]
+pub struct Retired {
+    pub key: &'static str,
+    pub neutral: Neutral,
+}
+
+/// A retired option's neutral value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Neutral {
+    Float(f64),
+    Int(i64),
+    Bool(bool),
+}
+
+impl Neutral {
+    fn matches(self, v: &toml::Value) -> bool {
+        match (self, v) {
+            (Self::Float(x), toml::Value::Float(y)) => x == *y,
+            (Self::Float(x), toml::Value::Integer(y)) => x == *y as f64,
+            (Self::Int(x), toml::Value::Integer(y)) => x == *y,
+            (Self::Bool(x), toml::Value::Boolean(y)) => x == *y,
+            _ => false,
+        }
+    }
+
+    fn show(self) -> String {
+        match self {
+            Self::Float(x) => format!("{x:?}"),
+            Self::Int(x) => x.to_string(),
+            Self::Bool(x) => x.to_string(),
+        }
+    }
+}
+
+/// Phase 1's retired options: the imitation loss's weight of the expert's
+/// dodge steps.
+pub const RETIRED_PHASE1: &[Retired] = &[Retired {
+    key: "imitation.dodge_weight",
+    neutral: Neutral::Float(1.0),
+}];
+
+/// Phase 2's retired options: the photometric jitter of the training images,
+/// DAgger's aggregation of the on-policy windows across rounds, the gate
+/// token's loss weight and the module's own patch position embedding.
+pub const RETIRED_PHASE2: &[Retired] = &[
+    Retired {
+        key: "data.photometric",
+        neutral: Neutral::Float(0.0),
+    },
+    Retired {
+        key: "data.onpolicy_keep",
+        neutral: Neutral::Int(0),
+    },
+    Retired {
+        key: "dynamics.gate_weight",
+        neutral: Neutral::Float(1.0),
+    },
+    Retired {
+        key: "dynamics.patch_positions",
+        neutral: Neutral::Bool(false),
+    },
+];
+
+/// Removes the `retired` keys that hold their neutral value from `table`;
+/// returns whether it removed any. Another value is an error naming the key.
+fn strip_retired(table: &mut toml::Table, retired: &[Retired]) -> Result<bool, ConfigError> {
+    let mut removed = false;
+    for r in retired {
+        let (section, key) = r.key.split_once('.').expect("section.key");
+        let Some(t) = table.get_mut(section).and_then(|v| v.as_table_mut()) else {
+            continue;
+        };
+        let Some(v) = t.get(key) else { continue };
+        if !r.neutral.matches(v) {
+            return Err(err(
+                r.key,
+                format!(
+                    "{v} is not accepted: the option is retired (its experiment is over and no \
+                     shipped config uses it); only its neutral value {} still parses, for \
+                     configs written before",
+                    r.neutral.show()
+                ),
+            ));
+        }
+        t.remove(key);
+        removed = true;
+    }
+    Ok(removed)
+}
+
+/// A TOML config file: parsed (unknown keys are errors naming the key; the
+/// `retired` keys only at their neutral value), then validated; every error is
+/// prefixed with where the text came from.
 pub fn parse_toml<T: serde::de::DeserializeOwned>(
     text: &str,
     origin: &str,
+    retired: &[Retired],
     validate: impl Fn(&T) -> Result<(), ConfigError>,
 ) -> anyhow::Result<T> {
-    let cfg: T =
-        toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {}", e.to_string().trim()))?;
+    let syntax = |e: &dyn std::fmt::Display| anyhow::anyhow!("{origin}: {}", e.to_string().trim());
+    let mut table: toml::Table = toml::from_str(text).map_err(|e| syntax(&e))?;
+    let cfg: T = if strip_retired(&mut table, retired).map_err(|e| syntax(&e))? {
+        // an old file: parse what is left (the errors' lines are of that text)
+        let rest = toml::to_string(&table).expect("a TOML table serializes");
+        toml::from_str(&rest).map_err(|e| syntax(&e))?
+    } else {
+        toml::from_str(text).map_err(|e| syntax(&e))?
+    };
     validate(&cfg).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
     Ok(cfg)
 }
@@ -325,21 +445,22 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(
 /// [`parse_toml`] on a file.
 pub fn load_toml<T: serde::de::DeserializeOwned>(
     path: &Path,
+    retired: &[Retired],
     validate: impl Fn(&T) -> Result<(), ConfigError>,
 ) -> anyhow::Result<T> {
     let text =
         std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    parse_toml(&text, &path.display().to_string(), validate)
+    parse_toml(&text, &path.display().to_string(), retired, validate)
 }
 
 impl TrainConfig {
     /// Parses TOML text (unknown keys are errors naming the key) and validates.
     pub fn from_toml(text: &str, origin: &str) -> anyhow::Result<Self> {
-        parse_toml(text, origin, Self::validate)
+        parse_toml(text, origin, RETIRED_PHASE1, Self::validate)
     }
 
     pub fn load(path: &Path) -> anyhow::Result<Self> {
-        load_toml(path, Self::validate)
+        load_toml(path, RETIRED_PHASE1, Self::validate)
     }
 
     pub fn to_toml(&self) -> String {
@@ -610,12 +731,6 @@ impl TrainConfig {
         if im.iterations > 0 {
             pos("imitation.learning_rate", im.learning_rate)?;
         }
-        if !(im.dodge_weight.is_finite() && im.dodge_weight > 0.0) {
-            return Err(err(
-                "imitation.dodge_weight",
-                format!("must be a finite number > 0, got {}", im.dodge_weight),
-            ));
-        }
         if im.epochs == Some(0) {
             return Err(err("imitation.epochs", "must be >= 1"));
         }
@@ -656,6 +771,366 @@ impl TrainConfig {
         if self.eval.every > 0 && self.eval.episodes < 1 {
             return Err(err("eval.episodes", "must be >= 1 when eval.every > 0"));
         }
+        Ok(())
+    }
+}
+
+// ---- phase 2 ------------------------------------------------------------------------
+
+/// Phase 2: the dynamics module for a frozen phase-1 policy (`train/configs/phase2_*.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Phase2Config {
+    /// Name, seed, rounds, threads, checkpoints.
+    pub run: Phase2Run,
+    /// The frozen phase-1 policy.
+    pub policy: PolicySource,
+    /// The training windows: bags and on-policy flights.
+    pub data: DataConfig,
+    /// The simulator workers of the on-policy episodes.
+    pub env: EnvConfig,
+    /// The module's sizes, loss and image encoder.
+    #[serde(default)]
+    pub dynamics: DynamicsSection,
+    /// Adam and the updates per round.
+    pub optim: OptimConfig,
+    /// Held-out nMSE and flights on the predictions.
+    #[serde(default)]
+    pub eval: Phase2Eval,
+    /// Test hooks.
+    #[serde(default)]
+    pub debug: DebugConfig,
+    /// The simulator's SimConfig of the on-policy episodes (empty: the phase-1
+    /// run's own `sim` table).
+    #[serde(default)]
+    pub sim: toml::Table,
+}
+
+/// Phase 2's run: name, seed, rounds, threads, checkpoint cadence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Phase2Run {
+    /// Experiment name; the run folder is `runs/<name>` unless `--name` says otherwise.
+    pub name: String,
+    /// Seed of everything (torch per round: (seed, round); on-policy episodes per round).
+    pub seed: u64,
+    /// Rounds of (on-policy collection, updates).
+    pub rounds: u64,
+    /// libtorch intra-op threads.
+    #[serde(default = "one_i32")]
+    pub torch_threads: i32,
+    /// A checkpoint every this many rounds (and at the end).
+    #[serde(default = "one_u64")]
+    pub checkpoint_every: u64,
+}
+
+/// Where the frozen policy comes from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySource {
+    /// A phase-1 checkpoint folder, or a phase-1 run folder (its latest checkpoint).
+    pub checkpoint: PathBuf,
+}
+
+/// Phase 2's training windows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Bag folders (or .mcap files) recorded from phase-1 rollouts.
+    #[serde(default)]
+    pub bags: Vec<PathBuf>,
+    /// Episodes with `seed % heldout_every == 0` are held out (0: none).
+    #[serde(default = "five")]
+    pub heldout_every: u64,
+    /// The most offline training windows kept (a seeded reservoir sample).
+    #[serde(default = "max_offline")]
+    pub max_offline_windows: usize,
+    /// The most held-out windows kept for evaluation.
+    #[serde(default = "max_heldout")]
+    pub max_heldout_windows: usize,
+    /// On-policy env steps per round (all envs together), flown on the module's
+    /// own predictions through [`crate::rollout`]; each round trains on the
+    /// offline windows plus that round's on-policy windows.
+    pub onpolicy_steps: usize,
+}
+
+/// The dynamics module: sizes (`image_dim`, `token_dim`, `p_max` come from the policy)
+/// and which image encoder it reads.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DynamicsSection {
+    /// N: the (image, action) pairs of a window.
+    #[serde(default = "four")]
+    pub history_frames: i64,
+    /// Transformer width.
+    #[serde(default = "sixty_four")]
+    pub d_model: i64,
+    /// Self-attention blocks over the (image, action) memory.
+    #[serde(default = "two")]
+    pub num_encoder_layers: i64,
+    /// Decoder blocks of the P_max + 1 queries.
+    #[serde(default = "two")]
+    pub num_decoder_layers: i64,
+    /// Attention heads (divide d_model).
+    #[serde(default = "four")]
+    pub num_heads: i64,
+    /// MLP width / d_model.
+    #[serde(default = "four")]
+    pub mlp_ratio: i64,
+    /// Queries to target slots: `matched` (the best permutation) or `canonical`.
+    #[serde(default = "matched")]
+    pub ordering: Ordering,
+    /// Weight of the presence (binary cross-entropy) term of the loss.
+    #[serde(default = "one_f64")]
+    pub presence_weight: f64,
+    /// `policy`: the phase-1 policy's own (frozen) image encoder; `trainable`: a new
+    /// patch encoder trained with the module (B3 has no image encoder of its own).
+    #[serde(default = "policy_encoder")]
+    pub encoder: String,
+    /// Warm start: the trainable weights (`dynamics.*`, and `dynamics_encoder.*`
+    /// when trainable) of this phase-2 checkpoint folder, or run folder (its
+    /// latest), instead of a fresh init. Shapes must match; the optimizer starts
+    /// fresh. Ignored on `--resume` (the run's own checkpoint wins).
+    #[serde(default)]
+    pub init: Option<PathBuf>,
+    /// With `encoder = "trainable"`: start the module's patch encoder from this
+    /// agent folder's `encoder.*` (a phase-1 checkpoint or a shipped agent, e.g.
+    /// the full method's policy; the patch config must match) instead of a fresh
+    /// init; it trains on from there. Ignored on `--resume`, and overridden by
+    /// `init`.
+    #[serde(default)]
+    pub encoder_init: Option<PathBuf>,
+}
+
+impl Default for DynamicsSection {
+    fn default() -> Self {
+        toml::from_str("").expect("defaults")
+    }
+}
+
+/// Phase 2's optimizer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimConfig {
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Windows per update.
+    pub batch_size: usize,
+    /// Updates per round.
+    pub updates_per_round: usize,
+    /// Gradient norm clip.
+    #[serde(default = "one_f64")]
+    pub max_grad_norm: f64,
+    /// Adam epsilon.
+    #[serde(default = "adam_eps_phase2")]
+    pub adam_eps: f64,
+    /// Anneal the learning rate linearly over the rounds, from `learning_rate`
+    /// at round 1 to a tenth of it at `run.rounds` (a function of the round, so
+    /// `--resume` keeps it; `--rounds` on resume stretches what is left).
+    #[serde(default)]
+    pub anneal_lr: bool,
+}
+
+impl OptimConfig {
+    /// The learning rate of `round` (1-based) of a run of `rounds`.
+    pub fn learning_rate_at(&self, round: u64, rounds: u64) -> f64 {
+        if !self.anneal_lr || rounds <= 1 {
+            return self.learning_rate;
+        }
+        let frac = (round.saturating_sub(1)) as f64 / (rounds - 1) as f64;
+        self.learning_rate * (1.0 - 0.9 * frac.min(1.0))
+    }
+}
+
+/// Phase 2's evaluation (every `every` rounds and at the end).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Phase2Eval {
+    /// Evaluate every this many rounds (0: only at the end).
+    pub every: u64,
+    /// Episodes flown on the predictions (seeds seed, seed + 1, ...).
+    pub episodes: u64,
+    /// First evaluation seed (away from the training seeds).
+    pub seed: u64,
+}
+
+impl Default for Phase2Eval {
+    fn default() -> Self {
+        Self {
+            every: 5,
+            episodes: 10,
+            seed: 2_000_000,
+        }
+    }
+}
+
+fn one_i32() -> i32 {
+    1
+}
+fn one_u64() -> u64 {
+    1
+}
+fn one_f64() -> f64 {
+    1.0
+}
+fn two() -> i64 {
+    2
+}
+fn four() -> i64 {
+    4
+}
+fn five() -> u64 {
+    5
+}
+fn sixty_four() -> i64 {
+    64
+}
+fn max_offline() -> usize {
+    20_000
+}
+fn max_heldout() -> usize {
+    2_000
+}
+fn matched() -> Ordering {
+    Ordering::Matched
+}
+fn policy_encoder() -> String {
+    "policy".into()
+}
+fn adam_eps_phase2() -> f64 {
+    1e-8
+}
+
+impl Phase2Config {
+    /// Parses TOML (unknown keys are errors naming the key) and validates.
+    pub fn from_toml(text: &str, origin: &str) -> anyhow::Result<Self> {
+        parse_toml(text, origin, RETIRED_PHASE2, Self::validate)
+    }
+
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        load_toml(path, RETIRED_PHASE2, Self::validate)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a Phase2Config serializes")
+    }
+
+    /// [`Self::validate_values`] and [`Self::check_paths`]; the error names the key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.validate_values()?;
+        self.check_paths()
+    }
+
+    /// Checks that the folders and files the config names exist.
+    pub fn check_paths(&self) -> Result<(), ConfigError> {
+        if !self.policy.checkpoint.exists() {
+            return Err(err(
+                "policy.checkpoint",
+                format!("{} does not exist", self.policy.checkpoint.display()),
+            ));
+        }
+        for (i, b) in self.data.bags.iter().enumerate() {
+            if !b.exists() {
+                return Err(err(
+                    &format!("data.bags[{i}]"),
+                    format!("{} does not exist", b.display()),
+                ));
+            }
+        }
+        if let Some(init) = &self.dynamics.init {
+            if !init.exists() {
+                return Err(err(
+                    "dynamics.init",
+                    format!("{} does not exist", init.display()),
+                ));
+            }
+        }
+        if let Some(dir) = &self.dynamics.encoder_init {
+            if !dir.join("encoder.safetensors").exists() {
+                return Err(err(
+                    "dynamics.encoder_init",
+                    format!("{} holds no encoder.safetensors", dir.display()),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks the values whose range is wrong (not the paths: a committed
+    /// config names run folders that exist once the runs before it are done).
+    pub fn validate_values(&self) -> Result<(), ConfigError> {
+        let r = &self.run;
+        if r.name.is_empty() || r.name.contains('/') {
+            return Err(err("run.name", "must be a non-empty name without '/'"));
+        }
+        if r.rounds < 1 {
+            return Err(err("run.rounds", "must be >= 1"));
+        }
+        if r.torch_threads < 1 {
+            return Err(err("run.torch_threads", "must be >= 1"));
+        }
+        if r.checkpoint_every < 1 {
+            return Err(err("run.checkpoint_every", "must be >= 1"));
+        }
+        if self.data.onpolicy_steps == 0 && self.data.bags.is_empty() {
+            return Err(err(
+                "data",
+                "no data: give bags, or onpolicy_steps > 0, or both",
+            ));
+        }
+        if self.env.num_envs < 1 {
+            return Err(err("env.num_envs", "must be >= 1"));
+        }
+        let o = &self.optim;
+        for (k, v) in [
+            ("optim.learning_rate", o.learning_rate),
+            ("optim.max_grad_norm", o.max_grad_norm),
+            ("optim.adam_eps", o.adam_eps),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(err(k, format!("must be finite and > 0, got {v}")));
+            }
+        }
+        if o.batch_size < 1 {
+            return Err(err("optim.batch_size", "must be >= 1"));
+        }
+        if o.updates_per_round < 1 {
+            return Err(err("optim.updates_per_round", "must be >= 1"));
+        }
+        if self.dynamics.encoder_init.is_some() && self.dynamics.encoder != "trainable" {
+            return Err(err(
+                "dynamics.encoder_init",
+                format!(
+                    "needs dynamics.encoder = \"trainable\", got {:?}",
+                    self.dynamics.encoder
+                ),
+            ));
+        }
+        if !["policy", "trainable"].contains(&self.dynamics.encoder.as_str()) {
+            return Err(err(
+                "dynamics.encoder",
+                format!(
+                    "must be \"policy\" or \"trainable\", got {:?}",
+                    self.dynamics.encoder
+                ),
+            ));
+        }
+        // the module's own checks (heads divide d_model, ...), named as config keys
+        let probe = DynamicsConfig {
+            history_frames: self.dynamics.history_frames,
+            image_dim: 1,
+            d_model: self.dynamics.d_model,
+            num_encoder_layers: self.dynamics.num_encoder_layers,
+            num_decoder_layers: self.dynamics.num_decoder_layers,
+            num_heads: self.dynamics.num_heads,
+            mlp_ratio: self.dynamics.mlp_ratio,
+            action_dim: 3,
+            p_max: 3,
+            token_dim: 1,
+            ordering: self.dynamics.ordering,
+            presence_weight: self.dynamics.presence_weight,
+        };
+        probe.validate().map_err(|e| err(&e.field, e.message))?;
         Ok(())
     }
 }

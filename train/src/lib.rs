@@ -2,8 +2,8 @@
 //!
 //! - [`env_pool`]: `EnvPool`, simulator workers behind one shared-memory file
 //!   (futex handshake, observations read straight into tensors);
-//! - [`config`]: the one typed TOML config (`deny_unknown_fields`, validation naming
-//!   the key; the sim table checked by the simulator itself);
+//! - [`config`]: the typed TOML configs of both phases (`deny_unknown_fields`,
+//!   validation naming the key; the sim table checked by the simulator itself);
 //! - [`ppo`]: GAE, the PPO loss, the Gaussian, Adam with exportable state, gradient
 //!   clipping (pure functions, parity-tested against PyTorch);
 //! - [`agent`]: encoder + policy, frame representation and history;
@@ -11,7 +11,9 @@
 //! - [`phase1`]: the phase-1 PPO loop with exact resume;
 //! - [`phase2`]: the dynamics module from bags + on-policy rounds, exact resume;
 //! - [`imitation`]: DAgger's aggregated data set (phase 1's imitation iterations);
-//! - [`evaluate`]: a learned agent flown directly with the nodes' own logic;
+//! - [`rollout`]: the one deterministic flight (the nodes' own logic), for
+//!   phase 1's evaluations, phase 2's flights and `train evaluate`;
+//! - [`evaluate`]: `train evaluate`, a learned agent folder flown through [`rollout`];
 //! - [`tracks`]: predicted vs true object tracks of an agent's dynamics module.
 
 pub mod agent;
@@ -22,6 +24,7 @@ pub mod imitation;
 pub mod phase1;
 pub mod phase2;
 pub mod ppo;
+pub mod rollout;
 pub mod run;
 pub mod tracks;
 

@@ -11,15 +11,17 @@ use tch::{Device, Kind, Tensor};
 
 use crate::agent::{Agent, Encoder, FrameHistory, NoiseProcess};
 use crate::config::TrainConfig;
-use crate::env_pool::{check_sim_config, default_python, EnvPool, EpisodeStats, PoolSpec};
+use crate::env_pool::{check_sim_config, default_python, EnvPool, EpisodeStats, Obs, PoolSpec};
 use crate::ppo::{
     explained_variance, gae, gaussian_entropy, gaussian_log_prob, optimizer_step, ppo_loss, Adam,
     LossCoefs,
 };
+use crate::rollout::{Ablation, Budget, Models};
 use crate::run::{
-    checkpoint_tmp, fmt_f, latest_checkpoint, publish_checkpoint, write_atomic, CheckpointState,
-    Csv, STATE_FORMAT, STATE_VERSION,
+    checkpoint_tmp, ensure_finite, fmt_f, open_run, progress_bar, publish_checkpoint, say,
+    CheckpointState, Csv, STATE_FORMAT, STATE_VERSION,
 };
+use visdyn_nodes::learned::ObjectSource;
 
 pub const METRICS_COLUMNS: [&str; 24] = [
     "iteration",
@@ -179,7 +181,7 @@ fn mean(v: &[f64]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
-/// Deterministic evaluation (mean action) on `episodes` fixed seeds.
+/// The episodes of an evaluation, in seed order.
 pub struct EvalResult {
     pub episodes: Vec<EpisodeStats>,
 }
@@ -195,56 +197,32 @@ impl EvalResult {
     }
 }
 
+/// `episodes` fixed-seed episodes (seeds `first_seed`, ...) flown by the agent
+/// as the nodes fly it ([`crate::rollout`]: the policy's mean action on the
+/// privileged truth, through `cmd_vel`'s safety), on copies of its weights.
 pub fn evaluate(
+    cfg: &TrainConfig,
     agent: &Agent,
     pool: &mut EnvPool,
     first_seed: u64,
     episodes: u64,
-    cap: f32,
 ) -> anyhow::Result<EvalResult> {
-    let n = pool.num_envs();
-    let mut next = 0u64;
-    let mut active = vec![false; n];
-    for (i, a) in active.iter_mut().enumerate() {
-        if next < episodes {
-            pool.reset_one(i, first_seed + next)?;
-            next += 1;
-            *a = true;
-        }
-        let _ = i;
-    }
-    let mut hist = FrameHistory::new(agent.frames);
-    let obs = pool.observations();
-    hist.reset_all(agent.frame_rep(&obs.image).as_ref());
-    let mut obs = obs;
-    let mut done = Vec::new();
-    while active.iter().any(|&a| a) {
-        let out = tch::no_grad(|| {
-            agent.forward(
-                hist.hist.as_ref(),
-                &obs.privileged,
-                &obs.mask,
-                &obs.prev_action,
-            )
-        });
-        let actions = actions_of(&out.mean.clamp(-cap as f64, cap as f64));
-        let res = pool.step_active(&active, &actions)?;
-        let mut fresh = vec![false; n];
-        for (i, r) in res.into_iter().enumerate() {
-            if let Some((_, _, _, Some(stats))) = r {
-                done.push(stats);
-                fresh[i] = true;
-                if next < episodes {
-                    pool.reset_one(i, first_seed + next)?;
-                    next += 1;
-                } else {
-                    active[i] = false;
-                }
-            }
-        }
-        obs = pool.observations();
-        hist.push(agent.frame_rep(&obs.image).as_ref(), &fresh);
-    }
+    let dinov2_config = cfg.dinov2_config();
+    let models = Models::from_agent(
+        agent,
+        ObjectSource::Privileged,
+        cfg.model
+            .dinov2_weights
+            .as_deref()
+            .map(|w| (w, &dinov2_config)),
+        speed_cap(cfg),
+        pool.num_envs(),
+    )?;
+    let budget = Budget::Episodes {
+        first_seed,
+        count: episodes,
+    };
+    let mut done = crate::rollout::fly(pool, models, budget, Ablation::none(), &mut |_| Ok(()))?;
     done.sort_by_key(|e| e.seed);
     Ok(EvalResult { episodes: done })
 }
@@ -252,43 +230,31 @@ pub fn evaluate(
 /// Trains phase 1 as `cfg` says into `opts.run_dir` (new, or resumed from its last
 /// checkpoint). Errors (config, workers, a non-finite loss) stop the run; the last
 /// good checkpoint stays.
+///
+/// Each iteration: reseed, [`Schedule`], [`collect`] a batch (PPO's stochastic
+/// rollout, or DAgger's mixture with the expert), [`imitation_update`] or
+/// [`ppo_update`], a `metrics.csv` row, now and then [`evaluate`] (the nodes'
+/// controller, [`crate::rollout`]) and a checkpoint.
 pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
     // ---- config check, before any work --------------------------------------
     check_config(cfg)?;
     let run_dir = &opts.run_dir;
-    let num_envs = cfg.env.num_envs;
-    let num_steps = cfg.ppo.num_steps;
     let batch_size = cfg.batch_size();
-    let minibatch_size = cfg.minibatch_size();
     let num_iterations = cfg.num_iterations();
-    let cap = speed_cap(cfg);
-    let device = Device::Cpu;
+    let k_im = cfg.imitation.iterations;
 
     // ---- seeding ------------------------------------------------------------
     tch::set_num_threads(cfg.run.torch_threads);
     tch::manual_seed(cfg.run.seed as i64);
 
-    // ---- run folder ---------------------------------------------------------
-    let resume_from = if opts.resume {
-        let ck = latest_checkpoint(run_dir)?
-            .with_context(|| format!("--resume {}: no checkpoint yet", run_dir.display()))?;
-        Some(ck)
-    } else {
-        anyhow::ensure!(
-            latest_checkpoint(run_dir)?.is_none(),
-            "{} already holds a run; use --resume or another --name",
-            run_dir.display()
-        );
-        std::fs::create_dir_all(run_dir.join("checkpoints"))?;
-        for f in ["metrics.csv", "episodes.csv", "eval.csv"] {
-            let _ = std::fs::remove_file(run_dir.join(f));
-        }
-        write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
-        None
-    };
-
-    // ---- agent + optimizer --------------------------------------------------
-    let agent = Agent::new(cfg, device)?;
+    // ---- run folder, agent, optimizer (a resumed run: its checkpoint's) -------
+    let resume_from = open_run(
+        run_dir,
+        opts.resume,
+        &cfg.to_toml(),
+        &["metrics.csv", "episodes.csv", "eval.csv"],
+    )?;
+    let agent = Agent::new(cfg, Device::Cpu)?;
     if let (Some(init), None) = (&cfg.model.init_from, &resume_from) {
         load_weights(&agent, init)
             .with_context(|| format!("model.init_from {}", init.display()))?;
@@ -296,100 +262,25 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
     let named = agent.trained_parameters(&cfg.model.freeze);
     let params: Vec<Tensor> = named.iter().map(|(_, t)| t.shallow_clone()).collect();
     let mut adam = Adam::new(&params, cfg.ppo.adam_eps);
-    let mut iteration0 = 0u64;
-    let mut global_step = 0u64;
-    let mut wall_before = 0.0;
-    let mut cursors = None;
-    let mut imitation_bytes = 0u64;
-    if let Some(ck) = &resume_from {
-        let state: CheckpointState = serde_json::from_slice(&std::fs::read(ck.join("state.json"))?)
-            .with_context(|| format!("{}/state.json", ck.display()))?;
-        anyhow::ensure!(
-            state.format == STATE_FORMAT && state.version == STATE_VERSION,
-            "{}: not a visdyn-train checkpoint v{STATE_VERSION}",
-            ck.display()
-        );
-        load_weights(&agent, ck)?;
-        adam.load_moments(&named, &ck.join("optimizer.safetensors"))?;
-        adam.step = state.adam_step;
-        iteration0 = state.iteration;
-        global_step = state.global_step;
-        wall_before = state.wall_s;
-        for (name, len) in &state.csv_bytes {
-            Csv::truncate(&run_dir.join(name), *len)?;
-        }
-        imitation_bytes = state
-            .csv_bytes
-            .get(crate::imitation::FILE_NAME)
-            .copied()
-            .unwrap_or(0);
-        cursors = Some(state.env_cursors);
-    }
-    let mut metrics = Csv::open(&run_dir.join("metrics.csv"), &METRICS_COLUMNS)?;
-    let mut episodes_csv = Csv::open(&run_dir.join("episodes.csv"), &EPISODE_COLUMNS)?;
-    let mut eval_csv = Csv::open(&run_dir.join("eval.csv"), &EVAL_COLUMNS)?;
-
-    // ---- envs ---------------------------------------------------------------
-    let imitation_left = cfg.imitation.iterations > iteration0;
-    let mut pool = EnvPool::new(PoolSpec {
-        expert_labels: imitation_left,
-        ..pool_spec(cfg, num_envs)
-    })?;
-    let mut history = FrameHistory::new(agent.frames);
-    let mut obs = match &cursors {
-        None => {
-            let o = pool.reset(cfg.run.seed)?;
-            history.reset_all(agent.frame_rep(&o.image).as_ref());
-            o
-        }
-        Some(c) => {
-            let seen = pool.restore(c)?;
-            let o = pool.observations();
-            history.reset_all(agent.frame_rep(&o.image).as_ref());
-            for (i, rows) in seen.iter().enumerate() {
-                if let Some(reps) = rows
-                    .iter()
-                    .map(|r| agent.frame_rep(&r.image))
-                    .collect::<Option<Vec<_>>>()
-                {
-                    history.set_row(i as i64, &reps);
-                }
-            }
-            o
-        }
+    let state = match &resume_from {
+        Some(ck) => Some(resume(ck, run_dir, &agent, &named, &mut adam)?),
+        None => None,
     };
+    let iteration0 = state.as_ref().map_or(0, |s| s.iteration);
+    let mut global_step = state.as_ref().map_or(0, |s| s.global_step);
+    let wall_before = state.as_ref().map_or(0.0, |s| s.wall_s);
+    let mut logs = Logs::open(run_dir)?;
+
+    // ---- envs, and DAgger's aggregated data (imitation iterations to run) -----
+    let mut envs = Envs::start(cfg, &agent, state.as_ref(), iteration0 < k_im)?;
+    let mut im_data = imitation_data(cfg, run_dir, &envs, state.as_ref(), iteration0)?;
     let mut eval_pool: Option<EnvPool> = None;
-
-    // ---- DAgger's aggregated data (imitation iterations still to run) ---------
-    let k_im = cfg.imitation.iterations;
-    let mut im_data = if cfg.imitation.aggregate && iteration0 < k_im {
-        let fields = crate::imitation::Fields {
-            hist: history
-                .hist
-                .as_ref()
-                .map(|h| (h.size()[1..].to_vec(), h.kind())),
-            privileged: obs.privileged.size()[1],
-            mask: obs.mask.size()[1],
-        };
-        let capacity = (k_im as usize * batch_size) as i64;
-        Some(match &resume_from {
-            Some(_) => crate::imitation::ImitationData::resume(
-                run_dir,
-                fields,
-                capacity,
-                batch_size as i64,
-                imitation_bytes,
-            )?,
-            None => crate::imitation::ImitationData::create(run_dir, fields, capacity)?,
-        })
-    } else {
-        None
-    };
 
     let bar = progress_bar(
         opts.progress,
         num_iterations * batch_size as u64,
         global_step,
+        "{elapsed_precise} [{bar:30}] {pos}/{len} steps {per_sec} ETA {eta}",
     );
     let start = Instant::now();
     let mut summary = Summary {
@@ -400,28 +291,172 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         last_eval_success: None,
         stopped_early: false,
     };
-    let coefs = LossCoefs {
-        clip_coef: cfg.ppo.clip_coef,
-        clip_vloss: cfg.ppo.clip_vloss,
-        ent_coef: cfg.ppo.ent_coef,
-        vf_coef: cfg.ppo.vf_coef,
-        norm_adv: cfg.ppo.norm_adv,
-    };
-    let n = num_envs as i64;
 
     for iteration in (iteration0 + 1)..=num_iterations {
         let it_start = Instant::now();
         tch::manual_seed(iteration_seed(cfg.run.seed, iteration));
-        // ---- learning rate annealing ----------------------------------------
-        // imitation (DAgger) iterations first, then PPO; PPO's schedule spans its own
-        let imitating = iteration <= k_im;
-        if !imitating && pool.spec().expert_labels {
-            // the labels cost the expert's time: a pool without them from here on
-            let cursors = pool.cursors().to_vec();
-            pool.close();
-            pool = EnvPool::new(pool_spec(cfg, num_envs))?;
-            pool.restore(&cursors)?;
+        let schedule = Schedule::of(cfg, iteration);
+        if !schedule.imitating {
+            envs.drop_expert_labels(cfg)?;
         }
+
+        // ---- rollout ---------------------------------------------------------
+        let batch = collect(
+            cfg,
+            &agent,
+            &mut envs,
+            &schedule,
+            &mut global_step,
+            &mut logs.episodes,
+        )?;
+        let rollout_s = it_start.elapsed().as_secs_f64();
+
+        // ---- optimize the policy and value network ----------------------------
+        let update_threads = cfg.run.update_threads.unwrap_or(cfg.run.torch_threads);
+        tch::set_num_threads(update_threads);
+        let mut step = |loss: &Tensor| {
+            optimizer_step(&params, &mut adam, loss, cfg.ppo.max_grad_norm, schedule.lr)
+        };
+        let update = if schedule.imitating {
+            imitation_update(
+                cfg,
+                &agent,
+                &batch,
+                im_data.as_mut(),
+                iteration,
+                run_dir,
+                &mut step,
+            )?
+        } else {
+            ppo_update(cfg, &agent, &batch, iteration, run_dir, &mut step)?
+        };
+        tch::set_num_threads(cfg.run.torch_threads);
+        let update_s = it_start.elapsed().as_secs_f64() - rollout_s;
+
+        // ---- record -----------------------------------------------------------
+        let wall = wall_before + start.elapsed().as_secs_f64();
+        let sps = batch_size as f64 / it_start.elapsed().as_secs_f64();
+        let times = [sps, wall, rollout_s, update_s];
+        let line = logs.metrics_row(iteration, global_step, &schedule, &batch, &update, times)?;
+        bar.set_position(global_step);
+        if opts.log_every > 0 && (iteration % opts.log_every == 0 || iteration == num_iterations) {
+            say(
+                &bar,
+                format!("iter {iteration}/{num_iterations} step {global_step} {line}"),
+            );
+        }
+
+        // ---- periodic evaluation (fixed seeds, the nodes' controller) -----------
+        let stop = opts.stop.load(Ordering::SeqCst);
+        let last_iter = iteration == num_iterations;
+        let switch_iter = k_im > 0 && iteration == k_im; // the last imitation iteration
+        if cfg.eval.every > 0 && (iteration % cfg.eval.every == 0 || last_iter || switch_iter) {
+            let t0 = Instant::now();
+            if eval_pool.is_none() {
+                let k = (cfg.eval.episodes as usize).min(cfg.env.num_envs).max(1);
+                eval_pool = Some(EnvPool::new(pool_spec(cfg, k))?);
+            }
+            let pool = eval_pool.as_mut().expect("made above");
+            let res = evaluate(cfg, &agent, pool, cfg.eval.seed, cfg.eval.episodes)?;
+            summary.last_eval_success = Some(res.success_rate());
+            let line = logs.eval_row(iteration, global_step, &res, t0.elapsed().as_secs_f64())?;
+            say(&bar, format!("eval iter {iteration}: {line}"));
+        }
+
+        // ---- checkpoint ---------------------------------------------------------
+        summary.iterations = iteration;
+        summary.global_step = global_step;
+        if iteration % cfg.run.checkpoint_every == 0 || last_iter || stop || switch_iter {
+            let mut csv_bytes = logs.flush()?;
+            if let (Some(d), true) = (im_data.as_mut(), schedule.imitating) {
+                csv_bytes.insert(crate::imitation::FILE_NAME.to_string(), d.sync()?);
+            }
+            let state = CheckpointState {
+                format: STATE_FORMAT.into(),
+                version: STATE_VERSION,
+                iteration,
+                global_step,
+                adam_step: adam.step,
+                csv_bytes,
+                env_cursors: envs.pool.cursors().to_vec(),
+                wall_s: wall,
+            };
+            save_checkpoint(cfg, run_dir, &agent, &named, &adam, &state)?;
+            if switch_iter {
+                // the imitation's result, kept beside the rolling checkpoints
+                keep_copy(run_dir, iteration, IMITATION_FINAL)?;
+            }
+            if !schedule.imitating {
+                // a checkpoint after the switch exists: the imitation data is done with
+                if let Some(d) = im_data.take() {
+                    d.remove()?;
+                }
+            }
+        }
+        if stop && !last_iter {
+            say(
+                &bar,
+                format!(
+                    "stopped at iteration {iteration} (checkpoint written); continue with \
+                     --resume {}",
+                    run_dir.display()
+                ),
+            );
+            summary.stopped_early = true;
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    summary.wall_s = start.elapsed().as_secs_f64();
+    let steps_done = summary.global_step - (iteration0 * batch_size as u64);
+    summary.steps_per_s = steps_done as f64 / summary.wall_s.max(1e-9);
+    envs.pool.close();
+    if let Some(mut p) = eval_pool {
+        p.close();
+    }
+    Ok(summary)
+}
+
+/// A resumed run: its checkpoint's weights and Adam moments into `agent` and
+/// `adam`, the CSVs cut back to what the checkpoint saw; the counters.
+fn resume(
+    ck: &Path,
+    run_dir: &Path,
+    agent: &Agent,
+    named: &[(String, Tensor)],
+    adam: &mut Adam,
+) -> anyhow::Result<CheckpointState> {
+    let state: CheckpointState = serde_json::from_slice(&std::fs::read(ck.join("state.json"))?)
+        .with_context(|| format!("{}/state.json", ck.display()))?;
+    anyhow::ensure!(
+        state.format == STATE_FORMAT && state.version == STATE_VERSION,
+        "{}: not a visdyn-train checkpoint v{STATE_VERSION}",
+        ck.display()
+    );
+    load_weights(agent, ck)?;
+    adam.load_moments(named, &ck.join("optimizer.safetensors"))?;
+    adam.step = state.adam_step;
+    for (name, len) in &state.csv_bytes {
+        Csv::truncate(&run_dir.join(name), *len)?;
+    }
+    Ok(state)
+}
+
+/// An iteration's learning rate and expert share: the imitation (DAgger)
+/// iterations first, then PPO, whose linear annealing spans its own iterations.
+#[derive(Debug, Clone, Copy)]
+pub struct Schedule {
+    pub imitating: bool,
+    /// The probability that an env flies the expert's action (0 under PPO).
+    pub beta: f64,
+    pub lr: f64,
+}
+
+impl Schedule {
+    pub fn of(cfg: &TrainConfig, iteration: u64) -> Self {
+        let k_im = cfg.imitation.iterations;
+        let num_iterations = cfg.num_iterations();
+        let imitating = iteration <= k_im;
         let beta = if imitating {
             cfg.imitation.beta_start * (1.0 - (iteration - 1) as f64 / k_im as f64)
         } else {
@@ -439,479 +474,606 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         } else {
             cfg.ppo.learning_rate
         };
-
-        // ---- rollout ---------------------------------------------------------
-        let mut b_hist = Vec::with_capacity(num_steps);
-        let mut b_priv = Vec::with_capacity(num_steps);
-        let mut b_mask = Vec::with_capacity(num_steps);
-        let mut b_prev = Vec::with_capacity(num_steps);
-        let mut b_act = Vec::with_capacity(num_steps);
-        let mut b_logp = Vec::with_capacity(num_steps);
-        let mut b_expert = Vec::with_capacity(if imitating { num_steps } else { 0 });
-        let mut b_dodge = Vec::with_capacity(if imitating { num_steps } else { 0 });
-        let mut b_mean = Vec::with_capacity(if imitating { num_steps } else { 0 });
-        let mut values: Vec<f32> = Vec::with_capacity(batch_size);
-        let mut rewards: Vec<f32> = Vec::with_capacity(batch_size);
-        let mut ends: Vec<bool> = Vec::with_capacity(batch_size);
-        let mut truncs: Vec<bool> = Vec::with_capacity(batch_size);
-        let mut final_values: Vec<f32> = Vec::with_capacity(batch_size);
-        let mut finished: Vec<EpisodeStats> = Vec::new();
-        // the student's token noise, restarted every iteration (resumes repeat)
-        let mut token_noise = NoiseProcess::new(cfg.imitation.token_noise_corr);
-        for _step in 0..num_steps {
-            global_step += num_envs as u64;
-            if let Some(h) = &history.hist {
-                b_hist.push(h.shallow_clone());
-            }
-            b_priv.push(obs.privileged.shallow_clone());
-            b_mask.push(obs.mask.shallow_clone());
-            b_prev.push(obs.prev_action.shallow_clone());
-            let (action, logp, value, policy_mean) = tch::no_grad(|| {
-                // DAgger's student flies on noisy object tokens (imitation.token_noise)
-                let out = agent.forward_with_token_noise(
-                    history.hist.as_ref(),
-                    &obs.privileged,
-                    &obs.mask,
-                    &obs.prev_action,
-                    if imitating {
-                        cfg.imitation.token_noise
-                    } else {
-                        0.0
-                    },
-                    Some(&mut token_noise),
-                );
-                let std = out.log_std.exp();
-                let action = &out.mean + &std * out.mean.randn_like();
-                let logp = gaussian_log_prob(&action, &out.mean, &out.log_std);
-                (action, logp, out.value, out.mean)
-            });
-            values.extend(to_vec_f32(&value));
-            // the unclipped sample is what PPO's ratio uses; the env gets it clipped
-            let mut sent = actions_of(&action.clamp(-cap as f64, cap as f64));
-            if imitating {
-                // DAgger: label the visited observation; fly the expert with prob. beta
-                let expert = pool.expert_actions()?;
-                let fly_expert = Vec::<f32>::try_from(&Tensor::rand([n], (Kind::Float, device)))
-                    .expect("float tensor");
-                for (i, e) in actions_of(&expert.clamp(-cap as f64, cap as f64))
-                    .into_iter()
-                    .enumerate()
-                {
-                    if (fly_expert[i] as f64) < beta {
-                        sent[i] = e;
-                    }
-                }
-                b_expert.push(expert);
-                b_dodge.push(pool.expert_dodging()?);
-                b_mean.push(policy_mean);
-            }
-            b_act.push(action);
-            b_logp.push(logp);
-            let out = pool.step(&sent)?;
-            let scale = cfg.env.reward_scale as f32;
-            rewards.extend(out.reward.iter().map(|&r| r as f32 * scale));
-            let step_ends: Vec<bool> = (0..num_envs)
-                .map(|i| out.terminated[i] || out.truncated[i])
-                .collect();
-            ends.extend(&step_ends);
-            token_noise.restart(&step_ends);
-            truncs.extend(&out.truncated);
-            // a truncated episode is bootstrapped from the value of its final observation
-            let mut fv = vec![0.0f32; num_envs];
-            if out.truncated.iter().any(|&t| t) {
-                let fo = out
-                    .final_obs
-                    .as_ref()
-                    .expect("final obs when an episode ends");
-                let fhist = history.peek_push(agent.frame_rep(&fo.image).as_ref());
-                let v = tch::no_grad(|| {
-                    agent
-                        .forward(fhist.as_ref(), &fo.privileged, &fo.mask, &fo.prev_action)
-                        .value
-                });
-                let v = to_vec_f32(&v);
-                for i in 0..num_envs {
-                    if out.truncated[i] {
-                        fv[i] = v[i];
-                    }
-                }
-            }
-            final_values.extend(fv);
-            for e in &out.episodes {
-                episodes_csv.row(&[
-                    global_step.to_string(),
-                    e.env_index.to_string(),
-                    e.seed.to_string(),
-                    e.condition.clone(),
-                    e.outcome.clone(),
-                    fmt_f(Some(e.episode_return)),
-                    e.length.to_string(),
-                    e.gates_passed.to_string(),
-                    e.gate_count.to_string(),
-                    e.hits.to_string(),
-                ])?;
-            }
-            finished.extend(out.episodes);
-            obs = out.obs;
-            history.push(agent.frame_rep(&obs.image).as_ref(), &step_ends);
+        Self {
+            imitating,
+            beta,
+            lr,
         }
-        let last_values = tch::no_grad(|| {
-            agent
-                .forward(
-                    history.hist.as_ref(),
-                    &obs.privileged,
-                    &obs.mask,
-                    &obs.prev_action,
-                )
-                .value
-        });
-        let (advantages, returns) = gae(
-            &rewards,
-            &values,
-            &ends,
-            &truncs,
-            &final_values,
-            &to_vec_f32(&last_values),
-            num_envs,
-            cfg.ppo.gamma as f32,
-            cfg.ppo.gae_lambda as f32,
-        );
+    }
+}
 
-        // ---- flatten the batch ------------------------------------------------
-        let flat = |v: &[Tensor]| -> Tensor {
-            let t = Tensor::stack(v, 0); // (steps, envs, ...)
-            let mut s = t.size();
-            s.remove(0);
-            s[0] = -1;
-            t.reshape(&s)
-        };
-        let b_hist = (!b_hist.is_empty()).then(|| flat(&b_hist));
-        let b_priv = flat(&b_priv);
-        let b_mask = flat(&b_mask);
-        let b_prev = flat(&b_prev);
-        let b_act = flat(&b_act);
-        let b_logp = flat(&b_logp);
-        let b_adv = Tensor::from_slice(&advantages);
-        let b_ret = Tensor::from_slice(&returns);
-        let b_val = Tensor::from_slice(&values);
-        let _ = n;
+/// The run's CSVs: `metrics.csv` (a row per iteration), `episodes.csv` (a row
+/// per finished training episode), `eval.csv` (a row per evaluation).
+struct Logs {
+    metrics: Csv,
+    episodes: Csv,
+    eval: Csv,
+}
 
-        // ---- optimize the policy and value network ----------------------------
-        let rollout_s = it_start.elapsed().as_secs_f64();
-        let mut clipfracs = Vec::new();
-        let mut last = None;
-        let mut grad_norm = 0.0;
-        let update_threads = cfg.run.update_threads.unwrap_or(cfg.run.torch_threads);
-        tch::set_num_threads(update_threads);
-        let mut imitation_loss = None;
-        let mut imitation_entropy = None;
-        let mut on_policy = OnPolicyError::default();
-        if imitating {
-            let b_expert = flat(&b_expert);
-            let b_dodge = flat(&b_dodge);
-            on_policy = OnPolicyError::of(&flat(&b_mean), &b_expert, &b_dodge);
-            if let Some(d) = im_data.as_mut() {
-                d.push(&crate::imitation::Minibatch {
-                    hist: b_hist.as_ref().map(|h| h.shallow_clone()),
-                    privileged: b_priv.shallow_clone(),
-                    mask: b_mask.shallow_clone(),
-                    prev: b_prev.shallow_clone(),
-                    label: b_expert.shallow_clone(),
-                    ret: b_ret.shallow_clone(),
-                    dodge: b_dodge.shallow_clone(),
-                })?;
-            }
-            let epochs = cfg.imitation.epochs.unwrap_or(cfg.ppo.update_epochs);
-            for epoch in 0..epochs {
-                let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, device));
-                for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
-                    // the whole aggregated set (DAgger) or this iteration's batch
-                    let mb_data = match &im_data {
-                        Some(d) => d.sample(minibatch_size as i64),
-                        None => {
-                            let idx = perm.narrow(0, start_i as i64, minibatch_size as i64);
-                            crate::imitation::Minibatch {
-                                hist: b_hist.as_ref().map(|h| h.index_select(0, &idx)),
-                                privileged: b_priv.index_select(0, &idx),
-                                mask: b_mask.index_select(0, &idx),
-                                prev: b_prev.index_select(0, &idx),
-                                label: b_expert.index_select(0, &idx),
-                                ret: b_ret.index_select(0, &idx),
-                                dodge: b_dodge.index_select(0, &idx),
-                            }
-                        }
-                    };
-                    let out = agent.forward_with_token_noise(
-                        mb_data.hist.as_ref(),
-                        &mb_data.privileged,
-                        &mb_data.mask,
-                        &mb_data.prev,
-                        cfg.imitation.token_noise,
-                        None,
-                    );
-                    let weights = dodge_weights(&mb_data.dodge, cfg.imitation.dodge_weight);
-                    let parts = imitation_loss_parts(
-                        &out.mean,
-                        &out.log_std,
-                        &mb_data.label,
-                        &out.value,
-                        &mb_data.ret,
-                        weights.as_ref(),
-                        cfg.ppo.vf_coef,
-                        cfg.imitation.loss,
-                    );
-                    let mut loss = parts.0;
-                    if cfg.debug.inject_nan_at_iteration == Some(iteration) {
-                        loss = &loss * f64::NAN;
-                    }
-                    let loss_value = loss.double_value(&[]);
-                    if !loss_value.is_finite() {
-                        let kept = last_good_checkpoint(run_dir)?;
-                        anyhow::bail!(
-                            "non-finite imitation loss ({loss_value}) at iteration {iteration}, \
-                             epoch {epoch}, minibatch {mb}; the run stopped before the update; \
-                             last good checkpoint: {kept}"
-                        );
-                    }
-                    grad_norm =
-                        optimizer_step(&params, &mut adam, &loss, cfg.ppo.max_grad_norm, lr);
-                    imitation_loss = Some(parts.1);
-                    imitation_entropy = Some(
-                        gaussian_entropy(&out.log_std)
-                            .mean(Kind::Float)
-                            .double_value(&[]),
-                    );
-                }
-            }
-        }
-        'epochs: for epoch in 0..(if imitating { 0 } else { cfg.ppo.update_epochs }) {
-            let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, device));
-            for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
-                let idx = perm.narrow(0, start_i as i64, minibatch_size as i64);
-                let hist_mb = b_hist.as_ref().map(|h| h.index_select(0, &idx));
-                let out = agent.forward(
-                    hist_mb.as_ref(),
-                    &b_priv.index_select(0, &idx),
-                    &b_mask.index_select(0, &idx),
-                    &b_prev.index_select(0, &idx),
-                );
-                let new_logp =
-                    gaussian_log_prob(&b_act.index_select(0, &idx), &out.mean, &out.log_std);
-                let entropy = gaussian_entropy(&out.log_std);
-                let mut parts = ppo_loss(
-                    &new_logp,
-                    &b_logp.index_select(0, &idx),
-                    &b_adv.index_select(0, &idx),
-                    &out.value,
-                    &b_val.index_select(0, &idx),
-                    &b_ret.index_select(0, &idx),
-                    &entropy,
-                    coefs,
-                );
-                if cfg.debug.inject_nan_at_iteration == Some(iteration) {
-                    parts.loss = &parts.loss * f64::NAN;
-                }
-                let loss_value = parts.loss.double_value(&[]);
-                if !loss_value.is_finite() {
-                    let kept = last_good_checkpoint(run_dir)?;
-                    anyhow::bail!(
-                        "non-finite loss ({loss_value}) at iteration {iteration}, epoch {epoch}, \
-                         minibatch {mb} (policy {}, value {}, entropy {}); the run stopped before \
-                         the update; last good checkpoint: {kept}",
-                        parts.pg_loss.double_value(&[]),
-                        parts.v_loss.double_value(&[]),
-                        parts.entropy.double_value(&[])
-                    );
-                }
-                grad_norm =
-                    optimizer_step(&params, &mut adam, &parts.loss, cfg.ppo.max_grad_norm, lr);
-                clipfracs.push(parts.clipfrac.double_value(&[]));
-                let kl = parts.approx_kl.double_value(&[]);
-                last = Some(parts);
-                if let Some(t) = cfg.ppo.target_kl {
-                    if kl > t {
-                        break 'epochs;
-                    }
-                }
-            }
-        }
-        tch::set_num_threads(cfg.run.torch_threads);
-        let ev = explained_variance(&values, &returns);
-        let update_s = it_start.elapsed().as_secs_f64() - rollout_s;
+impl Logs {
+    fn open(run_dir: &Path) -> anyhow::Result<Self> {
+        Ok(Self {
+            metrics: Csv::open(&run_dir.join("metrics.csv"), &METRICS_COLUMNS)?,
+            episodes: Csv::open(&run_dir.join("episodes.csv"), &EPISODE_COLUMNS)?,
+            eval: Csv::open(&run_dir.join("eval.csv"), &EVAL_COLUMNS)?,
+        })
+    }
 
-        // ---- record -----------------------------------------------------------
-        let wall = wall_before + start.elapsed().as_secs_f64();
-        let sps = batch_size as f64 / it_start.elapsed().as_secs_f64();
+    /// The iteration's row; returns the log line's summary.
+    fn metrics_row(
+        &mut self,
+        iteration: u64,
+        global_step: u64,
+        schedule: &Schedule,
+        batch: &Batch,
+        u: &UpdateStats,
+        [sps, wall, rollout_s, update_s]: [f64; 4],
+    ) -> anyhow::Result<String> {
+        let finished = &batch.finished;
         let rets: Vec<f64> = finished.iter().map(|e| e.episode_return).collect();
         let lens: Vec<f64> = finished.iter().map(|e| e.length as f64).collect();
         let succ: Vec<f64> = finished
             .iter()
             .map(|e| (e.outcome == "success") as u8 as f64)
             .collect();
-        metrics.row(&[
+        let last = u.last.as_ref();
+        self.metrics.row(&[
             iteration.to_string(),
             global_step.to_string(),
-            fmt_f(Some(lr)),
+            fmt_f(Some(schedule.lr)),
             fmt_f(mean(&rets)),
             fmt_f(mean(&lens)),
             fmt_f(mean(&succ)),
             finished.len().to_string(),
-            fmt_f(last.as_ref().map(|l| l.v_loss.double_value(&[]))),
-            fmt_f(last.as_ref().map(|l| l.pg_loss.double_value(&[]))),
+            fmt_f(last.map(|l| l.v_loss.double_value(&[]))),
+            fmt_f(last.map(|l| l.pg_loss.double_value(&[]))),
             fmt_f(
-                last.as_ref()
-                    .map(|l| l.entropy.double_value(&[]))
-                    .or(imitation_entropy),
+                last.map(|l| l.entropy.double_value(&[]))
+                    .or(u.imitation_entropy),
             ),
-            fmt_f(last.as_ref().map(|l| l.old_approx_kl.double_value(&[]))),
-            fmt_f(last.as_ref().map(|l| l.approx_kl.double_value(&[]))),
-            fmt_f(mean(&clipfracs)),
-            fmt_f(Some(ev)),
-            fmt_f(Some(grad_norm)),
+            fmt_f(last.map(|l| l.old_approx_kl.double_value(&[]))),
+            fmt_f(last.map(|l| l.approx_kl.double_value(&[]))),
+            fmt_f(mean(&u.clipfracs)),
+            fmt_f(Some(explained_variance(&batch.values, &batch.returns))),
+            fmt_f(Some(u.grad_norm)),
             fmt_f(Some(sps)),
             fmt_f(Some(wall)),
             fmt_f(Some(rollout_s)),
             fmt_f(Some(update_s)),
-            fmt_f(imitation_loss),
-            fmt_f(Some(beta)),
-            fmt_f(on_policy.dodge_frac),
-            fmt_f(on_policy.se_dodge),
-            fmt_f(on_policy.se_steer),
+            fmt_f(u.imitation_loss),
+            fmt_f(Some(schedule.beta)),
+            fmt_f(u.on_policy.dodge_frac),
+            fmt_f(u.on_policy.se_dodge),
+            fmt_f(u.on_policy.se_steer),
         ])?;
-        bar.set_position(global_step);
-        if opts.log_every > 0 && (iteration % opts.log_every == 0 || iteration == num_iterations) {
-            let line = format!(
-                "iter {iteration}/{num_iterations} step {global_step} return {} success {} \
-                 episodes {} sps {sps:.0} wall {wall:.0}s",
-                mean(&rets).map(|x| format!("{x:.2}")).unwrap_or("-".into()),
-                mean(&succ).map(|x| format!("{x:.2}")).unwrap_or("-".into()),
-                finished.len()
-            );
-            say(&bar, line);
-        }
+        Ok(format!(
+            "return {} success {} episodes {} sps {sps:.0} wall {wall:.0}s",
+            mean(&rets).map(|x| format!("{x:.2}")).unwrap_or("-".into()),
+            mean(&succ).map(|x| format!("{x:.2}")).unwrap_or("-".into()),
+            finished.len()
+        ))
+    }
 
-        // ---- periodic evaluation (fixed seeds, mean action) --------------------
-        let stop = opts.stop.load(Ordering::SeqCst);
-        let last_iter = iteration == num_iterations;
-        let switch_iter = k_im > 0 && iteration == k_im; // the last imitation iteration
-        if cfg.eval.every > 0 && (iteration % cfg.eval.every == 0 || last_iter || switch_iter) {
-            let t0 = Instant::now();
-            if eval_pool.is_none() {
-                let k = (cfg.eval.episodes as usize).min(num_envs).max(1);
-                eval_pool = Some(EnvPool::new(pool_spec(cfg, k))?);
-            }
-            let res = evaluate(
-                &agent,
-                eval_pool.as_mut().unwrap(),
-                cfg.eval.seed,
-                cfg.eval.episodes,
-                cap,
-            )?;
-            let e = &res.episodes;
-            let f = |g: &dyn Fn(&EpisodeStats) -> f64| mean(&e.iter().map(g).collect::<Vec<_>>());
-            summary.last_eval_success = Some(res.success_rate());
-            eval_csv.row(&[
-                iteration.to_string(),
-                global_step.to_string(),
-                e.len().to_string(),
-                fmt_f(Some(res.success_rate())),
-                fmt_f(f(&|x| x.gates_passed as f64)),
-                fmt_f(f(&|x| x.hits as f64)),
-                fmt_f(f(&|x| x.episode_return)),
-                fmt_f(f(&|x| x.length as f64)),
-                fmt_f(Some(t0.elapsed().as_secs_f64())),
-            ])?;
-            say(
-                &bar,
-                format!(
-                    "eval iter {iteration}: success {:.2} gates {:.2} return {:.2} ({} episodes)",
-                    res.success_rate(),
-                    f(&|x| x.gates_passed as f64).unwrap_or(0.0),
-                    f(&|x| x.episode_return).unwrap_or(0.0),
-                    e.len()
-                ),
-            );
-        }
+    /// An evaluation's row; returns the log line's summary.
+    fn eval_row(
+        &mut self,
+        iteration: u64,
+        global_step: u64,
+        res: &EvalResult,
+        eval_s: f64,
+    ) -> anyhow::Result<String> {
+        let e = &res.episodes;
+        let f = |g: &dyn Fn(&EpisodeStats) -> f64| mean(&e.iter().map(g).collect::<Vec<_>>());
+        self.eval.row(&[
+            iteration.to_string(),
+            global_step.to_string(),
+            e.len().to_string(),
+            fmt_f(Some(res.success_rate())),
+            fmt_f(f(&|x| x.gates_passed as f64)),
+            fmt_f(f(&|x| x.hits as f64)),
+            fmt_f(f(&|x| x.episode_return)),
+            fmt_f(f(&|x| x.length as f64)),
+            fmt_f(Some(eval_s)),
+        ])?;
+        Ok(format!(
+            "success {:.2} gates {:.2} return {:.2} ({} episodes)",
+            res.success_rate(),
+            f(&|x| x.gates_passed as f64).unwrap_or(0.0),
+            f(&|x| x.episode_return).unwrap_or(0.0),
+            e.len()
+        ))
+    }
 
-        // ---- checkpoint ---------------------------------------------------------
-        summary.iterations = iteration;
-        summary.global_step = global_step;
-        if iteration % cfg.run.checkpoint_every == 0 || last_iter || stop || switch_iter {
-            let mut csv_bytes = std::collections::BTreeMap::new();
-            csv_bytes.insert("metrics.csv".to_string(), metrics.flush()?);
-            csv_bytes.insert("episodes.csv".to_string(), episodes_csv.flush()?);
-            csv_bytes.insert("eval.csv".to_string(), eval_csv.flush()?);
-            if let (Some(d), true) = (im_data.as_mut(), imitating) {
-                csv_bytes.insert(crate::imitation::FILE_NAME.to_string(), d.sync()?);
+    /// Flushes the CSVs; their lengths, for the checkpoint.
+    fn flush(&mut self) -> anyhow::Result<std::collections::BTreeMap<String, u64>> {
+        let mut csv_bytes = std::collections::BTreeMap::new();
+        csv_bytes.insert("metrics.csv".to_string(), self.metrics.flush()?);
+        csv_bytes.insert("episodes.csv".to_string(), self.episodes.flush()?);
+        csv_bytes.insert("eval.csv".to_string(), self.eval.flush()?);
+        Ok(csv_bytes)
+    }
+}
+
+/// The training envs: the pool, each env's frame history, the observation.
+struct Envs {
+    pool: EnvPool,
+    history: FrameHistory,
+    obs: Obs,
+}
+
+impl Envs {
+    /// A new run's envs (seeds `run.seed + i`), or a resumed run's restored to
+    /// the checkpoint's cursors; `expert_labels` while imitation iterations remain.
+    fn start(
+        cfg: &TrainConfig,
+        agent: &Agent,
+        state: Option<&CheckpointState>,
+        expert_labels: bool,
+    ) -> anyhow::Result<Self> {
+        let mut pool = EnvPool::new(PoolSpec {
+            expert_labels,
+            ..pool_spec(cfg, cfg.env.num_envs)
+        })?;
+        let mut history = FrameHistory::new(agent.frames);
+        let obs = match state {
+            None => {
+                let o = pool.reset(cfg.run.seed)?;
+                history.reset_all(agent.frame_rep(&o.image).as_ref());
+                o
             }
-            let state = CheckpointState {
-                format: STATE_FORMAT.into(),
-                version: STATE_VERSION,
-                iteration,
-                global_step,
-                adam_step: adam.step,
-                csv_bytes,
-                env_cursors: pool.cursors().to_vec(),
-                wall_s: wall,
-            };
-            save_checkpoint(cfg, run_dir, &agent, &named, &adam, &state)?;
-            if switch_iter {
-                // the imitation's result, kept beside the rolling checkpoints
-                keep_copy(run_dir, iteration, IMITATION_FINAL)?;
+            Some(s) => {
+                let seen = pool.restore(&s.env_cursors)?;
+                let o = pool.observations();
+                history.reset_all(agent.frame_rep(&o.image).as_ref());
+                for (i, rows) in seen.iter().enumerate() {
+                    if let Some(reps) = rows
+                        .iter()
+                        .map(|r| agent.frame_rep(&r.image))
+                        .collect::<Option<Vec<_>>>()
+                    {
+                        history.set_row(i as i64, &reps);
+                    }
+                }
+                o
             }
-            if !imitating {
-                // a checkpoint after the switch exists: the imitation data is done with
-                if let Some(d) = im_data.take() {
-                    d.remove()?;
+        };
+        Ok(Self { pool, history, obs })
+    }
+
+    /// PPO from here on: the expert's labels cost its time, so a pool without
+    /// them, at the same cursors.
+    fn drop_expert_labels(&mut self, cfg: &TrainConfig) -> anyhow::Result<()> {
+        if self.pool.spec().expert_labels {
+            let cursors = self.pool.cursors().to_vec();
+            self.pool.close();
+            self.pool = EnvPool::new(pool_spec(cfg, cfg.env.num_envs))?;
+            self.pool.restore(&cursors)?;
+        }
+        Ok(())
+    }
+}
+
+/// DAgger's aggregated data set while imitation iterations remain (resumed
+/// from the run folder's `imitation_data.bin`).
+fn imitation_data(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    envs: &Envs,
+    state: Option<&CheckpointState>,
+    iteration0: u64,
+) -> anyhow::Result<Option<crate::imitation::ImitationData>> {
+    let k_im = cfg.imitation.iterations;
+    if !(cfg.imitation.aggregate && iteration0 < k_im) {
+        return Ok(None);
+    }
+    let batch_size = cfg.batch_size();
+    let fields = crate::imitation::Fields {
+        hist: envs
+            .history
+            .hist
+            .as_ref()
+            .map(|h| (h.size()[1..].to_vec(), h.kind())),
+        privileged: envs.obs.privileged.size()[1],
+        mask: envs.obs.mask.size()[1],
+    };
+    let capacity = (k_im as usize * batch_size) as i64;
+    Ok(Some(match state {
+        Some(s) => crate::imitation::ImitationData::resume(
+            run_dir,
+            fields,
+            capacity,
+            batch_size as i64,
+            s.csv_bytes
+                .get(crate::imitation::FILE_NAME)
+                .copied()
+                .unwrap_or(0),
+        )?,
+        None => crate::imitation::ImitationData::create(run_dir, fields, capacity)?,
+    }))
+}
+
+/// One iteration's batch, flattened to `(num_steps * num_envs, ...)`.
+pub struct Batch {
+    hist: Option<Tensor>,
+    privileged: Tensor,
+    mask: Tensor,
+    prev: Tensor,
+    actions: Tensor,
+    logp: Tensor,
+    advantages: Tensor,
+    returns_t: Tensor,
+    values_t: Tensor,
+    /// Imitation iterations: the expert's labels, dodge flags, the policy's means.
+    expert: Option<(Tensor, Tensor, Tensor)>,
+    values: Vec<f32>,
+    returns: Vec<f32>,
+    finished: Vec<EpisodeStats>,
+}
+
+/// `num_steps` steps of every env: PPO's rollout (the policy's Gaussian
+/// sampled, its clipped sample sent) or, imitating, DAgger's (each env flies
+/// the expert with probability beta, every visited observation labelled, the
+/// student on noisy object tokens where `imitation.token_noise` says); GAE on
+/// the rewards.
+fn collect(
+    cfg: &TrainConfig,
+    agent: &Agent,
+    envs: &mut Envs,
+    schedule: &Schedule,
+    global_step: &mut u64,
+    episodes_csv: &mut Csv,
+) -> anyhow::Result<Batch> {
+    let num_envs = cfg.env.num_envs;
+    let num_steps = cfg.ppo.num_steps;
+    let batch_size = cfg.batch_size();
+    let cap = speed_cap(cfg);
+    let imitating = schedule.imitating;
+    let n = num_envs as i64;
+    let mut b_hist = Vec::with_capacity(num_steps);
+    let mut b_priv = Vec::with_capacity(num_steps);
+    let mut b_mask = Vec::with_capacity(num_steps);
+    let mut b_prev = Vec::with_capacity(num_steps);
+    let mut b_act = Vec::with_capacity(num_steps);
+    let mut b_logp = Vec::with_capacity(num_steps);
+    let mut b_expert = Vec::with_capacity(if imitating { num_steps } else { 0 });
+    let mut b_dodge = Vec::with_capacity(if imitating { num_steps } else { 0 });
+    let mut b_mean = Vec::with_capacity(if imitating { num_steps } else { 0 });
+    let mut values: Vec<f32> = Vec::with_capacity(batch_size);
+    let mut rewards: Vec<f32> = Vec::with_capacity(batch_size);
+    let mut ends: Vec<bool> = Vec::with_capacity(batch_size);
+    let mut truncs: Vec<bool> = Vec::with_capacity(batch_size);
+    let mut final_values: Vec<f32> = Vec::with_capacity(batch_size);
+    let mut finished: Vec<EpisodeStats> = Vec::new();
+    // the student's token noise, restarted every iteration (resumes repeat)
+    let mut token_noise = NoiseProcess::new(cfg.imitation.token_noise_corr);
+    let Envs { pool, history, obs } = envs;
+    for _step in 0..num_steps {
+        *global_step += num_envs as u64;
+        if let Some(h) = &history.hist {
+            b_hist.push(h.shallow_clone());
+        }
+        b_priv.push(obs.privileged.shallow_clone());
+        b_mask.push(obs.mask.shallow_clone());
+        b_prev.push(obs.prev_action.shallow_clone());
+        let (action, logp, value, policy_mean) = tch::no_grad(|| {
+            // DAgger's student flies on noisy object tokens (imitation.token_noise)
+            let out = agent.forward_with_token_noise(
+                history.hist.as_ref(),
+                &obs.privileged,
+                &obs.mask,
+                &obs.prev_action,
+                if imitating {
+                    cfg.imitation.token_noise
+                } else {
+                    0.0
+                },
+                Some(&mut token_noise),
+            );
+            let std = out.log_std.exp();
+            let action = &out.mean + &std * out.mean.randn_like();
+            let logp = gaussian_log_prob(&action, &out.mean, &out.log_std);
+            (action, logp, out.value, out.mean)
+        });
+        values.extend(to_vec_f32(&value));
+        // the unclipped sample is what PPO's ratio uses; the env gets it clipped
+        let mut sent = actions_of(&action.clamp(-cap as f64, cap as f64));
+        if imitating {
+            // DAgger: label the visited observation; fly the expert with prob. beta
+            let expert = pool.expert_actions()?;
+            let fly_expert = Vec::<f32>::try_from(&Tensor::rand([n], (Kind::Float, Device::Cpu)))
+                .expect("float tensor");
+            for (i, e) in actions_of(&expert.clamp(-cap as f64, cap as f64))
+                .into_iter()
+                .enumerate()
+            {
+                if (fly_expert[i] as f64) < schedule.beta {
+                    sent[i] = e;
+                }
+            }
+            b_expert.push(expert);
+            b_dodge.push(pool.expert_dodging()?);
+            b_mean.push(policy_mean);
+        }
+        b_act.push(action);
+        b_logp.push(logp);
+        let out = pool.step(&sent)?;
+        let scale = cfg.env.reward_scale as f32;
+        rewards.extend(out.reward.iter().map(|&r| r as f32 * scale));
+        let step_ends: Vec<bool> = (0..num_envs)
+            .map(|i| out.terminated[i] || out.truncated[i])
+            .collect();
+        ends.extend(&step_ends);
+        token_noise.restart(&step_ends);
+        truncs.extend(&out.truncated);
+        // a truncated episode is bootstrapped from the value of its final observation
+        let mut fv = vec![0.0f32; num_envs];
+        if out.truncated.iter().any(|&t| t) {
+            let fo = out
+                .final_obs
+                .as_ref()
+                .expect("final obs when an episode ends");
+            let fhist = history.peek_push(agent.frame_rep(&fo.image).as_ref());
+            let v = tch::no_grad(|| {
+                agent
+                    .forward(fhist.as_ref(), &fo.privileged, &fo.mask, &fo.prev_action)
+                    .value
+            });
+            let v = to_vec_f32(&v);
+            for i in 0..num_envs {
+                if out.truncated[i] {
+                    fv[i] = v[i];
                 }
             }
         }
-        if stop && !last_iter {
-            say(
-                &bar,
-                format!(
-                "stopped at iteration {iteration} (checkpoint written); continue with --resume {}",
-                run_dir.display()
-            ),
-            );
-            summary.stopped_early = true;
-            break;
+        final_values.extend(fv);
+        for e in &out.episodes {
+            episodes_csv.row(&[
+                global_step.to_string(),
+                e.env_index.to_string(),
+                e.seed.to_string(),
+                e.condition.clone(),
+                e.outcome.clone(),
+                fmt_f(Some(e.episode_return)),
+                e.length.to_string(),
+                e.gates_passed.to_string(),
+                e.gate_count.to_string(),
+                e.hits.to_string(),
+            ])?;
         }
+        finished.extend(out.episodes);
+        *obs = out.obs;
+        history.push(agent.frame_rep(&obs.image).as_ref(), &step_ends);
     }
-    bar.finish_and_clear();
-    summary.wall_s = start.elapsed().as_secs_f64();
-    let steps_done = summary.global_step - (iteration0 * batch_size as u64);
-    summary.steps_per_s = steps_done as f64 / summary.wall_s.max(1e-9);
-    pool.close();
-    if let Some(mut p) = eval_pool {
-        p.close();
-    }
-    Ok(summary)
+    let last_values = tch::no_grad(|| {
+        agent
+            .forward(
+                history.hist.as_ref(),
+                &obs.privileged,
+                &obs.mask,
+                &obs.prev_action,
+            )
+            .value
+    });
+    let (advantages, returns) = gae(
+        &rewards,
+        &values,
+        &ends,
+        &truncs,
+        &final_values,
+        &to_vec_f32(&last_values),
+        num_envs,
+        cfg.ppo.gamma as f32,
+        cfg.ppo.gae_lambda as f32,
+    );
+    // (steps, envs, ...) -> (steps * envs, ...)
+    let flat = |v: &[Tensor]| -> Tensor {
+        let t = Tensor::stack(v, 0);
+        let mut s = t.size();
+        s.remove(0);
+        s[0] = -1;
+        t.reshape(&s)
+    };
+    Ok(Batch {
+        hist: (!b_hist.is_empty()).then(|| flat(&b_hist)),
+        privileged: flat(&b_priv),
+        mask: flat(&b_mask),
+        prev: flat(&b_prev),
+        actions: flat(&b_act),
+        logp: flat(&b_logp),
+        advantages: Tensor::from_slice(&advantages),
+        returns_t: Tensor::from_slice(&returns),
+        values_t: Tensor::from_slice(&values),
+        expert: imitating.then(|| (flat(&b_expert), flat(&b_dodge), flat(&b_mean))),
+        values,
+        returns,
+        finished,
+    })
 }
 
-/// What a NaN-stop message names as kept: the run's latest checkpoint, if any.
-fn last_good_checkpoint(run_dir: &Path) -> anyhow::Result<String> {
-    Ok(latest_checkpoint(run_dir)?
-        .map(|p| p.display().to_string())
-        .unwrap_or_else(|| "none (no checkpoint yet)".into()))
+/// What an update reports for `metrics.csv`.
+#[derive(Default)]
+struct UpdateStats {
+    /// PPO: the last minibatch's loss parts.
+    last: Option<crate::ppo::LossParts>,
+    clipfracs: Vec<f64>,
+    grad_norm: f64,
+    imitation_loss: Option<f64>,
+    imitation_entropy: Option<f64>,
+    on_policy: OnPolicyError,
+}
+
+/// The imitation iterations' update: the policy's mean fitted to the expert's
+/// labels (and the value head to the returns) on this batch or, aggregating,
+/// on minibatches of every labelled observation so far.
+fn imitation_update(
+    cfg: &TrainConfig,
+    agent: &Agent,
+    b: &Batch,
+    mut im_data: Option<&mut crate::imitation::ImitationData>,
+    iteration: u64,
+    run_dir: &Path,
+    step: &mut dyn FnMut(&Tensor) -> f64,
+) -> anyhow::Result<UpdateStats> {
+    let batch_size = cfg.batch_size();
+    let minibatch_size = cfg.minibatch_size();
+    let (b_expert, b_dodge, b_mean) = b.expert.as_ref().expect("an imitation batch");
+    let mut stats = UpdateStats {
+        on_policy: OnPolicyError::of(b_mean, b_expert, b_dodge),
+        ..UpdateStats::default()
+    };
+    if let Some(d) = im_data.as_deref_mut() {
+        d.push(&crate::imitation::Minibatch {
+            hist: b.hist.as_ref().map(|h| h.shallow_clone()),
+            privileged: b.privileged.shallow_clone(),
+            mask: b.mask.shallow_clone(),
+            prev: b.prev.shallow_clone(),
+            label: b_expert.shallow_clone(),
+            ret: b.returns_t.shallow_clone(),
+            dodge: b_dodge.shallow_clone(),
+        })?;
+    }
+    let epochs = cfg.imitation.epochs.unwrap_or(cfg.ppo.update_epochs);
+    for epoch in 0..epochs {
+        let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, Device::Cpu));
+        for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
+            // the whole aggregated set (DAgger) or this iteration's batch
+            let mb_data = match &im_data {
+                Some(d) => d.sample(minibatch_size as i64),
+                None => {
+                    let idx = perm.narrow(0, start_i as i64, minibatch_size as i64);
+                    crate::imitation::Minibatch {
+                        hist: b.hist.as_ref().map(|h| h.index_select(0, &idx)),
+                        privileged: b.privileged.index_select(0, &idx),
+                        mask: b.mask.index_select(0, &idx),
+                        prev: b.prev.index_select(0, &idx),
+                        label: b_expert.index_select(0, &idx),
+                        ret: b.returns_t.index_select(0, &idx),
+                        dodge: b_dodge.index_select(0, &idx),
+                    }
+                }
+            };
+            let out = agent.forward_with_token_noise(
+                mb_data.hist.as_ref(),
+                &mb_data.privileged,
+                &mb_data.mask,
+                &mb_data.prev,
+                cfg.imitation.token_noise,
+                None,
+            );
+            let (mut loss, se) = imitation_loss_parts(
+                &out.mean,
+                &out.log_std,
+                &mb_data.label,
+                &out.value,
+                &mb_data.ret,
+                cfg.ppo.vf_coef,
+                cfg.imitation.loss,
+            );
+            if cfg.debug.inject_nan_at_iteration == Some(iteration) {
+                loss = &loss * f64::NAN;
+            }
+            ensure_finite(
+                loss.double_value(&[]),
+                "imitation loss",
+                &format!("iteration {iteration}, epoch {epoch}, minibatch {mb}"),
+                run_dir,
+            )?;
+            stats.grad_norm = step(&loss);
+            stats.imitation_loss = Some(se);
+            stats.imitation_entropy = Some(
+                gaussian_entropy(&out.log_std)
+                    .mean(Kind::Float)
+                    .double_value(&[]),
+            );
+        }
+    }
+    Ok(stats)
+}
+
+/// PPO's update (CleanRL's): `update_epochs` epochs of shuffled minibatches of
+/// the clipped surrogate + value + entropy loss, stopping early past `target_kl`.
+fn ppo_update(
+    cfg: &TrainConfig,
+    agent: &Agent,
+    b: &Batch,
+    iteration: u64,
+    run_dir: &Path,
+    step: &mut dyn FnMut(&Tensor) -> f64,
+) -> anyhow::Result<UpdateStats> {
+    let batch_size = cfg.batch_size();
+    let minibatch_size = cfg.minibatch_size();
+    let coefs = LossCoefs {
+        clip_coef: cfg.ppo.clip_coef,
+        clip_vloss: cfg.ppo.clip_vloss,
+        ent_coef: cfg.ppo.ent_coef,
+        vf_coef: cfg.ppo.vf_coef,
+        norm_adv: cfg.ppo.norm_adv,
+    };
+    let mut stats = UpdateStats::default();
+    'epochs: for epoch in 0..cfg.ppo.update_epochs {
+        let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, Device::Cpu));
+        for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
+            let idx = perm.narrow(0, start_i as i64, minibatch_size as i64);
+            let hist_mb = b.hist.as_ref().map(|h| h.index_select(0, &idx));
+            let out = agent.forward(
+                hist_mb.as_ref(),
+                &b.privileged.index_select(0, &idx),
+                &b.mask.index_select(0, &idx),
+                &b.prev.index_select(0, &idx),
+            );
+            let new_logp =
+                gaussian_log_prob(&b.actions.index_select(0, &idx), &out.mean, &out.log_std);
+            let entropy = gaussian_entropy(&out.log_std);
+            let mut parts = ppo_loss(
+                &new_logp,
+                &b.logp.index_select(0, &idx),
+                &b.advantages.index_select(0, &idx),
+                &out.value,
+                &b.values_t.index_select(0, &idx),
+                &b.returns_t.index_select(0, &idx),
+                &entropy,
+                coefs,
+            );
+            if cfg.debug.inject_nan_at_iteration == Some(iteration) {
+                parts.loss = &parts.loss * f64::NAN;
+            }
+            ensure_finite(
+                parts.loss.double_value(&[]),
+                "loss",
+                &format!(
+                    "iteration {iteration}, epoch {epoch}, minibatch {mb} (policy {}, \
+                     value {}, entropy {})",
+                    parts.pg_loss.double_value(&[]),
+                    parts.v_loss.double_value(&[]),
+                    parts.entropy.double_value(&[])
+                ),
+                run_dir,
+            )?;
+            stats.grad_norm = step(&parts.loss);
+            stats.clipfracs.push(parts.clipfrac.double_value(&[]));
+            let kl = parts.approx_kl.double_value(&[]);
+            stats.last = Some(parts);
+            if cfg.ppo.target_kl.is_some_and(|t| kl > t) {
+                break 'epochs;
+            }
+        }
+    }
+    Ok(stats)
 }
 
 /// The imitation loss of a minibatch: `(total, squared error)`. The policy part is
 /// the Gaussian's negative log-likelihood of the expert's action (`nll`) or the
-/// squared error of its mean (`mse`), averaged over the samples with `weights`
-/// where given (`sum(w * l) / sum(w)`; None: the plain mean); the value head
-/// learns the returns beside it (`vf_coef * 0.5 * (v - R)^2`, as in PPO,
-/// unweighted). The second value, logged as `losses/imitation_loss` either way,
-/// is the unweighted squared error of the mean against the expert's action (m/s,
-/// summed over vx, vy, vz, averaged over the batch).
-#[allow(clippy::too_many_arguments)]
+/// squared error of its mean (`mse`), averaged over the samples; the value head
+/// learns the returns beside it (`vf_coef * 0.5 * (v - R)^2`, as in PPO). The
+/// second value, logged as `losses/imitation_loss` either way, is the squared
+/// error of the mean against the expert's action (m/s, summed over vx, vy, vz,
+/// averaged over the batch).
 pub fn imitation_loss_parts(
     mean: &Tensor,
     log_std: &Tensor,
     expert: &Tensor,
     value: &Tensor,
     returns: &Tensor,
-    weights: Option<&Tensor>,
     vf_coef: f64,
     kind: crate::config::ImitationLoss,
 ) -> (Tensor, f64) {
@@ -923,19 +1085,9 @@ pub fn imitation_loss_parts(
         crate::config::ImitationLoss::Mse => se,
         crate::config::ImitationLoss::Nll => -gaussian_log_prob(expert, mean, log_std),
     };
-    let policy = match weights {
-        None => per_sample.mean(Kind::Float),
-        Some(w) => (per_sample * w).sum(Kind::Float) / w.sum(Kind::Float),
-    };
+    let policy = per_sample.mean(Kind::Float);
     let v = (value.view(-1) - returns).square().mean(Kind::Float) * 0.5;
     (policy + v * vf_coef, se_value)
-}
-
-/// Per-sample imitation weights from the expert's dodge flags (1.0 dodge, 0.0
-/// gate steering): `dodge_weight` for a dodge, 1 otherwise; None when
-/// `dodge_weight` is 1 (the plain mean, bit for bit what an unweighted run does).
-pub fn dodge_weights(dodge: &Tensor, dodge_weight: f64) -> Option<Tensor> {
-    (dodge_weight != 1.0).then(|| dodge * (dodge_weight - 1.0) + 1.0)
 }
 
 /// DAgger's on-policy error: the squared error (m/s, summed over vx, vy, vz) of the
@@ -979,31 +1131,6 @@ impl OnPolicyError {
             se_steer: avg(false),
         }
     }
-}
-
-/// A log line: above the progress bar on a terminal, plain stderr otherwise (nohup logs).
-fn say(bar: &indicatif::ProgressBar, line: impl AsRef<str>) {
-    if bar.is_hidden() {
-        eprintln!("{}", line.as_ref());
-    } else {
-        bar.println(line);
-    }
-}
-
-fn progress_bar(show: bool, total: u64, pos: u64) -> indicatif::ProgressBar {
-    if !show {
-        return indicatif::ProgressBar::hidden();
-    }
-    let bar = indicatif::ProgressBar::new(total);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} steps {per_sec} ETA {eta}",
-        )
-        .unwrap()
-        .progress_chars("=> "),
-    );
-    bar.set_position(pos);
-    bar
 }
 
 /// `checkpoints/imitation-final/`: the checkpoint at the end of the imitation

@@ -202,3 +202,70 @@ pub fn publish_checkpoint(tmp: &Path, final_dir: &Path, keep: usize) -> std::io:
     }
     Ok(())
 }
+
+/// The run folder at the start of a run, both phases: a resumed run's latest
+/// checkpoint (`Some`), or a new run's folder made with its `config.toml`
+/// written and the `csvs` of an earlier attempt removed (`None`; a folder that
+/// already holds a checkpoint is refused).
+pub fn open_run(
+    run_dir: &Path,
+    resume: bool,
+    config_toml: &str,
+    csvs: &[&str],
+) -> anyhow::Result<Option<PathBuf>> {
+    if resume {
+        let ck = latest_checkpoint(run_dir)?
+            .ok_or_else(|| anyhow::anyhow!("--resume {}: no checkpoint yet", run_dir.display()))?;
+        return Ok(Some(ck));
+    }
+    anyhow::ensure!(
+        latest_checkpoint(run_dir)?.is_none(),
+        "{} already holds a run; use --resume or another --name",
+        run_dir.display()
+    );
+    std::fs::create_dir_all(run_dir.join("checkpoints"))?;
+    for f in csvs {
+        let _ = std::fs::remove_file(run_dir.join(f));
+    }
+    write_atomic(&run_dir.join("config.toml"), config_toml.as_bytes())?;
+    Ok(None)
+}
+
+/// A progress bar on stderr (`show`), or a hidden one.
+pub fn progress_bar(show: bool, total: u64, pos: u64, template: &str) -> indicatif::ProgressBar {
+    if !show {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(template)
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_position(pos);
+    bar
+}
+
+/// A log line: above the progress bar on a terminal, plain stderr otherwise (nohup logs).
+pub fn say(bar: &indicatif::ProgressBar, line: impl AsRef<str>) {
+    if bar.is_hidden() {
+        eprintln!("{}", line.as_ref());
+    } else {
+        bar.println(line);
+    }
+}
+
+/// A loss that is not finite stops the run before the update it would make;
+/// the message names where (`at`) and the run's last good checkpoint.
+pub fn ensure_finite(value: f64, what: &str, at: &str, run_dir: &Path) -> anyhow::Result<()> {
+    if value.is_finite() {
+        return Ok(());
+    }
+    let kept = latest_checkpoint(run_dir)?
+        .map(|p| p.display().to_string())
+        .unwrap_or_else(|| "none (no checkpoint yet)".into());
+    anyhow::bail!(
+        "non-finite {what} ({value}) at {at}; the run stopped before the update; \
+         last good checkpoint: {kept}"
+    )
+}

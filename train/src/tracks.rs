@@ -41,8 +41,6 @@ pub struct TracksSpec<'a> {
     pub probe_episodes: u64,
     pub sim: serde_json::Value,
     pub dinov2_weights: Option<&'a Path>,
-    /// The dynamics node's gate_smoothing (1: off), on the tracked and probe episodes.
-    pub gate_smoothing: f32,
 }
 
 /// One step of the tracked episode, as kept in memory.
@@ -63,7 +61,6 @@ pub struct TracksSummary {
     pub condition: String,
     pub seed: u64,
     pub probe_episodes: u64,
-    pub gate_smoothing: f32,
     pub probe_samples_gate: usize,
     pub probe_samples_projectile: usize,
     /// R^2 of the probe on the tracked episode's true tokens, per axis (x, y, z).
@@ -201,7 +198,6 @@ pub fn tracks(spec: &TracksSpec<'_>, out_dir: &Path) -> anyhow::Result<TracksSum
         sim: spec.sim.clone(),
         dinov2_weights: spec.dinov2_weights,
         ablation: crate::evaluate::Ablation::none(),
-        gate_smoothing: spec.gate_smoothing,
     };
 
     // ---- probe data: the agent's own flights, true tokens -> true positions
@@ -350,7 +346,6 @@ pub fn tracks(spec: &TracksSpec<'_>, out_dir: &Path) -> anyhow::Result<TracksSum
         condition: spec.condition.into(),
         seed: spec.seed,
         probe_episodes: spec.probe_episodes,
-        gate_smoothing: spec.gate_smoothing,
         probe_samples_gate: gx.len(),
         probe_samples_projectile: px.len(),
         probe_r2_gate: r2(&g_true, &g_probe),

@@ -3,6 +3,7 @@
 mod common;
 
 use visdyn_models::CommandFrame;
+use visdyn_train::config::{load_toml, Phase2Config, RETIRED_PHASE2};
 use visdyn_train::phase1::check_config;
 use visdyn_train::TrainConfig;
 
@@ -20,26 +21,66 @@ fn error_of(text: &str) -> String {
     }
 }
 
+/// Every file in `train/configs/` and every run config of a shipped agent
+/// (`models/shipped/**/phase{1,2}_config.toml`), by name: `phase2_*` is a
+/// phase-2 config, everything else in `train/configs/` a phase-1 one.
+fn committed_configs() -> Vec<(std::path::PathBuf, u8)> {
+    let root = common::repo_root();
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(root.join("train/configs")).unwrap() {
+        let p = entry.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        assert!(
+            name.ends_with(".toml"),
+            "{}: train/configs holds configs only",
+            p.display()
+        );
+        out.push((p, if name.starts_with("phase2") { 2 } else { 1 }));
+    }
+    fn shipped(dir: &std::path::Path, out: &mut Vec<(std::path::PathBuf, u8)>) {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let p = entry.unwrap().path();
+            match p.file_name().unwrap().to_str().unwrap() {
+                _ if p.is_dir() => shipped(&p, out),
+                "phase1_config.toml" => out.push((p, 1)),
+                "phase2_config.toml" => out.push((p, 2)),
+                _ => {}
+            }
+        }
+    }
+    shipped(&root.join("models/shipped"), &mut out);
+    out.sort();
+    out
+}
+
 #[test]
-fn every_committed_config_is_valid() {
+fn every_committed_and_shipped_config_parses_with_its_phases_parser() {
     common::python();
     // paths inside the configs are relative to the repository root, where the commands run
     std::env::set_current_dir(common::repo_root()).unwrap();
-    let dir = common::repo_root().join("train/configs");
-    let mut n = 0;
-    for entry in std::fs::read_dir(dir).unwrap() {
-        let p = entry.unwrap().path();
-        let phase2 = p
-            .file_name()
-            .is_some_and(|n| n.to_string_lossy().starts_with("phase2"));
-        // phase-2 configs are another type (train/src/phase2.rs, tested there)
-        if p.extension().is_some_and(|e| e == "toml") && !phase2 {
-            let cfg = TrainConfig::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-            check_config(&cfg).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-            n += 1;
+    let configs = committed_configs();
+    let mut phase2 = 0;
+    for (p, phase) in &configs {
+        let name = p.display();
+        if *phase == 1 {
+            // phase 1: everything, the sim table by the simulator too
+            let cfg = TrainConfig::load(p).unwrap_or_else(|e| panic!("{name}: {e}"));
+            check_config(&cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
+        } else {
+            // phase 2: the values (the paths name run folders that exist once
+            // phase 1 and its rollouts are done)
+            let cfg = load_toml(p, RETIRED_PHASE2, Phase2Config::validate_values)
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert!(!cfg.data.bags.is_empty(), "{name}: trains from bags");
+            phase2 += 1;
         }
     }
-    assert!(n >= 6, "{n} configs");
+    let shipped = configs
+        .iter()
+        .filter(|(p, _)| p.starts_with(common::repo_root().join("models/shipped")))
+        .count();
+    assert!(shipped >= 9, "{shipped} shipped run configs");
+    assert!(phase2 >= 4, "{phase2} phase-2 configs");
 }
 
 #[test]
@@ -49,12 +90,105 @@ fn the_policy_acts_in_the_sim_configs_command_frame() {
     )
     .unwrap();
     assert_eq!(heading.policy_config().frame, CommandFrame::Heading);
-    let world =
-        TrainConfig::load(&common::repo_root().join("train/configs/phase1_privileged.toml"))
-            .unwrap();
+    let world = TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml")).unwrap();
     assert_eq!(world.policy_config().frame, CommandFrame::World);
 }
 
+#[test]
+fn retired_options_parse_only_at_their_neutral_value() {
+    // phase 1: imitation.dodge_weight (old run folders carry 1.0)
+    let old = format!("{}\n[imitation]\ndodge_weight = 1.0\n", base());
+    let cfg = TrainConfig::from_toml(&old, "old.toml").unwrap();
+    assert_eq!(cfg, TrainConfig::from_toml(&base(), "base.toml").unwrap());
+    assert!(!cfg.to_toml().contains("dodge_weight"));
+    let e = error_of(&format!("{}\n[imitation]\ndodge_weight = 4.0\n", base()));
+    assert!(
+        e.contains("imitation.dodge_weight") && e.contains("retired"),
+        "{e}"
+    );
+    // phase 2: each retired key at its neutral value reads as without it
+    let p2 = phase2_base();
+    let plain = Phase2Config::from_toml(&p2, "t").unwrap();
+    for (table, neutral, other) in [
+        ("data", "photometric = 0.0", "photometric = 0.4"),
+        ("data", "onpolicy_keep = 0", "onpolicy_keep = 4096"),
+        ("dynamics", "gate_weight = 1.0", "gate_weight = 4.0"),
+        (
+            "dynamics",
+            "patch_positions = false",
+            "patch_positions = true",
+        ),
+    ] {
+        let with = |line: &str| {
+            if p2.contains(&format!("[{table}]\n")) {
+                p2.replace(&format!("[{table}]\n"), &format!("[{table}]\n{line}\n"))
+            } else {
+                format!("{p2}[{table}]\n{line}\n")
+            }
+        };
+        assert_eq!(Phase2Config::from_toml(&with(neutral), "t").unwrap(), plain);
+        let e = Phase2Config::from_toml(&with(other), "t")
+            .unwrap_err()
+            .to_string();
+        let key = format!("{table}.{}", neutral.split(' ').next().unwrap());
+        assert!(e.contains(&key) && e.contains("retired"), "{e}");
+    }
+}
+
+fn phase2_base() -> String {
+    format!(
+        "[run]\nname = \"x\"\nseed = 1\nrounds = 2\n[policy]\ncheckpoint = \"{}\"\n\
+         [data]\nonpolicy_steps = 10\n[env]\nnum_envs = 1\n\
+         [optim]\nlearning_rate = 0.001\nbatch_size = 4\nupdates_per_round = 1\n",
+        std::env::temp_dir().display()
+    )
+}
+
+#[test]
+fn a_phase2_config_with_an_unknown_key_or_an_impossible_value_names_the_key() {
+    let dir = std::env::temp_dir();
+    let base = phase2_base();
+    Phase2Config::from_toml(&base, "t").unwrap();
+    let e = Phase2Config::from_toml(&format!("{base}colour = 1\n"), "t").unwrap_err();
+    assert!(e.to_string().contains("colour"), "{e}");
+    let e = Phase2Config::from_toml(&base.replace("rounds = 2", "rounds = 0"), "t").unwrap_err();
+    assert!(e.to_string().contains("run.rounds"), "{e}");
+    let e =
+        Phase2Config::from_toml(&format!("{base}[dynamics]\nnum_heads = 5\n"), "t").unwrap_err();
+    assert!(e.to_string().contains("num_heads"), "{e}");
+    let e = Phase2Config::from_toml(&format!("{base}[dynamics]\nencoder = \"dino\"\n"), "t")
+        .unwrap_err();
+    assert!(e.to_string().contains("dynamics.encoder"), "{e}");
+    let e = Phase2Config::from_toml(
+        &base.replace(&dir.display().to_string(), "/nonexistent/ck"),
+        "t",
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("policy.checkpoint"), "{e}");
+    let e = Phase2Config::from_toml(
+        &format!("{base}[dynamics]\ninit = \"/nonexistent/run\"\n"),
+        "t",
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("dynamics.init"), "{e}");
+    // encoder_init: only for a trainable encoder, and the folder must hold one
+    let e = Phase2Config::from_toml(
+        &format!("{base}[dynamics]\nencoder_init = \"{}\"\n", dir.display()),
+        "t",
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("dynamics.encoder_init"), "{e}");
+    let e = Phase2Config::from_toml(
+        &format!(
+            "{base}[dynamics]\nencoder = \"trainable\"\nencoder_init = \"/nonexistent/agent\"\n"
+        ),
+        "t",
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("encoder.safetensors"), "{e}");
+    let e = Phase2Config::from_toml(&format!("{base}anneal_lr = \"yes\"\n"), "t").unwrap_err();
+    assert!(e.to_string().contains("anneal_lr"), "{e}");
+}
 #[test]
 fn unknown_keys_name_the_key() {
     let e = error_of(&base().replace("learning_rate =", "lerning_rate ="));

@@ -1,11 +1,11 @@
-//! The imitation (DAgger) loss with dodge weights, and the on-policy error split by
-//! the expert's dodge flag: small pure functions, checked against sums done by hand.
+//! The imitation (DAgger) loss, and the on-policy error split by the expert's
+//! dodge flag: small pure functions, checked against sums done by hand.
 
 mod common;
 
 use tch::{Kind, Tensor};
 use visdyn_train::config::ImitationLoss;
-use visdyn_train::phase1::{dodge_weights, imitation_loss_parts, OnPolicyError};
+use visdyn_train::phase1::{imitation_loss_parts, OnPolicyError};
 
 fn t(v: &[f32], shape: &[i64]) -> Tensor {
     Tensor::from_slice(v).view(shape)
@@ -50,44 +50,33 @@ fn scalar(x: &Tensor) -> f64 {
 }
 
 #[test]
-fn weight_one_is_the_plain_mean_and_the_weighted_mean_is_sum_w_l_over_sum_w() {
-    let (mean, expert, log_std, value, returns, dodge) = batch();
+fn the_imitation_loss_is_the_mean_of_the_per_sample_losses_plus_the_value_loss() {
+    let (mean, expert, log_std, value, returns, _) = batch();
     let vf = 0.5;
-    let loss = |w: Option<&Tensor>, kind: ImitationLoss| {
-        imitation_loss_parts(&mean, &log_std, &expert, &value, &returns, w, vf, kind)
+    let loss = |kind: ImitationLoss| {
+        imitation_loss_parts(&mean, &log_std, &expert, &value, &returns, vf, kind)
     };
-    assert!(dodge_weights(&dodge, 1.0).is_none());
-    let w = dodge_weights(&dodge, 4.0).unwrap();
-    assert_eq!(Vec::<f32>::try_from(&w).unwrap(), vec![1.0, 1.0, 4.0, 4.0]);
-
     // per-sample squared errors: 1, 0, 4, 1 (mean 1.5); value loss 0.5 * mean((v-R)^2)
     // = 0.5 * (1 + 0 + 1 + 4) / 4 = 0.75
     let se = [1.0, 0.0, 4.0, 1.0];
     let v_loss = 0.75;
-    let (plain, se_plain) = loss(None, ImitationLoss::Mse);
-    assert!((se_plain - 1.5).abs() < 1e-6);
-    assert!((scalar(&plain) - (1.5 + vf * v_loss)).abs() < 1e-6);
-    let ones = Tensor::ones([4], (Kind::Float, tch::Device::Cpu));
-    let (same, _) = loss(Some(&ones), ImitationLoss::Mse);
-    assert!((scalar(&same) - scalar(&plain)).abs() < 1e-6);
-    let (weighted, se_logged) = loss(Some(&w), ImitationLoss::Mse);
-    let want = (se[0] + se[1] + 4.0 * se[2] + 4.0 * se[3]) / 10.0; // 21 / 10
-    assert!((scalar(&weighted) - (want + vf * v_loss)).abs() < 1e-6);
-    // the logged squared error stays the unweighted one
+    let (mse, se_logged) = loss(ImitationLoss::Mse);
     assert!((se_logged - 1.5).abs() < 1e-6);
+    assert!((scalar(&mse) - (1.5 + vf * v_loss)).abs() < 1e-6);
 
     // nll: per-sample -log N(expert; mean, std), std = e^-0.5 per dim
     let var = (-1.0f64).exp();
     let c = 3.0 * (-0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
-    let nll: Vec<f64> = se.iter().map(|e| e / (2.0 * var) + c).collect();
-    let want = (nll[0] + nll[1] + 4.0 * nll[2] + 4.0 * nll[3]) / 10.0;
-    let (weighted, _) = loss(Some(&w), ImitationLoss::Nll);
+    let nll: f64 = se.iter().map(|e| e / (2.0 * var) + c).sum::<f64>() / 4.0;
+    let (got, se_nll) = loss(ImitationLoss::Nll);
     assert!(
-        (scalar(&weighted) - (want + vf * v_loss)).abs() < 1e-5,
+        (scalar(&got) - (nll + vf * v_loss)).abs() < 1e-5,
         "{} vs {}",
-        scalar(&weighted),
-        want + vf * v_loss
+        scalar(&got),
+        nll + vf * v_loss
     );
+    // the logged squared error is the same whichever loss trains
+    assert!((se_nll - 1.5).abs() < 1e-6);
 }
 
 #[test]

@@ -39,7 +39,6 @@ fn resume_after_kill_9_is_bit_exact() {
     let mut cfg = smoke(iterations);
     cfg.imitation.iterations = 4;
     cfg.imitation.beta_start = 1.0;
-    cfg.imitation.dodge_weight = 3.0; // the weighted loss and the dodge flags resume too
     cfg.imitation.token_noise = 0.5; // and the noise on the student's object tokens,
     cfg.imitation.token_noise_corr = 0.9; // correlated over the rollout's steps
     std::fs::write(&cfg_path, cfg.to_toml()).unwrap();

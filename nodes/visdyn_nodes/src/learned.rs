@@ -195,30 +195,55 @@ impl LearnedPolicy {
     ) -> Result<Self, LoadError> {
         let base = require(dir, "policy", "the policy checkpoint (phase 1)")?;
         let policy = Checkpoint::<PolicyModel>::load(&base, Device::Cpu).map_err(model_err)?;
-        let cfg = policy.model.config().clone();
-        let mismatch = |message: String| LoadError::Mismatch {
-            dir: dir.to_path_buf(),
-            message,
-        };
-        let frames = cfg.image_frames() as usize;
-        let encoder = if frames > 0 {
-            let e = FrameEncoder::load(dir, "encoder", dinov2_weights)?;
-            if e.dim() != cfg.image_dim {
-                return Err(mismatch(format!(
-                    "the encoder makes {}-wide tokens, the policy takes image_dim {}",
-                    e.dim(),
-                    cfg.image_dim
-                )));
-            }
-            Some(e)
+        let encoder = if policy.model.config().image_frames() > 0 {
+            Some(FrameEncoder::load(dir, "encoder", dinov2_weights)?)
         } else {
             None
         };
+        Self::new(policy, encoder, source, speed_cap_mps).map_err(|message| LoadError::Mismatch {
+            dir: dir.to_path_buf(),
+            message,
+        })
+    }
+
+    /// The policy from models in memory (the trainer's evaluation flights fly
+    /// copies of the weights they train); `encoder` is needed exactly for the
+    /// variants with images. The error says which parts do not fit together.
+    pub fn new(
+        policy: Checkpoint<PolicyModel>,
+        encoder: Option<FrameEncoder>,
+        source: ObjectSource,
+        speed_cap_mps: f32,
+    ) -> Result<Self, String> {
+        let cfg = policy.model.config().clone();
+        let frames = cfg.image_frames() as usize;
+        match (&encoder, frames > 0) {
+            (Some(e), true) if e.dim() != cfg.image_dim => {
+                return Err(format!(
+                    "the encoder makes {}-wide tokens, the policy takes image_dim {}",
+                    e.dim(),
+                    cfg.image_dim
+                ))
+            }
+            (None, true) => {
+                return Err(format!(
+                    "variant {} takes images: it needs an image encoder",
+                    cfg.variant.name()
+                ))
+            }
+            (Some(_), false) => {
+                return Err(format!(
+                    "variant {} takes no images: it has no image encoder",
+                    cfg.variant.name()
+                ))
+            }
+            _ => {}
+        }
         if !cfg.uses_objects() && source == ObjectSource::Predicted {
-            return Err(mismatch(format!(
+            return Err(format!(
                 "variant {} takes no object tokens, so it cannot fly on predictions",
                 cfg.variant.name()
-            )));
+            ));
         }
         let name = match (cfg.variant, source) {
             (PolicyVariant::Full, ObjectSource::Privileged) => "learned_privileged",
@@ -449,69 +474,12 @@ impl Policy for LearnedPolicy {
     }
 }
 
-/// Exponential smoothing of the dynamics module's target-gate token over an
-/// episode's frames: `s <- alpha * estimate + (1 - alpha) * s`, started at the
-/// episode's first estimate; `alpha = 1` passes the estimate through. The
-/// module's gate estimate moves from frame to frame many times more than the
-/// gate does (`scripts/gate_error_profile.py`). The projectile slots are left
-/// as they are: their order and presence change from frame to frame.
-#[derive(Debug, Clone, PartialEq)]
-pub struct GateSmoother {
-    alpha: f32,
-    state: Option<Vec<f32>>,
-}
-
-impl GateSmoother {
-    /// `alpha` in (0, 1]: the weight of the newest estimate.
-    pub fn new(alpha: f32) -> Result<Self, String> {
-        if !(alpha > 0.0 && alpha <= 1.0) {
-            return Err(format!(
-                "gate_smoothing {alpha}: the newest estimate's weight must be in (0, 1] (1: off)"
-            ));
-        }
-        Ok(Self { alpha, state: None })
-    }
-
-    /// Off: every estimate as the module made it.
-    pub fn off() -> Self {
-        Self {
-            alpha: 1.0,
-            state: None,
-        }
-    }
-
-    /// A new episode: the next estimate starts the average.
-    pub fn reset(&mut self) {
-        self.state = None;
-    }
-
-    /// Smooths the gate slot (the last `dim` values) of `tokens` in place.
-    pub fn apply(&mut self, tokens: &mut [f32], dim: usize) {
-        if self.alpha >= 1.0 || dim == 0 || tokens.len() < dim {
-            return;
-        }
-        let start = tokens.len() - dim;
-        let gate = &mut tokens[start..];
-        match &mut self.state {
-            Some(s) if s.len() == dim => {
-                for (v, m) in gate.iter_mut().zip(s.iter_mut()) {
-                    *m = self.alpha * *v + (1.0 - self.alpha) * *m;
-                    *v = *m;
-                }
-            }
-            _ => self.state = Some(gate.to_vec()),
-        }
-    }
-}
-
 /// The dynamics module of a checkpoint folder (`dynamics.*` + `dynamics_encoder.*`).
 pub struct LearnedDynamics {
     dynamics: Checkpoint<Dynamics>,
     encoder: FrameEncoder,
     /// Image tokens of the frames of the window, by header stamp (ns), oldest first.
     cache: VecDeque<(i64, Tensor)>,
-    /// Smoothing of the gate token across the node's estimates (off by default).
-    gate: GateSmoother,
 }
 
 impl LearnedDynamics {
@@ -520,28 +488,27 @@ impl LearnedDynamics {
         let base = require(dir, "dynamics", "the dynamics module checkpoint (phase 2)")?;
         let dynamics = Checkpoint::<Dynamics>::load(&base, Device::Cpu).map_err(model_err)?;
         let encoder = FrameEncoder::load(dir, "dynamics_encoder", dinov2_weights)?;
+        Self::new(dynamics, encoder).map_err(|message| LoadError::Mismatch {
+            dir: dir.to_path_buf(),
+            message,
+        })
+    }
+
+    /// The module from models in memory (the trainer's flights on the module it
+    /// trains); the error says why the parts do not fit together.
+    pub fn new(dynamics: Checkpoint<Dynamics>, encoder: FrameEncoder) -> Result<Self, String> {
         if encoder.dim() != dynamics.model.config().image_dim {
-            return Err(LoadError::Mismatch {
-                dir: dir.to_path_buf(),
-                message: format!(
-                    "the dynamics encoder makes {}-wide tokens, the module takes image_dim {}",
-                    encoder.dim(),
-                    dynamics.model.config().image_dim
-                ),
-            });
+            return Err(format!(
+                "the dynamics encoder makes {}-wide tokens, the module takes image_dim {}",
+                encoder.dim(),
+                dynamics.model.config().image_dim
+            ));
         }
         Ok(Self {
             dynamics,
             encoder,
             cache: VecDeque::new(),
-            gate: GateSmoother::off(),
         })
-    }
-
-    /// Smooths the gate token of the node's estimates ([`GateSmoother`]).
-    pub fn set_gate_smoothing(&mut self, alpha: f32) -> Result<(), String> {
-        self.gate = GateSmoother::new(alpha)?;
-        Ok(())
     }
 
     /// N: the pairs the module looks at.
@@ -620,10 +587,6 @@ impl DynamicsModel for LearnedDynamics {
         false
     }
 
-    fn reset(&mut self) {
-        self.gate.reset();
-    }
-
     fn estimate(&mut self, input: &DynamicsInput<'_>) -> Result<Estimate, DynamicsError> {
         let failed = |message: String| DynamicsError::Model {
             model: "learned",
@@ -658,8 +621,7 @@ impl DynamicsModel for LearnedDynamics {
             };
             frames.push((tokens, p.action.map(|v| v as f32)));
         }
-        let (mut tokens, presence) = self.estimate_window(&frames).map_err(failed)?;
-        self.gate.apply(&mut tokens, self.token_dim());
+        let (tokens, presence) = self.estimate_window(&frames).map_err(failed)?;
         Ok(Estimate {
             tokens,
             presence,

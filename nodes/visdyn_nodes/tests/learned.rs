@@ -14,9 +14,7 @@ use visdyn_msgs::{
     builtin_interfaces::Time, geometry_msgs, msg, sensor_msgs, std_msgs, RosMessage,
 };
 use visdyn_nodes::dynamics::DynamicsNode;
-use visdyn_nodes::learned::{
-    Frame, GateSmoother, LearnedDynamics, LearnedPolicy, LoadError, ObjectSource,
-};
+use visdyn_nodes::learned::{Frame, LearnedDynamics, LearnedPolicy, LoadError, ObjectSource};
 use visdyn_nodes::policy::{Policy as _, PolicyError, PolicyNode};
 
 fn folder(name: &str) -> PathBuf {
@@ -366,92 +364,4 @@ fn the_dynamics_module_gives_the_same_estimate_with_cached_and_fresh_tokens() {
     let c = last.unwrap();
     assert_eq!(c.tokens, f.tokens);
     assert_eq!(c.token_presence, f.token_presence);
-}
-
-#[test]
-fn the_gate_smoother_averages_only_the_gate_slot_and_restarts_at_reset() {
-    // 2 slots of width 2: a projectile slot, then the gate
-    let apply = |g: &mut GateSmoother, t: [f32; 4]| {
-        let mut t = t.to_vec();
-        g.apply(&mut t, 2);
-        t
-    };
-    let mut g = GateSmoother::new(0.25).unwrap();
-    let first = apply(&mut g, [9.0, 9.0, 4.0, 8.0]);
-    assert_eq!(
-        first,
-        [9.0, 9.0, 4.0, 8.0],
-        "the first estimate starts the average"
-    );
-    let second = apply(&mut g, [1.0, 1.0, 0.0, 0.0]);
-    assert_eq!(
-        second,
-        [1.0, 1.0, 3.0, 6.0],
-        "0.25 * new + 0.75 * old, the gate only"
-    );
-    g.reset();
-    assert_eq!(apply(&mut g, [1.0, 1.0, 0.0, 0.0]), [1.0, 1.0, 0.0, 0.0]);
-    // off passes everything through
-    let mut off = GateSmoother::off();
-    for _ in 0..2 {
-        assert_eq!(apply(&mut off, [1.0, 2.0, 3.0, 4.0]), [1.0, 2.0, 3.0, 4.0]);
-    }
-    for bad in [0.0, -0.5, 1.5, f32::NAN] {
-        assert!(GateSmoother::new(bad)
-            .unwrap_err()
-            .contains("gate_smoothing"));
-    }
-}
-
-#[test]
-fn a_dynamics_node_with_gate_smoothing_averages_its_gate_token_per_episode() {
-    let dir = folder("smoothing");
-    write_agent(&dir, PolicyVariant::Full, true);
-    let mut plain = DynamicsNode::new(LearnedDynamics::load(&dir, None).unwrap(), 4, 0.5);
-    let mut m = LearnedDynamics::load(&dir, None).unwrap();
-    let dim = m.token_dim();
-    m.set_gate_smoothing(0.5).unwrap();
-    assert!(m.set_gate_smoothing(0.0).is_err());
-    m.set_gate_smoothing(0.5).unwrap();
-    let mut smooth = DynamicsNode::new(m, 4, 0.5);
-    let fly = |node: &mut DynamicsNode<LearnedDynamics>, secs: std::ops::RangeInclusive<i32>| {
-        let mut out = Vec::new();
-        for sec in secs {
-            node.on_image(image(sec, 64), 0.0);
-            out.push(node.poll(0.0).unwrap().unwrap());
-            node.on_action(&target(sec, 0.1 * f64::from(sec)));
-        }
-        out
-    };
-    let (p, s) = (fly(&mut plain, 1..=4), fly(&mut smooth, 1..=4));
-    let gate = |e: &visdyn_msgs::msg::DynamicsEstimate| e.tokens[e.tokens.len() - dim..].to_vec();
-    let proj = |e: &visdyn_msgs::msg::DynamicsEstimate| e.tokens[..e.tokens.len() - dim].to_vec();
-    assert_eq!(
-        gate(&s[0]),
-        gate(&p[0]),
-        "the episode's first estimate as it is"
-    );
-    let mut avg = gate(&p[0]);
-    for k in 1..4 {
-        for (a, v) in avg.iter_mut().zip(gate(&p[k])) {
-            *a = 0.5 * v + 0.5 * *a;
-        }
-        let got = gate(&s[k]);
-        assert!(
-            got.iter().zip(&avg).all(|(x, y)| (x - y).abs() < 1e-5),
-            "frame {k}"
-        );
-        assert_ne!(got, gate(&p[k]));
-        assert_eq!(
-            proj(&s[k]),
-            proj(&p[k]),
-            "the projectile slots are not smoothed"
-        );
-        assert_eq!(s[k].token_presence, p[k].token_presence);
-    }
-    // a new episode starts the average again
-    plain.reset();
-    smooth.reset();
-    let (p, s) = (fly(&mut plain, 10..=10), fly(&mut smooth, 10..=10));
-    assert_eq!(s[0].tokens, p[0].tokens);
 }

@@ -8,8 +8,9 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use visdyn_train::config::Phase2Config;
 use visdyn_train::phase1::{self, RunOptions};
-use visdyn_train::phase2::{self, Phase2Config};
+use visdyn_train::phase2;
 use visdyn_train::TrainConfig;
 
 #[derive(Parser)]
@@ -106,10 +107,6 @@ enum Cmd {
         /// (gate or projectiles) absent.
         #[arg(long)]
         hide: Option<String>,
-        /// The dynamics node's gate_smoothing (vision, b3): the newest estimate's
-        /// weight in an exponential average of the gate token, in (0, 1]; 1: off.
-        #[arg(long, default_value_t = 1.0)]
-        gate_smoothing: f32,
         /// Also write every control step (seed, step, velocity target, privileged
         /// rows) as JSON lines here: for comparing with a graph flight's bag.
         #[arg(long)]
@@ -139,9 +136,6 @@ enum Cmd {
         sim: String,
         #[arg(long)]
         dinov2_weights: Option<PathBuf>,
-        /// The dynamics node's gate_smoothing (1: off).
-        #[arg(long, default_value_t = 1.0)]
-        gate_smoothing: f32,
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
@@ -299,7 +293,6 @@ fn main() -> anyhow::Result<()> {
             dinov2_weights,
             oracle,
             hide,
-            gate_smoothing,
             trace,
             out,
         } => {
@@ -339,7 +332,6 @@ fn main() -> anyhow::Result<()> {
                     sim,
                     dinov2_weights: dinov2_weights.as_deref(),
                     ablation,
-                    gate_smoothing,
                 },
                 &mut observe,
             )?;
@@ -363,7 +355,6 @@ fn main() -> anyhow::Result<()> {
             probe_episodes,
             sim,
             dinov2_weights,
-            gate_smoothing,
             out,
         } => {
             let sim = parse_sim(&sim)?;
@@ -377,7 +368,6 @@ fn main() -> anyhow::Result<()> {
                     probe_episodes,
                     sim,
                     dinov2_weights: dinov2_weights.as_deref(),
-                    gate_smoothing,
                 },
                 &out,
             )?;

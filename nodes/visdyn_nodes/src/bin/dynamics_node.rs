@@ -7,9 +7,7 @@
 //! features), `window_length` (N, default 4; a learned module uses its own N
 //! and P_max), `max_projectiles` (P_max, default 3),
 //! `match_timeout_secs` (wall time a frame waits for its truth, default
-//! 0.25 s), `gate_smoothing` (learned: the newest estimate's weight in an
-//! exponential average of the target-gate token over the episode, in (0, 1];
-//! default 1, off; see `visdyn_nodes::learned::GateSmoother`), `use_sim_time`.
+//! 0.25 s), `use_sim_time`.
 
 use std::path::PathBuf;
 
@@ -26,7 +24,6 @@ const PARAMS: &[&str] = &[
     "match_timeout_secs",
     "checkpoint",
     "dinov2_weights",
-    "gate_smoothing",
 ];
 
 fn main() -> Result<()> {
@@ -46,11 +43,8 @@ fn main() -> Result<()> {
             }
             let dinov2: String = rt.args.param("dinov2_weights", String::new())?;
             let dinov2 = (!dinov2.is_empty()).then(|| PathBuf::from(dinov2));
-            let mut m = LearnedDynamics::load(dir.as_ref(), dinov2.as_deref())
+            let m = LearnedDynamics::load(dir.as_ref(), dinov2.as_deref())
                 .with_context(|| format!("dynamics_node: loading the module from {dir}"))?;
-            let alpha: f64 = rt.args.param("gate_smoothing", 1.0)?;
-            m.set_gate_smoothing(alpha as f32)
-                .map_err(|e| anyhow::anyhow!("parameter {e}"))?;
             window = m.history_frames();
             Box::new(m)
         }

@@ -16,6 +16,3 @@ dynamics_node:
     window_length: 4
     max_projectiles: 3
     match_timeout_secs: 0.25
-    # model learned: weight of the newest gate estimate in an exponential
-    # average over the episode, in (0, 1]; 1: off (docs/training.md, "Gate smoothing")
-    gate_smoothing: 1.0
