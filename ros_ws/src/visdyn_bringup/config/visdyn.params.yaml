@@ -1,8 +1,8 @@
 # Parameters of visdyn's Rust nodes (ROS 2 params file).
 cmd_vel_node:
   ros__parameters:
-    # max_speed_mps, max_vertical_speed_mps: unset, so the system's speed cap
-    # (msgs/topics.toml [limits], what the policies were trained with)
+    max_speed_mps: 3.0
+    max_vertical_speed_mps: 3.0
     max_accel_mps2: 15.0
     target_timeout_secs: 0.1
     rate_hz: 30.0
@@ -16,6 +16,3 @@ dynamics_node:
     window_length: 4
     max_projectiles: 3
     match_timeout_secs: 0.25
-    # model learned: weight of the newest gate estimate in an exponential
-    # average over the episode, in (0, 1]; 1: off (research/0015-gate-smoothing.md)
-    gate_smoothing: 1.0
