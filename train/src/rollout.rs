@@ -67,7 +67,7 @@ impl Models {
                     agent.policy.snapshot(Device::Cpu)?,
                     encoder,
                     source,
-                    speed_cap_mps,
+                    Some(speed_cap_mps),
                 )
                 .map_err(anyhow::Error::msg)
             })

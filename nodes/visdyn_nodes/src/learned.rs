@@ -246,11 +246,13 @@ impl LearnedPolicy {
     /// The policy from models in memory (the trainer's evaluation flights fly
     /// copies of the weights they train); `encoder` is needed exactly for the
     /// variants with images. The error says which parts do not fit together.
+    /// `speed_cap_mps`: the clamp of its actions; `None`, the cap it was
+    /// trained with (the checkpoint's `config.speed_cap_mps`).
     pub fn new(
         policy: Checkpoint<PolicyModel>,
         encoder: Option<FrameEncoder>,
         source: ObjectSource,
-        speed_cap_mps: f32,
+        speed_cap_mps: Option<f32>,
     ) -> Result<Self, String> {
         let cfg = policy.model.config().clone();
         let frames = cfg.image_frames() as usize;

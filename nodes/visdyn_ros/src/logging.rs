@@ -99,18 +99,37 @@ impl<S: Subscriber> Layer<S> for KnownNoise {
     }
 }
 
+/// The subscriber every node logs through: the level `filter`, global and
+/// innermost, so a disabled callsite (RustDDS's per-datagram debug and trace
+/// lines) is never built into an event and the log crate's max level stays
+/// the filter's; then the veto of [`KNOWN_NOISE`], which so sees only what
+/// would be printed; then `output`.
+pub fn subscriber<L>(filter: tracing_subscriber::EnvFilter, output: L) -> impl Subscriber + Send + Sync
+where
+    L: Layer<
+            tracing_subscriber::layer::Layered<
+                KnownNoise,
+                tracing_subscriber::layer::Layered<
+                    tracing_subscriber::EnvFilter,
+                    tracing_subscriber::Registry,
+                >,
+            >,
+        > + Send
+        + Sync,
+{
+    tracing_subscriber::registry()
+        .with(filter)
+        .with(KnownNoise)
+        .with(output)
+}
+
 /// Starts logging to stderr; `RUST_LOG` overrides [`DEFAULT_FILTER`].
 pub fn init() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(DEFAULT_FILTER));
-    let fmt = tracing_subscriber::fmt::layer()
-        .with_writer(std::io::stderr)
-        .with_filter(filter);
+    let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr);
     // A second init (tests) keeps the first subscriber.
-    let _ = tracing_subscriber::registry()
-        .with(KnownNoise)
-        .with(fmt)
-        .try_init();
+    let _ = subscriber(filter, fmt).try_init();
 }
 
 #[cfg(test)]
@@ -143,31 +162,46 @@ mod tests {
         ));
     }
 
+    struct Collect(std::sync::Arc<std::sync::Mutex<Vec<String>>>);
+    impl<S: Subscriber> Layer<S> for Collect {
+        fn on_event(&self, event: &Event<'_>, _cx: Context<'_, S>) {
+            let mut v = MessageVisitor::default();
+            event.record(&mut v);
+            self.0.lock().unwrap().push(v.message);
+        }
+    }
+
     #[test]
     fn a_vetoed_event_reaches_no_layer_and_is_counted() {
-        use std::sync::{Arc, Mutex};
-
-        struct Collect(Arc<Mutex<Vec<String>>>);
-        impl<S: Subscriber> Layer<S> for Collect {
-            fn on_event(&self, event: &Event<'_>, _cx: Context<'_, S>) {
-                let mut v = MessageVisitor::default();
-                event.record(&mut v);
-                self.0.lock().unwrap().push(v.message);
-            }
-        }
-        let seen = Arc::new(Mutex::new(Vec::new()));
-        let sub = tracing_subscriber::registry()
-            .with(KnownNoise)
-            .with(Collect(seen.clone()));
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let sub = subscriber(
+            tracing_subscriber::EnvFilter::new(DEFAULT_FILTER),
+            Collect(seen.clone()),
+        );
         let before = suppressed();
         tracing::subscriber::with_default(sub, || {
             tracing::error!(target: "ros2_client::node", "Simulated clock receive error Foo");
             tracing::error!(target: "ros2_client::node", "Cannot create a reader");
         });
-        assert_eq!(
-            *seen.lock().unwrap(),
-            vec!["Cannot create a reader".to_string()]
-        );
+        assert_eq!(*seen.lock().unwrap(), vec!["Cannot create a reader".to_string()]);
         assert_eq!(suppressed() - before, 1);
+    }
+
+    #[test]
+    fn the_level_filter_still_disables_the_dds_stacks_chatter_before_any_event_is_built() {
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let sub = subscriber(
+            tracing_subscriber::EnvFilter::new(DEFAULT_FILTER),
+            Collect(seen.clone()),
+        );
+        let dispatch = tracing::Dispatch::new(sub);
+        assert_eq!(dispatch.max_level_hint(), Some(tracing::level_filters::LevelFilter::INFO));
+        tracing::dispatcher::with_default(&dispatch, || {
+            assert!(!tracing::enabled!(target: "rustdds::rtps::writer", tracing::Level::WARN));
+            assert!(!tracing::enabled!(target: "rustdds::discovery", tracing::Level::DEBUG));
+            assert!(tracing::enabled!(target: "rustdds::discovery", tracing::Level::WARN));
+            tracing::debug!(target: "rustdds::discovery", "per-datagram detail");
+        });
+        assert!(seen.lock().unwrap().is_empty());
     }
 }
