@@ -104,7 +104,10 @@ impl<S: Subscriber> Layer<S> for KnownNoise {
 /// lines) is never built into an event and the log crate's max level stays
 /// the filter's; then the veto of [`KNOWN_NOISE`], which so sees only what
 /// would be printed; then `output`.
-pub fn subscriber<L>(filter: tracing_subscriber::EnvFilter, output: L) -> impl Subscriber + Send + Sync
+pub fn subscriber<L>(
+    filter: tracing_subscriber::EnvFilter,
+    output: L,
+) -> impl Subscriber + Send + Sync
 where
     L: Layer<
             tracing_subscriber::layer::Layered<
@@ -183,7 +186,10 @@ mod tests {
             tracing::error!(target: "ros2_client::node", "Simulated clock receive error Foo");
             tracing::error!(target: "ros2_client::node", "Cannot create a reader");
         });
-        assert_eq!(*seen.lock().unwrap(), vec!["Cannot create a reader".to_string()]);
+        assert_eq!(
+            *seen.lock().unwrap(),
+            vec!["Cannot create a reader".to_string()]
+        );
         assert_eq!(suppressed() - before, 1);
     }
 
@@ -194,8 +200,11 @@ mod tests {
             tracing_subscriber::EnvFilter::new(DEFAULT_FILTER),
             Collect(seen.clone()),
         );
+        assert_eq!(
+            sub.max_level_hint(),
+            Some(tracing::level_filters::LevelFilter::INFO)
+        );
         let dispatch = tracing::Dispatch::new(sub);
-        assert_eq!(dispatch.max_level_hint(), Some(tracing::level_filters::LevelFilter::INFO));
         tracing::dispatcher::with_default(&dispatch, || {
             assert!(!tracing::enabled!(target: "rustdds::rtps::writer", tracing::Level::WARN));
             assert!(!tracing::enabled!(target: "rustdds::discovery", tracing::Level::DEBUG));
