@@ -16,10 +16,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.mark.skipif(shutil.which("make") is None, reason="no make")
 def test_a_bare_make_prints_the_help_quickly_and_runs_nothing():
+    # As a user types it: not a sub-make of `make test` (which would print
+    # "Entering directory" lines and pass its flags on).
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")}
     t0 = time.monotonic()
     proc = subprocess.Popen(
         ["make"],
         cwd=ROOT,
+        env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

@@ -11,6 +11,9 @@
 //! Parameters: `max_speed_mps`, `max_vertical_speed_mps`, `max_accel_mps2`,
 //! `target_timeout_secs`, `rate_hz`, `use_sim_time`.
 
+#[cfg(not(feature = "ros"))]
+compile_error!("the node binaries need the `ros` feature (a default one): build them without --no-default-features");
+
 use anyhow::Result;
 use visdyn_msgs::{geometry_msgs, msg, topics};
 use visdyn_nodes::cmd_vel::{CmdVelConfig, CmdVelSafety, CmdVelState};

@@ -9,6 +9,9 @@
 //! `match_timeout_secs` (wall time a frame waits for its truth, default
 //! 0.25 s), `use_sim_time`.
 
+#[cfg(not(feature = "ros"))]
+compile_error!("the node binaries need the `ros` feature (a default one): build them without --no-default-features");
+
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};

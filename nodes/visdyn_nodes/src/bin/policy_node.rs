@@ -16,6 +16,9 @@
 //! default, or `heading`; a policy that acts in another frame is refused at
 //! start; `hover` flies in either), `use_sim_time`.
 
+#[cfg(not(feature = "ros"))]
+compile_error!("the node binaries need the `ros` feature (a default one): build them without --no-default-features");
+
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
