@@ -22,7 +22,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: name -> bridge parameters. Small: a few seconds of flight each.
 BAGS = {
-    "fake_seed3": ["fake_world:=true", "seed:=3", "episodes:=2", "time_limit_s:=3.0"],
+    # (the fake world took no time limit when this bag was recorded: its
+    # episodes ran to their end, about 4 s each)
+    "fake_seed3": ["fake_world:=true", "seed:=3", "episodes:=2"],
     "pybullet_seed3": ["seed:=3", "episodes:=1", "time_limit_s:=3.0"],
 }
 

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -250,6 +251,9 @@ class EpisodeRecord:
     mean_time_between_gates_s: float | None = None
     steps: int = 0
     lockstep_timeouts: int = 0
+    #: /cmd_vel samples refused during the episode: not finite as the float32
+    #: the physics takes (NaN, inf, 1e308); they never reach the world.
+    rejected_commands: int = 0
     mode: str = "lockstep"
     realtime_factor: float = 1.0
     trajectory: list[tuple[float, float, float]] = field(default_factory=list)
@@ -284,6 +288,11 @@ class BridgeNode:
         self.clock_offset_s = 0.0  # /clock stays monotonic across episodes
         self.last_cmd = (0.0, 0.0, 0.0)
         self.rejected_cmds = 0
+        self._rejected_logged_at: float | None = None
+        self._rejected_since_log = 0
+        #: The episodes finished so far (what a stopped run still reports).
+        self.records: list[EpisodeRecord] = []
+        self._record: EpisodeRecord | None = None
 
     # -- publishing
 
@@ -343,16 +352,34 @@ class BridgeNode:
     # -- commands
 
     def _take_commands(self) -> bool:
-        """Takes /cmd_vel samples; True when a valid one arrived."""
+        """Takes /cmd_vel samples; True when a valid one arrived. A command is
+        valid when it is finite as the float32 the physics takes (1e308 is a
+        finite float64 but inf in float32): the others are refused, counted
+        (the run's and the episode's scoreboard) and logged at most once a
+        second, and never reach the world."""
         got = False
         for c in self.sub_cmd.take(N=64):
             v = (c.linear.x, c.linear.y, c.linear.z)
-            if not all(math.isfinite(x) for x in v):
-                self.rejected_cmds += 1  # never into the physics
+            if not bool(np.all(np.isfinite(np.asarray(v, dtype=np.float64).astype(np.float32)))):
+                self._reject(v)
                 continue
             self.last_cmd = v
             got = True
         return got
+
+    def _reject(self, v: tuple[float, float, float]) -> None:
+        self.rejected_cmds += 1
+        if self._record is not None:
+            self._record.rejected_commands += 1
+        self._rejected_since_log += 1
+        now = time.monotonic()
+        if self._rejected_logged_at is None or now - self._rejected_logged_at >= 1.0:
+            print(
+                f"visdyn_bridge: refused {self._rejected_since_log} /cmd_vel sample(s) not finite"
+                f" as float32 (last {v}); {self.rejected_cmds} in all",
+                file=sys.stderr,
+            )
+            self._rejected_logged_at, self._rejected_since_log = now, 0
 
     def _wait_for_command(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -375,6 +402,7 @@ class BridgeNode:
             mode=self.params["mode"],
             realtime_factor=1.0 if lockstep else factor,
         )
+        self._record = record
         # RESET first, stamped with the new episode's start (its first frame's
         # stamp), then the world's reset: the event gets a head start over the
         # first frame on the other topics (the nodes also take it in any order)
@@ -475,7 +503,9 @@ class BridgeNode:
         if self.params["mode"] == "lockstep" and float(self.params["peer_wait_s"]) > 0:
             self.wait_for_peers(float(self.params["peer_wait_s"]))
         seed0 = int(self.params["seed"])
-        return [self.run_episode(i, seed0 + i) for i in range(int(self.params["episodes"]))]
+        for i in range(int(self.params["episodes"])):
+            self.records.append(self.run_episode(i, seed0 + i))
+        return self.records
 
 
 def scoreboard(records: list[EpisodeRecord]) -> str:
@@ -491,7 +521,8 @@ def scoreboard(records: list[EpisodeRecord]) -> str:
     gates = sum(r.gates_passed for r in records)
     total = sum(r.gate_count for r in records)
     lines.append(
-        f"success {ok}/{len(records)}, gates {gates}/{total}, hits {sum(r.hits for r in records)}"
+        f"success {ok}/{len(records)}, gates {gates}/{total}, hits {sum(r.hits for r in records)},"
+        f" refused commands {sum(r.rejected_commands for r in records)}"
     )
     return "\n".join(lines)
 
@@ -504,6 +535,7 @@ def make_world(params: dict[str, Any]) -> WorldLike:
             width=params["camera_width"],
             height=params["camera_height"],
             p_max=params["max_projectiles"],
+            time_limit_s=params["time_limit_s"],
         )
     from visdyn_bridge.sim.config import (
         CameraConfig,
@@ -567,11 +599,19 @@ def main(argv: list[str] | None = None) -> int:
     else:
         node = dds.RosNode(name, namespace=ns)
     bridge = BridgeNode(world, node, ros, params)
+
+    def on_sigterm(_sig, _frame):
+        raise KeyboardInterrupt  # the same clean stop as Ctrl-C
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
     try:
         records = bridge.run()
     except KeyboardInterrupt:
-        records = []
+        # Stopped mid-run: the scoreboard keeps every finished episode.
+        records = bridge.records
+        print(f"visdyn_bridge: stopped; {len(records)} finished episode(s) kept", file=sys.stderr)
     finally:
+        signal.signal(signal.SIGTERM, previous)
         node.close()
     print(scoreboard(records))
     if params["scoreboard_path"]:
