@@ -7,6 +7,7 @@ tell a clean run from a broken one by the log alone."""
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -38,7 +39,7 @@ def test_a_clean_flight_and_exit_log_no_error_or_warning(rust_bin, domain_id, tm
     finally:
         codes = {name: n.stop() for name, n in nodes.items()}
     for name, n in nodes.items():
-        log = n.log_text()
+        log = re.sub(r"\x1b\[[0-9;]*m", "", n.log_text())  # colours, if any
         assert codes[name] == 0, f"{name} exited {codes[name]}:\n{log[-3000:]}"
         bad = [line for line in log.splitlines() if " ERROR " in line or " WARN " in line]
         assert bad == [], f"{name} logged:\n" + "\n".join(bad[:20])

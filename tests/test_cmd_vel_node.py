@@ -5,6 +5,7 @@ rosgraph_msgs/Clock."""
 
 import math
 import os
+import re
 import subprocess
 import tempfile
 import time
@@ -176,3 +177,26 @@ def test_an_unknown_parameter_stops_the_node_with_a_message(rust_bin, domain_id)
     )
     assert res.returncode != 0
     assert "max_sped_mps" in res.stderr
+
+
+def test_a_flood_of_rejected_targets_logs_a_line_a_second_with_the_count(harness):
+    """Issue 23 (logs under attack): each rejected target is counted, but the
+    log gets at most one line a second, saying how many it left out."""
+    h = harness()
+    sent = 0
+    t_end = time.monotonic() + 3.0
+    while time.monotonic() < t_end:
+        for _ in range(20):
+            h.targets.write(target(float("nan"), 0.0, 0.0, now()))
+            sent += 1
+        time.sleep(0.01)
+    time.sleep(0.5)
+    err = h.close()
+    plain = re.sub(r"\x1b\[[0-9;]*m", "", err)
+    lines = [ln for ln in plain.splitlines() if " WARN " in ln and "non-finite component" in ln]
+    assert 1 <= len(lines) <= 5, (sent, lines)
+    # the lines after the first say how many they left out, and the counts add up
+    left_out = [int(re.search(r"left_out=(\d+)", ln).group(1)) for ln in lines]
+    totals = [int(re.search(r"total=(\d+)", ln).group(1)) for ln in lines]
+    assert totals[-1] == len(lines) + sum(left_out), (lines, totals)
+    assert sum(left_out) > 0 and totals[-1] > 10 * len(lines)

@@ -99,6 +99,61 @@ impl<S: Subscriber> Layer<S> for KnownNoise {
     }
 }
 
+/// A per-message warning's rate limit: at most one line per period, each
+/// saying how many occurrences the lines before it left out, so a flood of
+/// bad input (NaN targets, junk samples) cannot flood the log and loses no
+/// count.
+#[derive(Debug, Clone)]
+pub struct Throttle {
+    period: std::time::Duration,
+    last_line: Option<std::time::Instant>,
+    suppressed: u64,
+    total: u64,
+}
+
+impl Throttle {
+    /// At most one line a second.
+    pub fn per_second() -> Self {
+        Self::new(std::time::Duration::from_secs(1))
+    }
+
+    /// At most one line per `period`.
+    pub fn new(period: std::time::Duration) -> Self {
+        Self {
+            period,
+            last_line: None,
+            suppressed: 0,
+            total: 0,
+        }
+    }
+
+    /// One occurrence now: `Some(n)` when it may be logged, `n` being how
+    /// many occurrences since the last line were left out; `None` otherwise.
+    pub fn hit(&mut self) -> Option<u64> {
+        self.hit_at(std::time::Instant::now())
+    }
+
+    /// [`Self::hit`] at `now` (tests).
+    pub fn hit_at(&mut self, now: std::time::Instant) -> Option<u64> {
+        self.total += 1;
+        match self.last_line {
+            Some(t) if now.saturating_duration_since(t) < self.period => {
+                self.suppressed += 1;
+                None
+            }
+            _ => {
+                self.last_line = Some(now);
+                Some(std::mem::take(&mut self.suppressed))
+            }
+        }
+    }
+
+    /// Occurrences so far, logged or not.
+    pub fn total(&self) -> u64 {
+        self.total
+    }
+}
+
 /// The subscriber every node logs through: the level `filter`, global and
 /// innermost, so a disabled callsite (RustDDS's per-datagram debug and trace
 /// lines) is never built into an event and the log crate's max level stays
@@ -130,7 +185,11 @@ where
 pub fn init() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(DEFAULT_FILTER));
-    let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr);
+    // Colours only on a terminal: a log file or a pipe gets plain text.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let fmt = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_ansi(ansi);
     // A second init (tests) keeps the first subscriber.
     let _ = subscriber(filter, fmt).try_init();
 }
@@ -163,6 +222,22 @@ mod tests {
             "rustdds::network::udp_listener",
             "cannot bind socket: address in use"
         ));
+    }
+
+    #[test]
+    fn a_throttle_logs_once_per_period_and_counts_what_it_left_out() {
+        let t0 = std::time::Instant::now();
+        let ms = std::time::Duration::from_millis;
+        let mut t = Throttle::per_second();
+        assert_eq!(t.hit_at(t0), Some(0));
+        for i in 1..1000 {
+            assert_eq!(t.hit_at(t0 + ms(i)), None, "{i}");
+        }
+        // the next line says how many the first second left out
+        assert_eq!(t.hit_at(t0 + ms(1000)), Some(999));
+        assert_eq!(t.hit_at(t0 + ms(1500)), None);
+        assert_eq!(t.hit_at(t0 + ms(2600)), Some(1));
+        assert_eq!(t.total(), 1003);
     }
 
     struct Collect(std::sync::Arc<std::sync::Mutex<Vec<String>>>);

@@ -214,6 +214,8 @@ fn main() -> Result<()> {
         }
         true
     };
+    // Undecodable samples logged at most once a second, with what was left out.
+    let mut undecodable_log = visdyn_ros::logging::Throttle::per_second();
     while rt.running() {
         let poll_start = now_nanos();
         let mut any = false;
@@ -258,7 +260,14 @@ fn main() -> Result<()> {
                     Ok(None) => break,
                     Err(e) => {
                         dropped += 1;
-                        tracing::warn!(topic = name, "undecodable sample dropped: {e:?}");
+                        if let Some(left_out) = undecodable_log.hit() {
+                            tracing::warn!(
+                                topic = name,
+                                left_out,
+                                total = undecodable_log.total(),
+                                "undecodable sample dropped: {e:?}"
+                            );
+                        }
                     }
                 }
             }

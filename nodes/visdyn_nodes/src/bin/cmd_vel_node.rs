@@ -51,6 +51,8 @@ fn main() -> Result<()> {
     let mut last_state = None;
     let mut warned_time_base = false;
 
+    // Rejected targets (NaN, stale, out of order) logged at most once a second.
+    let mut rejected_log = visdyn_ros::logging::Throttle::per_second();
     while rt.running() {
         let Some(now) = rt.now_secs() else {
             rt.idle(); // sim time: no /clock yet
@@ -81,7 +83,11 @@ fn main() -> Result<()> {
                     }
                     publish_at = Some(now.max(valid_at));
                 }
-                Err(e) => tracing::warn!("{e}"),
+                Err(e) => {
+                    if let Some(left_out) = rejected_log.hit() {
+                        tracing::warn!(left_out, total = rejected_log.total(), "{e}");
+                    }
+                }
             }
         }
         let due = last_publish.is_none_or(|t| now - t >= period || now < t);

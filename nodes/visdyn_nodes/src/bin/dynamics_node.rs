@@ -64,6 +64,8 @@ fn main() -> Result<()> {
     let out = rt.publisher::<msg::DynamicsEstimate>(&topics::DYNAMICS)?;
     let wall = std::time::Instant::now();
 
+    // Per-frame errors logged at most once a second, with what was left out.
+    let mut error_log = visdyn_ros::logging::Throttle::per_second();
     while rt.running() {
         if rt.now_secs().is_none() {
             rt.idle();
@@ -94,7 +96,11 @@ fn main() -> Result<()> {
                     tracing::warn!("/visdyn/dynamics publish failed: {e:?}");
                 }
             }
-            Some(Err(e)) => tracing::warn!("{e}"),
+            Some(Err(e)) => {
+                if let Some(left_out) = error_log.hit() {
+                    tracing::warn!(left_out, total = error_log.total(), "{e}");
+                }
+            }
             None => rt.idle(),
         }
     }
