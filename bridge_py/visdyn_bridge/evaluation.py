@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import math
 import multiprocessing as mp
@@ -797,8 +798,19 @@ def fingerprint(variant: str, agent: Path | None) -> str:
     h = hashlib.sha256(variant.encode())
     for name, f in flight_inputs(agent):
         h.update(name.encode())
-        h.update(f.read_bytes())
+        st = f.stat()
+        h.update(_file_digest(f, st.st_size, st.st_mtime_ns).encode())
     return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=256)
+def _file_digest(path: Path, size: int, mtime_ns: int) -> str:
+    """A file's sha256, read once per (path, size, mtime) in a process: the
+    train binary (hundreds of MB) is an input of every learned variant."""
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def cached_episodes(out: Path, variant: str, key: dict[str, Any]) -> list[Episode] | None:

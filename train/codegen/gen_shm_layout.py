@@ -27,7 +27,6 @@ what the spec gives. Only the standard library (and rustfmt) is used.
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 import textwrap
 import tomllib
@@ -303,20 +302,17 @@ def generate_python(s: dict) -> str:
 
 
 def rustfmt(code: str) -> str:
-    """Format generated Rust as `cargo fmt` would, so `cargo fmt --check` passes."""
+    """Format generated Rust as `cargo fmt` would (the message generator's
+    formatter, ``msgs/codegen/gen_msgs.py``), its errors as SpecError."""
+    sys.path.insert(0, str(ROOT / "msgs" / "codegen"))
     try:
-        res = subprocess.run(
-            ["rustfmt", "--edition", "2021", "--emit", "stdout"],
-            input=code,
-            capture_output=True,
-            text=True,
-            check=False,
-        )
-    except FileNotFoundError as e:
-        raise SpecError("rustfmt not found: install the Rust toolchain's rustfmt") from e
-    if res.returncode != 0:
-        raise SpecError(f"rustfmt rejected the generated code:\n{res.stderr}")
-    return res.stdout
+        import gen_msgs
+    finally:
+        sys.path.pop(0)
+    try:
+        return gen_msgs.rustfmt(code)
+    except gen_msgs.MsgError as e:
+        raise SpecError(str(e)) from e
 
 
 def outputs(spec_text: str | None = None) -> dict[Path, str]:

@@ -97,3 +97,26 @@ impl SerializerAdapter<RawSample> for RawAdapter {
         Ok(Bytes::copy_from_slice(&v[4..]))
     }
 }
+
+/// The DDS topic of ROS topic `name` (after remaps) with ROS type
+/// `type_name` (`pkg/msg/Type`), by the ROS 2 naming rules (`rt/...`,
+/// `pkg::msg::dds_::Type_`): the recorder's readers and the player's writers.
+pub fn raw_topic(
+    participant: &rustdds::DomainParticipant,
+    name: &str,
+    type_name: &str,
+    qos: &rustdds::QosPolicies,
+) -> anyhow::Result<rustdds::Topic> {
+    use anyhow::Context as _;
+    let (pkg, ty) = type_name
+        .split_once("/msg/")
+        .with_context(|| format!("type name {type_name:?} without /msg/"))?;
+    participant
+        .create_topic(
+            format!("rt{name}"),
+            format!("{pkg}::msg::dds_::{ty}_"),
+            qos,
+            rustdds::TopicKind::NoKey,
+        )
+        .with_context(|| format!("topic {name}"))
+}

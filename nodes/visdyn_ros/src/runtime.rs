@@ -14,6 +14,7 @@ use visdyn_msgs::{rosgraph_msgs, topic::TopicSpec, topics, RosMessage};
 
 use crate::args::RosArgs;
 use crate::clock::NodeClock;
+use crate::logging::Throttle;
 use crate::{
     create_publisher, create_subscription, domain_id_from_env, make_context, NetworkScope,
 };
@@ -33,14 +34,9 @@ pub struct NodeRuntime {
     shutdown: Arc<AtomicBool>,
     // Keeps the DomainParticipant alive as long as the node.
     _context: Context,
-    dropped: DropCounter,
-}
-
-/// Counts dropped (malformed or invalid) messages and logs them at most
-/// once a second, so a flood of bad input cannot flood the log.
-struct DropCounter {
-    count: u64,
-    last_log: Option<Instant>,
+    /// Dropped (malformed or invalid) messages: counted, logged at most
+    /// once a second, so a flood of bad input cannot flood the log.
+    dropped: Throttle,
 }
 
 impl NodeRuntime {
@@ -103,10 +99,7 @@ impl NodeRuntime {
             spinner: Some(spinner),
             shutdown,
             _context: context,
-            dropped: DropCounter {
-                count: 0,
-                last_log: None,
-            },
+            dropped: Throttle::per_second(),
         })
     }
 
@@ -159,7 +152,7 @@ impl NodeRuntime {
 
     /// Messages dropped so far (malformed or invalid).
     pub fn dropped(&self) -> u64 {
-        self.dropped.count
+        self.dropped.total()
     }
 
     /// Sleeps a little: the main loops poll at about 1 kHz.
@@ -175,7 +168,7 @@ impl NodeRuntime {
     /// the participant goes last (without waiting more than 2 s for the
     /// spinner).
     pub fn stop<E>(mut self, endpoints: E) {
-        tracing::info!(node = %self.node.fully_qualified_name(), dropped = self.dropped.count, "node stopping");
+        tracing::info!(node = %self.node.fully_qualified_name(), dropped = self.dropped.total(), "node stopping");
         drop(endpoints);
         drop(self.clock_sub.take());
         let Self {
@@ -207,7 +200,7 @@ impl NodeRuntime {
 
 fn take_valid<M: RosMessage + 'static>(
     sub: &Subscription<M>,
-    dropped: &mut DropCounter,
+    dropped: &mut Throttle,
     topic: &str,
 ) -> Option<M> {
     loop {
@@ -219,16 +212,11 @@ fn take_valid<M: RosMessage + 'static>(
             },
             Err(e) => format!("undecodable sample: {e:?}"),
         };
-        dropped.count += 1;
-        let now = Instant::now();
-        if dropped
-            .last_log
-            .is_none_or(|t| now.duration_since(t) >= Duration::from_secs(1))
-        {
-            dropped.last_log = Some(now);
+        if let Some(left_out) = dropped.hit() {
             tracing::warn!(
                 topic,
-                total_dropped = dropped.count,
+                left_out,
+                total_dropped = dropped.total(),
                 "dropped a message: {reason}"
             );
         }

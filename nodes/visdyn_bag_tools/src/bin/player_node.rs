@@ -26,8 +26,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _, Result};
 use rustdds::no_key::DataWriter;
-use rustdds::{QosPolicies, TopicKind};
-use visdyn_bag_tools::dds::{RawAdapter, RawSample};
+use rustdds::QosPolicies;
+use visdyn_bag_tools::dds::{raw_topic, RawAdapter, RawSample};
 use visdyn_bags::reader::BagReader;
 use visdyn_msgs::{builtin_interfaces, rosgraph_msgs, topics, QosProfileKind};
 use visdyn_ros::qos::qos_profile;
@@ -114,18 +114,7 @@ fn main() -> Result<()> {
                     .unwrap_or(QosProfileKind::Reliable);
                 let qos: QosPolicies = (&qos_profile(kind)).into();
                 let name = rt.args.remap(&ch.topic);
-                let (pkg, ty) = ch
-                    .type_name
-                    .split_once("/msg/")
-                    .with_context(|| format!("type name {:?} without /msg/", ch.type_name))?;
-                let topic = participant
-                    .create_topic(
-                        format!("rt{name}"),
-                        format!("{pkg}::msg::dds_::{ty}_"),
-                        &qos,
-                        TopicKind::NoKey,
-                    )
-                    .with_context(|| format!("topic {name}"))?;
+                let topic = raw_topic(&participant, &name, &ch.type_name, &qos)?;
                 Some(
                     publisher
                         .create_datawriter_no_key::<RawSample, RawAdapter>(&topic, Some(qos))

@@ -20,12 +20,12 @@
 //! writers' sequence numbers, e.g. best-effort samples).
 
 use std::sync::mpsc::{sync_channel, TrySendError};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context as _, Result};
 use rustdds::no_key::SimpleDataReader;
-use rustdds::{QosPolicies, TopicKind};
-use visdyn_bag_tools::dds::{RawAdapter, RawSample};
+use rustdds::QosPolicies;
+use visdyn_bag_tools::dds::{raw_topic, RawAdapter, RawSample};
 use visdyn_bags::writer::{BagWriter, Compression, TopicId, TopicInfo, WriterOptions};
 use visdyn_msgs::topics;
 use visdyn_ros::qos::qos_profile;
@@ -129,18 +129,7 @@ fn main() -> Result<()> {
         info.name = name.clone();
         let id = writer.add_topic(info)?;
         let qos: QosPolicies = (&qos_profile(spec.qos)).into();
-        let (pkg, ty) = spec
-            .type_name
-            .split_once("/msg/")
-            .context("type name without /msg/")?;
-        let topic = participant
-            .create_topic(
-                format!("rt{name}"),
-                format!("{pkg}::msg::dds_::{ty}_"),
-                &qos,
-                TopicKind::NoKey,
-            )
-            .with_context(|| format!("topic {name}"))?;
+        let topic = raw_topic(&participant, &name, spec.type_name, &qos)?;
         let reader = subscriber
             .create_simple_datareader_no_key::<RawSample, RawAdapter>(&topic, Some(qos))
             .with_context(|| format!("reader {name}"))?;
@@ -168,7 +157,7 @@ fn main() -> Result<()> {
     let mut dropped: u64 = 0;
     let mut received: u64 = 0;
     let mut writer_gone = false;
-    let mut last_drop_log = std::time::Instant::now() - Duration::from_secs(10);
+    let mut full_log = visdyn_ros::logging::Throttle::per_second();
     // A step's truth and image arrive on different readers and must be
     // stored in the order they were sent (truth first). Samples go through a
     // reorder buffer sorted by the sender's source timestamp (the receive
@@ -183,37 +172,39 @@ fn main() -> Result<()> {
     let mut last_seq: std::collections::HashMap<rustdds::GUID, i64> = Default::default();
     let mut lost_in_transport: u64 = 0;
     let mut last_log_time: u64 = 0;
-    let mut flush = |upto: u64,
-                     reorder: &mut std::collections::BinaryHeap<
-        std::cmp::Reverse<(u64, u64, usize)>,
-    >,
-                     held: &mut std::collections::HashMap<u64, Item>,
-                     dropped: &mut u64|
-     -> bool {
-        while let Some(std::cmp::Reverse((t, k, _))) = reorder.peek().copied() {
-            if t >= upto {
-                break;
-            }
-            reorder.pop();
-            let Some(mut item) = held.remove(&k) else {
-                continue;
-            };
-            item.log_time = item.log_time.max(last_log_time);
-            last_log_time = item.log_time;
-            match tx.try_send(item) {
-                Ok(()) => {}
-                Err(TrySendError::Full(_)) => {
-                    *dropped += 1;
-                    if last_drop_log.elapsed() >= Duration::from_secs(1) {
-                        last_drop_log = std::time::Instant::now();
-                        tracing::warn!(dropped = *dropped, "writer queue full: message dropped");
-                    }
+    let mut flush =
+        |upto: u64,
+         reorder: &mut std::collections::BinaryHeap<std::cmp::Reverse<(u64, u64, usize)>>,
+         held: &mut std::collections::HashMap<u64, Item>,
+         dropped: &mut u64|
+         -> bool {
+            while let Some(std::cmp::Reverse((t, k, _))) = reorder.peek().copied() {
+                if t >= upto {
+                    break;
                 }
-                Err(TrySendError::Disconnected(_)) => return false,
+                reorder.pop();
+                let Some(mut item) = held.remove(&k) else {
+                    continue;
+                };
+                item.log_time = item.log_time.max(last_log_time);
+                last_log_time = item.log_time;
+                match tx.try_send(item) {
+                    Ok(()) => {}
+                    Err(TrySendError::Full(_)) => {
+                        *dropped += 1;
+                        if let Some(left_out) = full_log.hit() {
+                            tracing::warn!(
+                                dropped = *dropped,
+                                left_out,
+                                "writer queue full: message dropped"
+                            );
+                        }
+                    }
+                    Err(TrySendError::Disconnected(_)) => return false,
+                }
             }
-        }
-        true
-    };
+            true
+        };
     // Undecodable samples logged at most once a second, with what was left out.
     let mut undecodable_log = visdyn_ros::logging::Throttle::per_second();
     while rt.running() {
