@@ -29,6 +29,7 @@ use tch::{Device, Tensor};
 use visdyn_models::{Checkpoint, Dinov2, Dinov2Config, Dynamics, PatchEncoder};
 use visdyn_nodes::cmd_vel::{CmdVelConfig, CmdVelSafety};
 use visdyn_nodes::learned::{Frame, FrameEncoder, LearnedDynamics, LearnedPolicy, ObjectSource};
+use visdyn_nodes::policy::Policy as _;
 
 use crate::agent::{Agent, Encoder};
 use crate::env_pool::{EnvPool, EpisodeStats};
@@ -376,7 +377,9 @@ pub fn fly(
                     image: &image,
                     height: h,
                     width: w,
-                    privileged: Some((&rows, &mask)),
+                    // the truth only to a policy that reads it (the privileged
+                    // variant), as policy_node does: none reaches a vision agent
+                    privileged: st.policy.needs_truth().then_some((&rows, &mask)),
                     predicted: estimate.as_ref().map(|(t, p)| (t.as_slice(), p.as_slice())),
                     prev_action: st.prev_target,
                 })

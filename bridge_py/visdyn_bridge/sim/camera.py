@@ -107,6 +107,39 @@ class OnboardCamera:
         target = (eye[0] + fwd[0], eye[1] + fwd[1], eye[2] + fwd[2])
         return p.computeViewMatrix(eye, target, up, physicsClientId=self.client)
 
+    def in_view(
+        self,
+        pos: tuple[float, float, float],
+        world_from_body: tuple[float, ...],
+        point: tuple[float, float, float],
+    ) -> bool:
+        """Whether ``point`` (world frame) projects inside the image, in front
+        of the near plane, for the camera at the body pose (``pos``, the
+        row-major body-to-world rotation): the same pose :meth:`view_matrix`
+        renders from. A measurement (what the camera could see), never an
+        input of a pilot."""
+        m = world_from_body
+        mx, my, mz = self._mount
+        d = (
+            point[0] - (pos[0] + m[0] * mx + m[1] * my + m[2] * mz),
+            point[1] - (pos[1] + m[3] * mx + m[4] * my + m[5] * mz),
+            point[2] - (pos[2] + m[6] * mx + m[7] * my + m[8] * mz),
+        )
+        # body coordinates (FLU), then the camera's (forward, left, up)
+        b = (
+            m[0] * d[0] + m[3] * d[1] + m[6] * d[2],
+            m[1] * d[0] + m[4] * d[1] + m[7] * d[2],
+            m[2] * d[0] + m[5] * d[1] + m[8] * d[2],
+        )
+        f, u = self._fwd, self._up
+        fwd = f[0] * b[0] + f[2] * b[2]
+        if fwd <= self.cfg.near_m:
+            return False
+        up = u[0] * b[0] + u[2] * b[2]
+        tv = math.tan(math.radians(self.cfg.fov_deg) / 2.0)
+        th = tv * self.width / self.height
+        return abs(b[1]) <= th * fwd and abs(up) <= tv * fwd
+
     def render(
         self,
         pos: tuple[float, float, float],

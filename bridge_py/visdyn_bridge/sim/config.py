@@ -21,6 +21,19 @@ from typing import Any
 
 from ..topics import SPEED_CAP_MPS
 
+#: The yaw rules (``control.yaw_mode``); the first three read only the
+#: drone's own commands and state, "face_gate" reads the course's truth.
+YAW_MODES = ("command", "velocity", "fixed", "face_gate")
+#: The one named ablation that may fly the oracle yaw ("face_gate").
+YAW_ORACLE_ABLATION = "oracle_yaw"
+#: The ablation's overrides: the yaw every agent flew before 2026-12-21
+#: (face_gate, slewed at 2.5 rad/s), for the row that puts the leak on record.
+ORACLE_YAW_OVERRIDES = {
+    "control.yaw_mode": "face_gate",
+    "control.ablation": YAW_ORACLE_ABLATION,
+    "control.yaw_rate_max_rps": 2.5,
+}
+
 # --------------------------------------------------------------------------
 # validation helpers
 
@@ -159,11 +172,24 @@ class ControlConfig(_Config):
     #: per control step, as gym-pybullet-drones does (a 2 m/s step then
     #: overshoots ~40% instead of ~15%, see docs/sim.md).
     attitude_hz: int | None = 120
-    #: Yaw policy: "face_gate" turns the body (and camera) towards the target
-    #: gate; "fixed" holds the start yaw (+x).
-    yaw_mode: str = "face_gate"
-    #: Slew-rate limit of the yaw set-point, rad/s.
-    yaw_rate_max_rps: float = 2.5
+    #: Yaw rule, i.e. where the body (and the camera) points. "command": the
+    #: direction of the commanded horizontal velocity; "velocity": of the
+    #: measured one; "fixed": the start yaw. These read only the drone's own
+    #: commands and state. "face_gate" turns towards the true target gate: it
+    #: reads the course's truth, an oracle for any camera-based pilot, kept
+    #: only as the named ablation ``oracle_yaw`` (YAW_ORACLE_ABLATION; see
+    #: research/0026-yaw-rule.md for the measurement that chose "command").
+    yaw_mode: str = "command"
+    #: Slew-rate limit of the yaw set-point, rad/s (1.0 kept the target gate
+    #: in view longest under "command", research/0026-yaw-rule.md; the oracle
+    #: ablation flies the 2.5 it had, ORACLE_YAW_OVERRIDES).
+    yaw_rate_max_rps: float = 1.0
+    #: "command" / "velocity": under this horizontal speed, m/s, the yaw
+    #: set-point holds (the direction of a near-zero vector is noise).
+    yaw_min_speed_mps: float = 0.5
+    #: The named ablation this flight is ("" = none). "oracle_yaw" is the only
+    #: one, and the only way to fly yaw_mode "face_gate".
+    ablation: str = ""
     #: Frame of the action and of the privileged rows. "world": ENU (x east,
     #: y north). "heading": the drone's yaw frame (x forward along the body's
     #: heading, y left, z up: FLU without roll and pitch): the action is
@@ -177,8 +203,19 @@ class ControlConfig(_Config):
         _in_range(f"{path}.speed_cap_mps", self.speed_cap_mps, 0.1, 8.3)
         if self.attitude_hz is not None:
             _positive_int(f"{path}.attitude_hz", self.attitude_hz)
-        _choice(f"{path}.yaw_mode", self.yaw_mode, ("face_gate", "fixed"))
+        _choice(f"{path}.yaw_mode", self.yaw_mode, YAW_MODES)
+        _choice(f"{path}.ablation", self.ablation, ("", YAW_ORACLE_ABLATION))
+        if (self.yaw_mode == "face_gate") != (self.ablation == YAW_ORACLE_ABLATION):
+            _fail(
+                f"{path}.yaw_mode",
+                '"face_gate" turns the camera towards the true target gate (an oracle for '
+                f"a camera-based pilot): allowed only in the named ablation, {path}.ablation"
+                f' = "{YAW_ORACLE_ABLATION}", which in turn needs yaw_mode "face_gate"; '
+                f"got ablation {self.ablation!r} and yaw_mode",
+                self.yaw_mode,
+            )
         _positive(f"{path}.yaw_rate_max_rps", self.yaw_rate_max_rps)
+        _in_range(f"{path}.yaw_min_speed_mps", self.yaw_min_speed_mps, 0.0, 8.3)
         _choice(f"{path}.command_frame", self.command_frame, ("world", "heading"))
 
 

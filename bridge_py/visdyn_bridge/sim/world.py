@@ -276,24 +276,16 @@ class World:
         vx, vy, vz = self._sanitize(action)
         self.prev_action = (vx, vy, vz)
 
-        # ---- yaw set-point (slew-rate limited)
-        if cfg.control.yaw_mode == "face_gate":
-            g = self.gates[min(self.target, len(self.gates) - 1)]
-            dx = g.centre[0] - self.pos[0]
-            dy = g.centre[1] - self.pos[1]
-            want = math.atan2(dy, dx) if dx * dx + dy * dy > 0.5625 else g.yaw
-            err = _wrap(want - self.yaw_setpoint)
-            lim = cfg.control.yaw_rate_max_rps * self.dt_s
-            err = lim if err > lim else -lim if err < -lim else err
-            self.yaw_setpoint = _wrap(self.yaw_setpoint + err)
-
-        # ---- physics sub-steps
+        # ---- velocity target in ENU, then the yaw set-point (slew-rate limited)
         prev_pos = self.pos
         if cfg.control.command_frame == "heading":
             cy, sy = math.cos(self.yaw), math.sin(self.yaw)
             target_vel = (cy * vx - sy * vy, sy * vx + cy * vy, vz)
         else:
             target_vel = (vx, vy, vz)
+        self.yaw_setpoint = self._next_yaw_setpoint(target_vel)
+
+        # ---- physics sub-steps
         drag = cfg.drone.drag
         gnd = cfg.drone.ground_effect
         att_dt = self.attitude_every * self.physics_dt_s
@@ -515,6 +507,34 @@ class World:
                     stacklevel=3,
                 )
         return vx, vy, vz
+
+    def _next_yaw_setpoint(self, target_vel: tuple[float, float, float]) -> float:
+        """The yaw set-point of this control step (``control.yaw_mode``).
+
+        "command" and "velocity" read only the drone's own state: the
+        commanded (ENU) or measured horizontal velocity, held while it is
+        under ``yaw_min_speed_mps``. "face_gate" reads the course's truth
+        (the target gate's position): the oracle ablation, never a default
+        (research/0026-yaw-rule.md). All modes are slew-limited to
+        ``yaw_rate_max_rps``."""
+        ctl = self.config.control
+        mode = ctl.yaw_mode
+        if mode == "fixed":
+            return self.yaw_setpoint
+        if mode == "face_gate":  # the oracle ablation
+            g = self.gates[min(self.target, len(self.gates) - 1)]
+            dx = g.centre[0] - self.pos[0]
+            dy = g.centre[1] - self.pos[1]
+            want = math.atan2(dy, dx) if dx * dx + dy * dy > 0.5625 else g.yaw
+        else:
+            hx, hy = (target_vel[0], target_vel[1]) if mode == "command" else self.vel[:2]
+            if hx * hx + hy * hy < ctl.yaw_min_speed_mps**2:
+                return self.yaw_setpoint
+            want = math.atan2(hy, hx)
+        err = _wrap(want - self.yaw_setpoint)
+        lim = ctl.yaw_rate_max_rps * self.dt_s
+        err = lim if err > lim else -lim if err < -lim else err
+        return _wrap(self.yaw_setpoint + err)
 
     def _read_drone(self) -> None:
         c = self.client

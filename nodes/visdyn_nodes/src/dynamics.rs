@@ -245,14 +245,24 @@ impl<M: DynamicsModel> DynamicsNode<M> {
         self.pending = Some((stamp, arrived_wall_secs));
     }
 
-    /// Privileged truth: projectiles.
-    pub fn on_projectiles(&mut self, p: msg::ProjectileArray) {
-        self.truth.on_projectiles(p);
+    /// Whether the model reads the privileged truth (only the pass-through
+    /// does; the node subscribes to the truth topics only then).
+    pub fn needs_truth(&self) -> bool {
+        self.model.needs_truth()
     }
 
-    /// Privileged truth: the target gate.
+    /// Privileged truth: projectiles (dropped unless the model reads it).
+    pub fn on_projectiles(&mut self, p: msg::ProjectileArray) {
+        if self.model.needs_truth() {
+            self.truth.on_projectiles(p);
+        }
+    }
+
+    /// Privileged truth: the target gate (dropped unless the model reads it).
     pub fn on_gate(&mut self, g: msg::Gate) {
-        self.truth.on_gate(g);
+        if self.model.needs_truth() {
+            self.truth.on_gate(g);
+        }
     }
 
     /// The estimate for the pending frame, when it is time.
@@ -369,6 +379,38 @@ mod tests {
         assert_eq!(w, [(2, 1.0), (3, 1.5)]);
         n.reset();
         assert!(n.window().is_empty());
+    }
+
+    /// A camera-only model that reports whether it was handed the truth.
+    struct Blind(std::rc::Rc<std::cell::Cell<bool>>);
+    impl DynamicsModel for Blind {
+        fn id(&self) -> &'static str {
+            "blind"
+        }
+        fn needs_truth(&self) -> bool {
+            false
+        }
+        fn estimate(&mut self, input: &DynamicsInput<'_>) -> Result<Estimate, DynamicsError> {
+            self.0.set(input.truth.is_some());
+            Ok(Estimate {
+                tokens: vec![0.0; 2],
+                presence: vec![1.0],
+                dim: 2,
+            })
+        }
+    }
+
+    #[test]
+    fn a_model_that_does_not_read_the_truth_is_never_handed_it() {
+        let seen = std::rc::Rc::new(std::cell::Cell::new(true));
+        let mut n = DynamicsNode::new(Blind(seen.clone()), 2, 0.5);
+        assert!(!n.needs_truth(), "the binary subscribes to the truth topics only then");
+        let (arr, gate) = truth(1);
+        n.on_projectiles(arr);
+        n.on_gate(gate);
+        n.on_image(image(1), 0.0);
+        n.poll(0.0).unwrap().unwrap();
+        assert!(!seen.get(), "truth reached a camera-only module");
     }
 
     fn target(sec: i32, vx: f64) -> geometry_msgs::TwistStamped {

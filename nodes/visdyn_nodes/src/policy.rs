@@ -254,14 +254,25 @@ impl<P: Policy> PolicyNode<P> {
         self.image = Some((img, arrived_secs));
     }
 
-    /// New privileged truth: projectiles.
-    pub fn on_projectiles(&mut self, p: msg::ProjectileArray) {
-        self.truth.on_projectiles(p);
+    /// Whether the policy reads the privileged truth (the node subscribes to
+    /// `/visdyn/projectiles` and `/visdyn/target_gate` only then, and a
+    /// policy that does not gets none: no vision-only agent can read it).
+    pub fn needs_truth(&self) -> bool {
+        self.policy.needs_truth()
     }
 
-    /// New privileged truth: the target gate.
+    /// New privileged truth: projectiles (dropped unless the policy reads it).
+    pub fn on_projectiles(&mut self, p: msg::ProjectileArray) {
+        if self.policy.needs_truth() {
+            self.truth.on_projectiles(p);
+        }
+    }
+
+    /// New privileged truth: the target gate (dropped unless the policy reads it).
     pub fn on_gate(&mut self, g: msg::Gate) {
-        self.truth.on_gate(g);
+        if self.policy.needs_truth() {
+            self.truth.on_gate(g);
+        }
     }
 
     /// A new dynamics estimate.
@@ -485,6 +496,35 @@ mod tests {
         let err = n.poll(10.1).unwrap().unwrap_err();
         assert!(matches!(err, PolicyError::MissingInput { .. }), "{err}");
         assert_eq!(n.failures, 1);
+    }
+
+    /// A camera-only policy that reports what truth it was handed.
+    struct Blind(std::rc::Rc<std::cell::Cell<(bool, bool)>>);
+    impl Policy for Blind {
+        fn name(&self) -> &'static str {
+            "blind"
+        }
+        fn act(&mut self, input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError> {
+            self.0.set((input.projectiles.is_some(), input.gate.is_some()));
+            Ok([0.0; 3])
+        }
+        fn needs_truth(&self) -> bool {
+            false
+        }
+    }
+
+    #[test]
+    fn a_policy_that_does_not_read_the_truth_is_never_handed_it() {
+        let seen = std::rc::Rc::new(std::cell::Cell::new((true, true)));
+        let mut n = PolicyNode::new(Blind(seen.clone()), 0.5);
+        assert!(!n.needs_truth(), "the binary subscribes to the truth topics only then");
+        n.on_gate(gate(5));
+        n.on_projectiles(arr(5));
+        n.on_image(image(5), 0.0);
+        n.poll(0.0).unwrap().unwrap();
+        assert_eq!(seen.get(), (false, false), "truth reached a camera-only policy");
+        let expert = PolicyNode::new(ExpertPolicy::new(ExpertConfig::default()), 0.5);
+        assert!(expert.needs_truth());
     }
 
     struct NanPolicy;

@@ -58,8 +58,15 @@ fn main() -> Result<()> {
     let mut node = DynamicsNode::new(model, window, timeout);
     let images = rt.subscription::<sensor_msgs::Image>(&topics::CAMERA_IMAGE)?;
     let targets = rt.subscription::<geometry_msgs::TwistStamped>(&topics::VELOCITY_TARGET)?;
-    let projectiles = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;
-    let gates = rt.subscription::<msg::Gate>(&topics::TARGET_GATE)?;
+    // The privileged topics only for what reads them (the expert, the
+    // privileged policy, the pass-through module): a vision-only graph does
+    // not even subscribe.
+    let (projectiles, gates) = if node.needs_truth() {
+        let p = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;
+        (Some(p), Some(rt.subscription::<msg::Gate>(&topics::TARGET_GATE)?))
+    } else {
+        (None, None)
+    };
     let episodes = rt.subscription::<msg::EpisodeEvent>(&topics::EPISODE)?;
     let out = rt.publisher::<msg::DynamicsEstimate>(&topics::DYNAMICS)?;
     let wall = std::time::Instant::now();
@@ -81,11 +88,13 @@ fn main() -> Result<()> {
         while let Some(t) = rt.take(&targets, topics::VELOCITY_TARGET.name) {
             node.on_action(&t);
         }
-        while let Some(p) = rt.take(&projectiles, topics::PROJECTILES.name) {
-            node.on_projectiles(p);
-        }
-        while let Some(g) = rt.take(&gates, topics::TARGET_GATE.name) {
-            node.on_gate(g);
+        if let (Some(projectiles), Some(gates)) = (&projectiles, &gates) {
+            while let Some(p) = rt.take(projectiles, topics::PROJECTILES.name) {
+                node.on_projectiles(p);
+            }
+            while let Some(g) = rt.take(gates, topics::TARGET_GATE.name) {
+                node.on_gate(g);
+            }
         }
         while let Some(img) = rt.take(&images, topics::CAMERA_IMAGE.name) {
             node.on_image(img, now);

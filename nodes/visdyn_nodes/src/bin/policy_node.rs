@@ -84,8 +84,15 @@ fn main() -> Result<()> {
     }
     let mut node = PolicyNode::new(policy, match_timeout);
     let images = rt.subscription::<sensor_msgs::Image>(&topics::CAMERA_IMAGE)?;
-    let projectiles = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;
-    let gates = rt.subscription::<msg::Gate>(&topics::TARGET_GATE)?;
+    // The privileged topics only for what reads them (the expert, the
+    // privileged policy, the pass-through module): a vision-only graph does
+    // not even subscribe.
+    let (projectiles, gates) = if node.needs_truth() {
+        let p = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;
+        (Some(p), Some(rt.subscription::<msg::Gate>(&topics::TARGET_GATE)?))
+    } else {
+        (None, None)
+    };
     let episodes = rt.subscription::<msg::EpisodeEvent>(&topics::EPISODE)?;
     let dynamics = node
         .needs_dynamics()
@@ -110,11 +117,13 @@ fn main() -> Result<()> {
                 node.reset_at(visdyn_msgs::time::header_secs(&e.header));
             }
         }
-        while let Some(p) = rt.take(&projectiles, topics::PROJECTILES.name) {
-            node.on_projectiles(p);
-        }
-        while let Some(g) = rt.take(&gates, topics::TARGET_GATE.name) {
-            node.on_gate(g);
+        if let (Some(projectiles), Some(gates)) = (&projectiles, &gates) {
+            while let Some(p) = rt.take(projectiles, topics::PROJECTILES.name) {
+                node.on_projectiles(p);
+            }
+            while let Some(g) = rt.take(gates, topics::TARGET_GATE.name) {
+                node.on_gate(g);
+            }
         }
         if let Some(sub) = &dynamics {
             while let Some(d) = rt.take(sub, topics::DYNAMICS.name) {
