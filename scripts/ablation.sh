@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Diagnostic ablations of the object tokens (train evaluate --oracle / --hide)
-# on the evaluation table's seeds: which part of the dynamics module's
-# estimate limits the vision-only agent. Usage:
+# on the validation seeds (seeds.toml; never the table's test block): which
+# part of the dynamics module's estimate limits the vision-only agent. Usage:
 #   scripts/ablation.sh [WEIGHTS] [OUT_DIR] [CONDITION] [EPISODES] [SEED0]
 #   scripts/ablation.sh                                        # the shipped agents, nominal
 #   scripts/ablation.sh models/shipped runs/ablation lighting
@@ -15,7 +15,7 @@ weights=${1:-models/shipped}
 out=${2:-runs/ablation}
 condition=${3:-nominal}
 episodes=${4:-100}
-seed0=${5:-1000}
+seed0=${5:-5000}
 mkdir -p "$out"
 cargo build --release --locked -p visdyn-train --bin train >/dev/null
 exe="$CARGO_TARGET_DIR/release/train"

@@ -21,12 +21,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bridge_py"))
+from visdyn_bridge import seeds  # noqa: E402
 from visdyn_bridge.evaluation import CONDITIONS, VARIANTS  # noqa: E402
 
 START = "<!-- results:start -->"
 END = "<!-- results:end -->"
 DEFAULT_WEIGHTS = "models/shipped"  # the harness's --weights default
-DEFAULT_SEED0 = 1000  # the harness's --seed0 default
+DEFAULT_SEED0 = seeds.block("test").first  # the harness's --seed0 default
 
 
 @dataclass(frozen=True)
@@ -34,12 +35,31 @@ class Section:
     title: str
     out: str  # the harness's --out, relative to the repository root
     weights: str  # the --weights it flew (eval.json's config has no such field)
+    note: str = ""  # what a reader must know before reading the table
 
+
+ORACLE_NOTE = (
+    "Every shipped agent was trained with the yaw that turned the camera towards the"
+    " true gate (`face_gate`, an oracle; [research/0026](research/0026-yaw-rule.md))."
+    " They fly here under the rule that reads nothing but the pilot's own command"
+    ' (`control.yaw_mode = "command"`, the default since 2026-12-21), which they never'
+    " saw in training; the agents retrained under it replace them (issue 22)."
+)
 
 SECTIONS = (
-    Section("Full task (5 gates, projectiles)", "results/eval", DEFAULT_WEIGHTS),
+    Section("Full task (5 gates, projectiles)", "results/eval", DEFAULT_WEIGHTS, ORACLE_NOTE),
     Section(
-        "Reduced task (one gate, no projectiles)", "results/eval_reduced", "models/shipped/reduced"
+        "What the oracle yaw was worth (the same agents and seeds, flown with `face_gate`)",
+        "results/eval_oracle_yaw",
+        DEFAULT_WEIGHTS,
+        "The named ablation `oracle_yaw`, against the table above; a positive"
+        " difference is what the agents took from the oracle.",
+    ),
+    Section(
+        "Reduced task (one gate, no projectiles)",
+        "results/eval_reduced",
+        "models/shipped/reduced",
+        "Trained with the oracle yaw too, in the world frame.",
     ),
 )
 
@@ -62,9 +82,22 @@ def command(config: dict, section: Section) -> str:
     if config["seeds"][0] != DEFAULT_SEED0:
         parts.append(f"--seed0 {config['seeds'][0]}")
     parts.append(f"--out {section.out}")
+    ablation = config.get("ablation", "")
+    if ablation:
+        parts.append(f"--ablation {ablation}")
+    if config.get("reference"):
+        parts.append(f"--reference {config['reference']}")
+    implied = _ablation_overrides(ablation)
     for key, value in config.get("overrides", {}).items():
-        parts.append(f"--set {key}={json.dumps(value)}")
+        if implied.get(key, object()) != value:
+            parts.append(f"--set {key}={json.dumps(value)}")
     return " ".join(parts)
+
+
+def _ablation_overrides(ablation: str) -> dict:
+    from visdyn_bridge.sim.config import ORACLE_YAW_OVERRIDES, YAW_ORACLE_ABLATION
+
+    return dict(ORACLE_YAW_OVERRIDES) if ablation == YAW_ORACLE_ABLATION else {}
 
 
 def section_text(root: Path, section: Section) -> str:
@@ -82,8 +115,10 @@ def section_text(root: Path, section: Section) -> str:
         f"`{command(config, section)}`",
         f"(outputs in [{section.out}]({section.out})):",
         "",
-        table,
     ]
+    if section.note:
+        lines += [section.note, ""]
+    lines.append(table)
     if (d / "bars.png").exists():
         lines += ["", f"![gate success per variant and preset]({section.out}/bars.png)"]
     return "\n".join(lines)

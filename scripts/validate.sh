@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Flies a vision-only agent on the validation seeds (5000.., away from the
-# results table's 1000..1099 and from training's) under every condition
+# Flies a vision-only agent on the validation seeds (5000.., seeds.toml: away
+# from the results table's test block and from training's) under every condition
 # preset, for comparing phase-2 modules without selecting on the table. Usage:
 #   scripts/validate.sh NAME AGENT [OUT_DIR] [EPISODES] [SEED0] [VARIANT]
 #   scripts/validate.sh shipped models/shipped/vision

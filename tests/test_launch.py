@@ -78,6 +78,25 @@ def test_unknown_launch_arguments_and_executables_are_refused():
         command(spec)
 
 
+@pytest.mark.parametrize("launch_file", ["visdyn_sim.launch.yaml", "visdyn_teleop.launch.yaml"])
+@pytest.mark.parametrize("args", [["yaw_mode:=face_gate"], ["ablation:=oracle_yaw"]])
+def test_the_oracle_yaw_outside_its_ablation_is_refused_before_any_node_starts(
+    tmp_path, launch_file, args
+):
+    path = LAUNCH.parent / launch_file
+    r = subprocess.run(
+        [sys.executable, "-m", "visdyn_bridge.launch", str(path), *args,
+         "--log-dir", str(tmp_path / "logs")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "node visdyn_bridge: parameter yaw_mode" in r.stderr, r.stderr
+    assert "ablation:=oracle_yaw" in r.stderr
+    assert not (tmp_path / "logs").exists(), "nothing was started"
+    nodes = parse_launch(path, {"yaw_mode": "face_gate", "ablation": "oracle_yaw"})
+    assert ("yaw_mode", "face_gate") in nodes[-1].params, "the named ablation parses"
+
+
 def launch(domain_id, tmp_path, *args):
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
     return subprocess.Popen(

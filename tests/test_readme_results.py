@@ -3,10 +3,13 @@ results/eval*, and --check catches a README that no longer matches them."""
 
 from __future__ import annotations
 
+import csv
 import subprocess
 import sys
 
 from conftest import ROOT
+
+from visdyn_bridge.evaluation import LABELS
 
 SCRIPT = ROOT / "scripts" / "readme_results.py"
 
@@ -22,23 +25,63 @@ def test_the_committed_readme_is_current():
     assert r.returncode == 0, r.stderr
 
 
+def vision_nominal_cell() -> tuple[str, str]:
+    """The vision-only row's nominal cell prefix as the README shows it, from
+    results/eval/summary.csv, and its gate percentage."""
+    with open(ROOT / "results" / "eval" / "summary.csv") as f:
+        rows = {(r["variant"], r["condition"]): r for r in csv.DictReader(f)}
+    r = rows[("vision", "nominal")]
+    pct = lambda k: f"{100 * float(r[k]):.0f}%"  # noqa: E731
+    gate = pct("gate_success_rate")
+    label = LABELS["vision"]
+    return f"| {label} | {gate} [{pct('gate_success_ci_low')}-{pct('gate_success_ci_high')}]", gate
+
+
 def test_a_stale_readme_fails_the_check_naming_the_line_and_is_regenerated(tmp_path):
     readme = tmp_path / "README.md"
     real = (ROOT / "README.md").read_text()
     # the vision-only row's nominal cell, edited by hand
-    cell = "| vision-only (policy + dynamics module) | 64% [58%-71%]"
-    assert real.count(cell) == 1
-    readme.write_text(real.replace(cell, cell.replace("64%", "70%")))
+    cell, gate = vision_nominal_cell()
+    assert real.count(cell) == 1, cell
+    edited = cell.replace(f"| {gate} [", "| 99% [")
+    readme.write_text(real.replace(cell, edited))
     r = run("--check", "--readme", str(readme))
     assert r.returncode == 1
     line = 1 + real[: real.index(cell)].count("\n")
-    assert f"line {line}:" in r.stderr and "70% [58%-71%]" in r.stderr, r.stderr
-    assert "64% [58%-71%]" in r.stderr, r.stderr
+    assert f"line {line}:" in r.stderr and "99% [" in r.stderr, r.stderr
+    assert cell[-20:] in r.stderr, r.stderr
     # without --check it rewrites the block only; then the copy is the real README
     r = run("--readme", str(readme))
     assert r.returncode == 0, r.stderr
     assert readme.read_text() == real
     assert run("--check", "--readme", str(readme)).returncode == 0
+
+
+def test_the_readme_table_says_what_summary_csv_says():
+    """Every full-task cell's gate rate, CI, hit and crash rate in the README
+    equals results/eval/summary.csv's row (the file a script checks)."""
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split("<!-- results:start -->")[1].split("<!-- results:end -->")[0]
+    table = block.split("(outputs in [results/eval](results/eval))")[1].split("\n\n**")[0]
+    with open(ROOT / "results" / "eval" / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["variant"] for r in rows} >= {"expert", "privileged", "vision", "b1", "b2", "b3"}
+    header = next(line for line in table.splitlines() if line.startswith("| variant |"))
+    conditions = [c.strip() for c in header.strip("|").split("|")[1:]]
+    lines = {
+        line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("|")
+    }
+    pct = lambda x: f"{100 * float(x):.0f}%"  # noqa: E731
+    for r in rows:
+        cells = [c.strip() for c in lines[LABELS[r["variant"]]].strip("|").split("|")[1:]]
+        cell = cells[conditions.index(r["condition"])]
+        want = (
+            f"{pct(r['gate_success_rate'])} [{pct(r['gate_success_ci_low'])}-"
+            f"{pct(r['gate_success_ci_high'])}], hits {pct(r['hit_rate'])},"
+            f" crash {pct(r['crash_rate'])}"
+        )
+        assert cell.startswith(want), (r["variant"], r["condition"], cell, want)
+        assert f"({r['completed']}/{r['episodes']} completed)" in cell
 
 
 def test_a_readme_without_the_markers_is_refused(tmp_path):

@@ -9,10 +9,13 @@ from pathlib import Path
 import pytest
 
 from visdyn_bridge.evaluation import (
+    Episode,
     EvaluationError,
     evaluate,
     gate_rate_interval,
     main,
+    paired,
+    paired_rows,
     read_human_runs,
     wilson_interval,
 )
@@ -101,6 +104,54 @@ def test_bad_inputs_are_named(tmp_path):
     with pytest.raises(EvaluationError, match=r"bad.jsonl:1: missing keys"):
         read_human_runs(tmp_path, 5)
     assert main(["--episodes", "0"]) == 2
+
+
+def _ep(variant, seed, gates, hits=0, outcome=None, time_s=10.0, condition="nominal"):
+    outcome = outcome or ("success" if gates == 5 else "crash")
+    return Episode(variant, condition, seed, outcome, gates, 5, hits, time_s)
+
+
+def test_paired_differences_are_per_seed_with_bootstrap_cis_and_fair_times():
+    va = [(1, 5, 0, 12.0), (2, 5, 1, 11.0), (3, 2, 0, 9.0), (4, 5, 0, 13.0), (5, 0, 1, 3.0)]
+    vb = [(1, 5, 0, 10.0), (2, 3, 1, 9.0), (3, 2, 1, 9.0), (4, 5, 0, 12.0), (9, 5, 0, 1.0)]
+    a = [_ep("vision", s, g, h, time_s=t) for s, g, h, t in va]
+    b = [_ep("b2", s, g, h, time_s=t) for s, g, h, t in vb]
+    p = paired(a, b, "vision", "b2", "nominal")
+    assert p.seeds == 4, "only the seeds both flew"
+    assert p.gate_diff == pytest.approx((0 + 0.4 + 0 + 0) / 4)
+    assert p.hit_diff == pytest.approx(-0.25)
+    assert p.gate_ci[0] <= p.gate_diff <= p.gate_ci[1]
+    assert p == paired(a, b, "vision", "b2", "nominal"), "deterministic"
+    # course time only over seeds both completed (1 and 4): +2 and +1 s
+    assert (p.both_completed, p.course_time_diff_s) == (2, pytest.approx(1.5))
+    assert p.course_time_ci_s is None, "no CI from fewer than 5 pairs"
+    rows = paired_rows(a + b, [("vision", "b2"), ("vision", "b1")], ["nominal", "wind"])
+    assert [(r.a, r.b, r.condition) for r in rows] == [("vision", "b2", "nominal")]
+
+
+def test_the_oracle_yaw_is_flown_only_as_its_named_ablation(tmp_path):
+    with pytest.raises(EvaluationError, match=r"control.yaw_mode"):
+        evaluate(
+            ["expert"], ["nominal"], [0], tmp_path, overrides={"control.yaw_mode": "face_gate"}
+        )
+    with pytest.raises(EvaluationError, match=r"the one named ablation is 'oracle_yaw'"):
+        evaluate(["expert"], ["nominal"], [0], tmp_path, ablation="peek")
+    small = {"course.num_gates": 2, "time_limit_s": 6.0}
+    ref_dir = tmp_path / "ref"
+    ref, _, _ = evaluate(["expert"], ["nominal"], [3, 4], ref_dir, workers=1, overrides=small,
+                         plots=False)  # fmt: skip
+    eps, _, text = evaluate(["expert"], ["nominal"], [3, 4], tmp_path / "abl", workers=1,
+                            overrides=small, plots=False, ablation="oracle_yaw",
+                            reference=ref_dir)  # fmt: skip
+    cfg = json.loads((tmp_path / "abl" / "eval.json").read_text())["config"]
+    assert cfg["ablation"] == "oracle_yaw"
+    assert cfg["overrides"]["control.yaw_mode"] == "face_gate"
+    with open(tmp_path / "abl" / "paired.csv") as f:
+        (row,) = list(csv.DictReader(f))
+    assert (row["a"], row["b"], row["seeds"]) == ("expert (oracle_yaw)", "expert", "2")
+    want = sum(x.gates_passed - y.gates_passed for x, y in zip(eps, ref, strict=True)) / 10
+    assert float(row["gate_success_diff"]) == pytest.approx(want)
+    assert "scripted expert (oracle_yaw) - scripted expert" in text
 
 
 def test_a_learned_agent_is_flown_by_the_rust_evaluator_and_counted_the_same_way(tmp_path):

@@ -84,6 +84,12 @@ DEFAULTS: dict[str, Any] = {
     #: yaw frame, the sim's control.command_frame); the policy node checks its
     #: policy against the same launch argument.
     "command_frame": "world",
+    #: The yaw rule (the sim's control.yaw_mode): "command" (the default),
+    #: "velocity" or "fixed"; "face_gate", the oracle, only with
+    #: ablation:=oracle_yaw (docs/sim.md).
+    "yaw_mode": "command",
+    #: The named ablation this graph flies ("" = none; "oracle_yaw").
+    "ablation": "",
     "fake_world": False,
     "scoreboard_path": "",
     "latency_path": "",
@@ -537,57 +543,90 @@ def make_world(params: dict[str, Any]) -> WorldLike:
             p_max=params["max_projectiles"],
             time_limit_s=params["time_limit_s"],
         )
+    from visdyn_bridge.sim.world import World
+
+    return World(sim_config(params))
+
+
+def sim_config(params: dict[str, Any]):
+    """The simulator's config for these parameters (validated: a bad value
+    is a RosArgsError naming the parameter)."""
     from visdyn_bridge.sim.config import (
+        ORACLE_YAW_OVERRIDES,
+        YAW_MODES,
+        YAW_ORACLE_ABLATION,
         CameraConfig,
         ControlConfig,
         CourseConfig,
         ProjectileConfig,
         SimConfig,
     )
-    from visdyn_bridge.sim.world import World
 
-    cfg = SimConfig(
-        time_limit_s=params["time_limit_s"],
-        control=ControlConfig(command_frame=params["command_frame"]),
-        camera=CameraConfig(width=params["camera_width"], height=params["camera_height"]),
-        course=CourseConfig(num_gates=params["gates"]),
-        projectiles=ProjectileConfig(
-            enabled=params["projectiles"], max_in_flight=params["max_projectiles"]
-        ),
-    )
-    return World(cfg)
+    yaw, ablation = params["yaw_mode"], params["ablation"]
+    if yaw not in YAW_MODES:
+        raise RosArgsError(f"parameter yaw_mode: expected one of {YAW_MODES}, got {yaw!r}")
+    if ablation not in ("", YAW_ORACLE_ABLATION):
+        raise RosArgsError(
+            f"parameter ablation: expected '' or {YAW_ORACLE_ABLATION!r}, got {ablation!r}"
+        )
+    if (yaw == "face_gate") != (ablation == YAW_ORACLE_ABLATION):
+        raise RosArgsError(
+            "parameter yaw_mode: 'face_gate' turns the camera towards the true gate (an oracle"
+            f" for a camera-based pilot): only with ablation:={YAW_ORACLE_ABLATION}, which in"
+            f" turn needs yaw_mode:=face_gate; got yaw_mode {yaw!r}, ablation {ablation!r}"
+        )
+    control = {"command_frame": params["command_frame"], "yaw_mode": yaw}
+    if ablation == YAW_ORACLE_ABLATION:
+        control.update({k.split(".", 1)[1]: v for k, v in ORACLE_YAW_OVERRIDES.items()})
+    try:
+        return SimConfig(
+            time_limit_s=params["time_limit_s"],
+            control=ControlConfig(**control),
+            camera=CameraConfig(width=params["camera_width"], height=params["camera_height"]),
+            course=CourseConfig(num_gates=params["gates"]),
+            projectiles=ProjectileConfig(
+                enabled=params["projectiles"], max_in_flight=params["max_projectiles"]
+            ),
+        )
+    except ValueError as e:
+        raise RosArgsError(f"parameters: {e}") from e
+
+
+def parse_params(argv: list[str]) -> tuple[str, str, dict[str, Any]]:
+    """(node name, namespace, typed parameters) from a ``--ros-args`` command
+    line, every value checked (RosArgsError naming the parameter): what the
+    node runs with, and what the launcher checks before it starts anything."""
+    _, ros = RosArgs.split(argv)
+    name = ros.node_name or "visdyn_bridge"
+    ns = ros.namespace or "/"
+    ros.resolve_params(f"{ns.rstrip('/')}/{name}")
+    ros.check_known(name, set(DEFAULTS))
+    params = {k: typed(ros.params, k, v) for k, v in DEFAULTS.items()}
+    if params["transport"] not in ("cyclonedds", "rclpy"):
+        raise RosArgsError(
+            f"parameter transport: expected cyclonedds or rclpy, got {params['transport']!r}"
+        )
+    if params["command_frame"] not in ("world", "heading"):
+        raise RosArgsError(
+            f"parameter command_frame: expected world or heading, got {params['command_frame']!r}"
+        )
+    if params["mode"] not in ("lockstep", "realtime"):
+        raise RosArgsError(f"parameter mode: expected lockstep or realtime, got {params['mode']!r}")
+    wait = float(params["peer_wait_s"])
+    if not (math.isfinite(wait) and 0.0 <= wait <= 600.0):
+        raise RosArgsError(f"parameter peer_wait_s: must be in [0, 600], got {wait!r}")
+    factor = float(params["realtime_factor"])
+    if not (math.isfinite(factor) and 0.05 <= factor <= 10.0):
+        raise RosArgsError(
+            f"parameter realtime_factor: must be in [0.05, 10], got {params['realtime_factor']!r}"
+        )
+    sim_config(params)  # the yaw rule and the rest, also for the fake world
+    return name, ns, params
 
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        _, ros = RosArgs.split(sys.argv[1:] if argv is None else argv)
-        name = ros.node_name or "visdyn_bridge"
-        ns = ros.namespace or "/"
-        ros.resolve_params(f"{ns.rstrip('/')}/{name}")
-        ros.check_known(name, set(DEFAULTS))
-        params = {k: typed(ros.params, k, v) for k, v in DEFAULTS.items()}
-        if params["transport"] not in ("cyclonedds", "rclpy"):
-            raise RosArgsError(
-                f"parameter transport: expected cyclonedds or rclpy, got {params['transport']!r}"
-            )
-        if params["command_frame"] not in ("world", "heading"):
-            raise RosArgsError(
-                "parameter command_frame: expected world or heading,"
-                f" got {params['command_frame']!r}"
-            )
-        if params["mode"] not in ("lockstep", "realtime"):
-            raise RosArgsError(
-                f"parameter mode: expected lockstep or realtime, got {params['mode']!r}"
-            )
-        wait = float(params["peer_wait_s"])
-        if not (math.isfinite(wait) and 0.0 <= wait <= 600.0):
-            raise RosArgsError(f"parameter peer_wait_s: must be in [0, 600], got {wait!r}")
-        factor = float(params["realtime_factor"])
-        if not (math.isfinite(factor) and 0.05 <= factor <= 10.0):
-            raise RosArgsError(
-                "parameter realtime_factor: must be in [0.05, 10],"
-                f" got {params['realtime_factor']!r}"
-            )
+        name, ns, params = parse_params(sys.argv[1:] if argv is None else argv)
     except RosArgsError as e:
         print(f"visdyn_bridge: {e}", file=sys.stderr)
         return 2

@@ -57,12 +57,16 @@ from typing import Any
 import numpy as np
 
 CONDITIONS = ("nominal", "wind", "lighting", "scenery")
-LEARNED = ("privileged", "vision", "b1", "b2", "b3")
+LEARNED = ("privileged", "rma", "vision", "b1", "b2", "b3")
 VARIANTS = ("expert", *LEARNED, "human")
+#: How ``train evaluate`` flies a variant whose folder name is not a variant
+#: of its own: the RMA agent is a vision-only agent (policy + module).
+TRAIN_VARIANT = {"rma": "vision"}
 LABELS = {
     "expert": "scripted expert",
     "privileged": "privileged policy (phase 1)",
-    "vision": "vision-only (policy + dynamics module)",
+    "rma": "RMA: privileged policy frozen, on the dynamics module",
+    "vision": "vision-only: RMA + policy fine-tuned on noisy tokens",
     "b1": "B1: current RGB only",
     "b2": "B2: last N RGB frames",
     "b3": "B3: predicted privileged, no RGB",
@@ -156,6 +160,10 @@ class Summary:
     hit_rate: float
     crash_rate: float
     source: str
+    #: Episodes that passed every gate, and their mean course time, s: a time
+    #: that does not favour a pilot that crashes early (None: none completed).
+    completed: int = 0
+    course_time_s: float | None = None
 
 
 def summarize(variant: str, condition: str, eps: Sequence[Episode]) -> Summary:
@@ -178,7 +186,172 @@ def summarize(variant: str, condition: str, eps: Sequence[Episode]) -> Summary:
         hit_rate=sum(e.hits > 0 for e in eps) / n,
         crash_rate=sum(e.outcome == "crash" for e in eps) / n,
         source=sorted({e.source for e in eps})[0] if len({e.source for e in eps}) == 1 else "mixed",
+        completed=ok,
+        course_time_s=statistics.fmean(e.time_s for e in eps if e.outcome == "success")
+        if ok
+        else None,
     )
+
+
+#: The comparisons the targets name: the proposed method minus each.
+COMPARISONS = tuple(("vision", b) for b in ("privileged", "rma", "b1", "b2", "b3"))
+
+
+@dataclass
+class Paired:
+    """``a`` minus ``b`` on the seeds both flew under one condition: gate
+    success rate and hit rate in points, with 95% percentile-bootstrap CIs
+    over seeds (fixed seed), and the course time over the seeds both
+    completed."""
+
+    a: str
+    b: str
+    condition: str
+    seeds: int
+    gate_diff: float
+    gate_ci: tuple[float, float]
+    hit_diff: float
+    hit_ci: tuple[float, float]
+    both_completed: int
+    course_time_diff_s: float | None
+    course_time_ci_s: tuple[float, float] | None
+
+
+def _bootstrap_mean_ci(d: np.ndarray, samples: int = BOOTSTRAP_SAMPLES) -> tuple[float, float]:
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    means = d[rng.integers(0, len(d), size=(samples, len(d)))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return (float(lo), float(hi))
+
+
+def paired(
+    a: Sequence[Episode], b: Sequence[Episode], a_name: str, b_name: str, condition: str
+) -> Paired | None:
+    """The paired difference ``a - b`` over the seeds both have (None: none)."""
+    by_seed = {e.seed: e for e in b}
+    pairs = [(e, by_seed[e.seed]) for e in a if e.seed in by_seed]
+    if not pairs:
+        return None
+    g = np.array([x.gates_passed / x.gate_count - y.gates_passed / y.gate_count for x, y in pairs])
+    h = np.array([float(x.hits > 0) - float(y.hits > 0) for x, y in pairs])
+    done = [(x, y) for x, y in pairs if x.outcome == "success" and y.outcome == "success"]
+    t = np.array([x.time_s - y.time_s for x, y in done])
+    return Paired(
+        a=a_name,
+        b=b_name,
+        condition=condition,
+        seeds=len(pairs),
+        gate_diff=float(g.mean()),
+        gate_ci=_bootstrap_mean_ci(g),
+        hit_diff=float(h.mean()),
+        hit_ci=_bootstrap_mean_ci(h),
+        both_completed=len(done),
+        course_time_diff_s=float(t.mean()) if len(t) else None,
+        course_time_ci_s=_bootstrap_mean_ci(t) if len(t) >= 5 else None,
+    )
+
+
+def paired_rows(
+    episodes: Sequence[Episode],
+    comparisons: Sequence[tuple[str, str]],
+    conditions: Sequence[str],
+    reference: Sequence[Episode] | None = None,
+    a_suffix: str = "",
+) -> list[Paired]:
+    """Every comparison under every condition: ``(a, b)`` pairs of variants
+    of ``episodes``, or with ``reference``, each variant against the same
+    variant in ``reference`` (an ablation against the table)."""
+    out = []
+    for c in conditions:
+        mine = [e for e in episodes if e.condition == c]
+        ref = [e for e in (reference or episodes) if e.condition == c]
+        for va, vb in comparisons:
+            xa = [e for e in mine if e.variant == va]
+            xb = [e for e in ref if e.variant == vb]
+            p = paired(xa, xb, va + a_suffix, vb, c)
+            if p is not None:
+                out.append(p)
+    return out
+
+
+def _label(name: str) -> str:
+    """A variant's label, keeping a suffix such as " (oracle_yaw)"."""
+    base, sep, rest = name.partition(" (")
+    return LABELS.get(base, base) + (f" ({rest}" if sep else "")
+
+
+def _pts(x: float) -> str:
+    return f"{100 * x:+.0f}"
+
+
+def paired_markdown(rows: Sequence[Paired], title: str) -> str:
+    """The paired differences as a Markdown table (points, [95% CI])."""
+    if not rows:
+        return ""
+    lines = [
+        title,
+        "",
+        "| comparison | condition | seeds | gate success (points) [95% CI] |"
+        " hit rate (points) [95% CI] | course time, both completed (s) [95% CI] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if r.course_time_diff_s is None:
+            t = f"- (n={r.both_completed})"
+        elif r.course_time_ci_s is None:
+            t = f"{r.course_time_diff_s:+.2f} (n={r.both_completed})"
+        else:
+            lo, hi = r.course_time_ci_s
+            t = f"{r.course_time_diff_s:+.2f} [{lo:+.2f}, {hi:+.2f}] (n={r.both_completed})"
+        lines.append(
+            f"| {_label(r.a)} - {_label(r.b)} | {r.condition} | {r.seeds} |"
+            f" {_pts(r.gate_diff)} [{_pts(r.gate_ci[0])}, {_pts(r.gate_ci[1])}] |"
+            f" {_pts(r.hit_diff)} [{_pts(r.hit_ci[0])}, {_pts(r.hit_ci[1])}] | {t} |"
+        )
+    return "\n".join(lines)
+
+
+def write_paired_csv(path: Path, rows: Sequence[Paired]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            [
+                "a",
+                "b",
+                "condition",
+                "seeds",
+                "gate_success_diff",
+                "gate_success_diff_ci_low",
+                "gate_success_diff_ci_high",
+                "hit_rate_diff",
+                "hit_rate_diff_ci_low",
+                "hit_rate_diff_ci_high",
+                "both_completed",
+                "course_time_diff_s",
+                "course_time_diff_ci_low_s",
+                "course_time_diff_ci_high_s",
+            ]
+        )
+        for r in rows:
+            ct = r.course_time_ci_s
+            w.writerow(
+                [
+                    r.a,
+                    r.b,
+                    r.condition,
+                    r.seeds,
+                    f"{r.gate_diff:.4f}",
+                    f"{r.gate_ci[0]:.4f}",
+                    f"{r.gate_ci[1]:.4f}",
+                    f"{r.hit_diff:.4f}",
+                    f"{r.hit_ci[0]:.4f}",
+                    f"{r.hit_ci[1]:.4f}",
+                    r.both_completed,
+                    "" if r.course_time_diff_s is None else f"{r.course_time_diff_s:.4f}",
+                    "" if ct is None else f"{ct[0]:.4f}",
+                    "" if ct is None else f"{ct[1]:.4f}",
+                ]
+            )
 
 
 # -- runners
@@ -289,7 +462,7 @@ def run_learned(
             "--agent",
             str(agent),
             "--variant",
-            variant,
+            TRAIN_VARIANT.get(variant, variant),
             "--condition",
             c,
             "--episodes",
@@ -397,11 +570,11 @@ def markdown_table(
             s = rows.get((v, c))
             if isinstance(s, Summary):
                 lo, hi = s.gate_success_ci
-                tbg = s.mean_time_between_gates_s
+                ct = s.course_time_s
                 cells.append(
                     f"{_pct(s.gate_success_rate)} [{_pct(lo)}-{_pct(hi)}], hits {_pct(s.hit_rate)},"
-                    f" crash {_pct(s.crash_rate)}, {'-' if tbg is None else f'{tbg:.2f}'} s/gate"
-                    f" (n={s.episodes})"
+                    f" crash {_pct(s.crash_rate)}, course {'-' if ct is None else f'{ct:.1f} s'}"
+                    f" ({s.completed}/{s.episodes} completed)"
                 )
             else:
                 cells.append(s or "not run")
@@ -468,6 +641,8 @@ def write_outputs(
                 "hit_rate",
                 "crash_rate",
                 "source",
+                "completed",
+                "course_time_s",
             ]
         )
         for s in summaries:
@@ -488,22 +663,39 @@ def write_outputs(
                     f"{s.hit_rate:.4f}",
                     f"{s.crash_rate:.4f}",
                     s.source,
+                    s.completed,
+                    "" if s.course_time_s is None else f"{s.course_time_s:.4f}",
                 ]
             )
     md = markdown_table(rows, variants, conditions)
     sources = sorted({f"{LABELS.get(s.variant, s.variant)}: {s.source}" for s in summaries})
+    block = config.get("seed_block") or "no registered block"
     note = (
         "\n\nCells: gate success rate [95% CI], share of episodes with a hit, crash rate,"
-        " mean time between gates, episodes. Seeds "
-        f"{config['seeds'][0]}..{config['seeds'][-1]} per condition. Sources: "
-        + "; ".join(sources)
-        + "."
+        " mean course time over the episodes that passed every gate (completed / episodes)."
+        f" Seeds {config['seeds'][0]}..{config['seeds'][-1]} per condition ({block},"
+        " seeds.toml), the same for every row. Sources: " + "; ".join(sources) + "."
     )
+    pairs = paired_rows(
+        episodes,
+        config.get("comparisons", COMPARISONS),
+        conditions,
+        reference=config.get("reference_episodes"),
+        a_suffix=config.get("a_suffix", ""),
+    )
+    write_paired_csv(out / "paired.csv", pairs)
+    pmd = paired_markdown(pairs, config.get("paired_title", "Paired differences:"))
+    if pmd:
+        note += "\n\n" + pmd
     (out / "results.md").write_text(md + note + "\n")
     (out / "eval.json").write_text(
         json.dumps(
             {
-                "config": {k: v for k, v in config.items() if k != "tracks"},
+                "config": {
+                    k: v
+                    for k, v in config.items()
+                    if k not in ("tracks", "reference_episodes", "comparisons")
+                },
                 "summary": [asdict(s) for s in summaries],
                 "tracks": config.get("tracks", {}),
                 "not_available": {
@@ -696,10 +888,15 @@ def evaluate(
     overrides: dict[str, Any] | None = None,
     plots: bool = True,
     reuse: bool = False,
+    ablation: str = "",
+    reference: Path | None = None,
 ) -> tuple[list[Episode], dict[tuple[str, str], Summary | str], str]:
     """Flies (or, with ``reuse``, takes from ``out/.cache`` what an earlier run
     flew for the same weights, seeds, conditions and overrides) and writes the
-    outputs."""
+    outputs. ``ablation`` = "oracle_yaw" flies the named ablation (the yaw
+    towards the true gate, ORACLE_YAW_OVERRIDES); with ``reference`` (an
+    earlier output folder on the same seeds) the paired differences are each
+    variant against itself there, else the comparisons the targets name."""
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise EvaluationError(f"unknown variants {unknown}; known: {list(VARIANTS)}")
@@ -709,6 +906,19 @@ def evaluate(
     if bad:
         raise EvaluationError(f"unknown conditions {bad}; known: {list(PRESET_NAMES)}")
     overrides = dict(overrides or {})
+    if ablation:
+        from visdyn_bridge.sim.config import ORACLE_YAW_OVERRIDES, YAW_ORACLE_ABLATION
+
+        if ablation != YAW_ORACLE_ABLATION:
+            raise EvaluationError(
+                f"--ablation: the one named ablation is {YAW_ORACLE_ABLATION!r}, got {ablation!r}"
+            )
+        overrides.update(ORACLE_YAW_OVERRIDES)
+    try:
+        with_overrides_check(overrides)
+    except ValueError as e:
+        raise EvaluationError(f"--set: {e}") from e
+    ref_eps = read_episodes_csv(reference / "episodes.csv") if reference else None
     episodes: list[Episode] = []
     rows: dict[tuple[str, str], Summary | str] = {}
     tracks: dict[str, dict[str, Any]] = {}
@@ -761,9 +971,66 @@ def evaluate(
         "human_dir": str(human_dir) if human_dir else None,
         "tracks": tracks,
         "unix_s": int(time.time()),
+        "ablation": ablation,
+        "seed_block": _seed_block(seeds),
     }
+    if ref_eps is not None:
+        config["reference"] = str(reference)
+        config["reference_episodes"] = ref_eps
+        config["comparisons"] = [(v, v) for v in variants if v not in ("human",)]
+        config["a_suffix"] = f" ({ablation})" if ablation else " (this run)"
+        config["paired_title"] = (
+            f"Paired differences, each row {ablation or 'here'} minus the same agent in"
+            f" `{reference}` (same seeds):"
+        )
+    else:
+        config["paired_title"] = (
+            "Paired differences (same seeds; 95% CIs by bootstrap over seeds), the proposed"
+            " method minus each:"
+        )
     text = write_outputs(out, episodes, rows, variants, conditions, config, plots=plots)
     return episodes, rows, text
+
+
+def with_overrides_check(overrides: dict[str, Any]) -> None:
+    """The overrides make a valid SimConfig (the oracle yaw outside its
+    ablation is refused here, naming control.yaw_mode, before any flight)."""
+    from visdyn_bridge.sim import SimConfig, with_overrides
+
+    with_overrides(SimConfig(), overrides)
+
+
+def _seed_block(seeds: Sequence[int]) -> str | None:
+    from visdyn_bridge import seeds as registry
+
+    b = registry.block_of(int(seeds[0]), len(seeds))
+    return None if b is None else f"the {b.name!r} block"
+
+
+def read_episodes_csv(path: Path) -> list[Episode]:
+    """The episodes of an earlier output's ``episodes.csv``."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as e:
+        raise EvaluationError(f"--reference: {path} unreadable: {e}") from e
+    try:
+        return [
+            Episode(
+                variant=r["variant"],
+                condition=r["condition"],
+                seed=int(r["seed"]),
+                outcome=r["outcome"],
+                gates_passed=int(r["gates_passed"]),
+                gate_count=int(r["gate_count"]),
+                hits=int(r["hits"]),
+                time_s=float(r["time_s"]),
+                source=r["source"],
+            )
+            for r in rows
+        ]
+    except (KeyError, ValueError) as e:
+        raise EvaluationError(f"--reference: {path}: not an episodes.csv ({e})") from e
 
 
 def flight_inputs(agent: Path | None) -> list[tuple[str, Path]]:
@@ -854,7 +1121,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--conditions", default=",".join(CONDITIONS))
     ap.add_argument("--episodes", type=int, default=100)
-    ap.add_argument("--seed0", type=int, default=1000, help="first seed (training uses others)")
+    from visdyn_bridge import seeds as registry
+
+    test = registry.block("test")
+    ap.add_argument(
+        "--seed0",
+        type=int,
+        default=test.first,
+        help=f"first seed (default: the test block of seeds.toml, {test.first})",
+    )
+    ap.add_argument(
+        "--ablation",
+        default="",
+        help="fly the named ablation: oracle_yaw (the yaw towards the true gate)",
+    )
+    ap.add_argument(
+        "--reference",
+        type=Path,
+        default=None,
+        help="an earlier output folder on the same seeds: paired differences against it",
+    )
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--out", type=Path, default=Path("results/eval"))
     ap.add_argument("--human", type=Path, default=Path("runs/human"), help="teleop run logs")
@@ -884,6 +1170,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides=_overrides(args.set),
             plots=not args.no_plots,
             reuse=args.reuse,
+            ablation=args.ablation,
+            reference=args.reference,
         )
     except EvaluationError as e:
         print(f"evaluation: {e}", file=sys.stderr)

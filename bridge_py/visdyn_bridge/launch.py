@@ -24,6 +24,7 @@ seconds apart. Logs go to one file per node in the log directory.
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import re
 import signal
@@ -211,6 +212,23 @@ def command(spec: NodeSpec) -> list[str]:
     return exe + ros
 
 
+def check_params(spec: NodeSpec, cmd: list[str]) -> None:
+    """A Python node's parameters, checked by the node's own parser (its
+    ``parse_params``) before anything starts: a bad value (the bridge's
+    yaw_mode:=face_gate outside its ablation, say) fails the launch naming
+    the parameter, not one node after the others are up."""
+    module = PYTHON_EXECUTABLES.get((spec.pkg, spec.exec))
+    if module is None:
+        return
+    parse = getattr(importlib.import_module(module), "parse_params", None)
+    if parse is None:
+        return
+    try:
+        parse(cmd[3:])  # after [python, -m, module]
+    except ValueError as e:
+        raise LaunchError(f"node {spec.name}: {e}") from e
+
+
 @dataclass
 class Running:
     spec: NodeSpec
@@ -340,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         nodes = parse_launch(ns.launch_file, overrides)
         for n in nodes:
-            command(n)  # unknown executables fail before anything starts
+            check_params(n, command(n))  # unknown executables, bad parameters: before any start
     except LaunchError as e:
         print(f"launch: {e}", file=sys.stderr)
         return 2

@@ -233,10 +233,10 @@ mod tests {
         use visdyn_models::CommandFrame;
         let s = sim_in_frame(&serde_json::json!({}), CommandFrame::Heading).unwrap();
         assert_eq!(s["control"]["command_frame"], "heading");
-        let given = serde_json::json!({"control": {"yaw_mode": "face_gate"}, "seed": 1});
+        let given = serde_json::json!({"control": {"yaw_mode": "velocity"}, "seed": 1});
         let s = sim_in_frame(&given, CommandFrame::World).unwrap();
         assert_eq!(s["control"]["command_frame"], "world");
-        assert_eq!(s["control"]["yaw_mode"], "face_gate");
+        assert_eq!(s["control"]["yaw_mode"], "velocity");
         let clash = serde_json::json!({"control": {"command_frame": "world"}});
         let e = sim_in_frame(&clash, CommandFrame::Heading).unwrap_err();
         assert!(e.to_string().contains("command_frame"), "{e}");

@@ -219,6 +219,12 @@ fn impossible_values_name_the_key() {
             "[sim.course]\nnum_gates = 0",
             "SimConfig.course.num_gates",
         ),
+        // the oracle yaw outside its named ablation (docs/sim.md)
+        (
+            "[sim.course]\n",
+            "[sim.control]\nyaw_mode = \"face_gate\"\n[sim.course]\n",
+            "SimConfig.control.yaw_mode",
+        ),
     ] {
         let text = base().replace(from, to);
         assert_ne!(text, base(), "{from}");

@@ -25,6 +25,10 @@ launch:
 # The frame /cmd_vel is flown in (the policy's: world, or heading for
 # policies trained with sim.control.command_frame = "heading").
 - arg: {name: command_frame, default: "world"}
+# The yaw rule (docs/sim.md): command (default), velocity or fixed; the oracle
+# face_gate only as the named ablation (ablation:=oracle_yaw).
+- arg: {name: yaw_mode, default: "command"}
+- arg: {name: ablation, default: ""}
 
 - node:
     pkg: visdyn_bag_tools
@@ -83,6 +87,8 @@ launch:
     - {name: episodes, value: "$(var episodes)"}
     - {name: mode, value: "$(var mode)"}
     - {name: fake_world, value: "$(var fake_world)"}
+    - {name: yaw_mode, value: "$(var yaw_mode)"}
+    - {name: ablation, value: "$(var ablation)"}
     - {name: condition, value: "$(var condition)"}
     - {name: scoreboard_path, value: "$(var scoreboard_path)"}
     - {name: lockstep_timeout_s, value: 2.0}

@@ -6,7 +6,8 @@
 # ROS 2 host; `python -m visdyn_bridge.launch <this file> pilot:=alice` here.
 launch:
 - arg: {name: pilot, default: "anonymous"}
-- arg: {name: seed, default: "1000"}
+# The table's test block (seeds.toml); practise on the validation block (seed:=5000).
+- arg: {name: seed, default: "7500000"}
 - arg: {name: episodes, default: "20"}
 - arg: {name: condition, default: "nominal"}
 - arg: {name: realtime_factor, default: "1.0"}
@@ -14,6 +15,10 @@ launch:
 - arg: {name: run_dir, default: "runs/human"}
 - arg: {name: script_path, default: ""}
 - arg: {name: fake_world, default: "false"}
+# The yaw rule (docs/sim.md): command (default), velocity or fixed; the oracle
+# face_gate only as the named ablation (ablation:=oracle_yaw).
+- arg: {name: yaw_mode, default: "command"}
+- arg: {name: ablation, default: ""}
 
 - node:
     pkg: visdyn_nodes
@@ -60,3 +65,5 @@ launch:
     - {name: episodes, value: "$(var episodes)"}
     - {name: condition, value: "$(var condition)"}
     - {name: fake_world, value: "$(var fake_world)"}
+    - {name: yaw_mode, value: "$(var yaw_mode)"}
+    - {name: ablation, value: "$(var ablation)"}
