@@ -150,9 +150,18 @@ pub struct DynamicsNode<M: DynamicsModel> {
     last_action_stamp: Option<f64>,
     /// Stamp of the frame before the pending one (None at an episode's first frame).
     prev_frame_stamp: Option<f64>,
+    /// Stamp of the last frame estimated (published): the policy acts only
+    /// on those, so only their targets are worth waiting for.
+    last_estimated: Option<f64>,
     truth: LatestTruth,
     /// Estimates published.
     pub published: u64,
+    /// Frames replaced by a newer one before they were estimated (real time:
+    /// the node drops stale frames rather than queue them).
+    pub superseded: u64,
+    /// Frames estimated after the match timeout without their pair's target
+    /// (paired with the latest target before them instead).
+    pub action_timeouts: u64,
 }
 
 impl<M: DynamicsModel> DynamicsNode<M> {
@@ -167,8 +176,11 @@ impl<M: DynamicsModel> DynamicsNode<M> {
             last_action: [0.0; 3],
             last_action_stamp: None,
             prev_frame_stamp: None,
+            last_estimated: None,
             truth: LatestTruth::default(),
             published: 0,
+            superseded: 0,
+            action_timeouts: 0,
         }
     }
 
@@ -185,6 +197,7 @@ impl<M: DynamicsModel> DynamicsNode<M> {
         self.last_action = [0.0; 3];
         self.last_action_stamp = None;
         self.prev_frame_stamp = None;
+        self.last_estimated = None;
         self.truth.clear();
     }
 
@@ -231,9 +244,14 @@ impl<M: DynamicsModel> DynamicsNode<M> {
         }
     }
 
-    /// A camera frame: it joins the window with the latest action.
+    /// A camera frame: it joins the window with the latest action. A frame
+    /// still pending is superseded (the newest frame is the one worth
+    /// estimating; its image stays in the window as history).
     pub fn on_image(&mut self, image: sensor_msgs::Image, arrived_wall_secs: f64) {
         let stamp = header_secs(&image.header);
+        if self.pending.is_some() {
+            self.superseded += 1;
+        }
         self.prev_frame_stamp = self.window.back().map(|p| header_secs(&p.image.header));
         self.window.push_back(Pair {
             image,
@@ -273,11 +291,17 @@ impl<M: DynamicsModel> DynamicsNode<M> {
         let (frame, arrived) = self.pending?;
         let truth = self.truth.for_frame(frame);
         let truth_ready = !self.model.needs_truth() || truth.is_some();
-        // the pair's action: the target of the frame before (none at an episode's start)
-        let action_ready =
-            self.prev_frame_stamp.is_none() || self.last_action_stamp == self.prev_frame_stamp;
+        // the pair's action: the target of the frame before, when that frame
+        // was estimated (a frame that was not is never acted on, so its
+        // target never comes: one missed frame costs one estimate, not a run)
+        let action_ready = self.prev_frame_stamp.is_none()
+            || self.last_estimated != self.prev_frame_stamp
+            || self.last_action_stamp == self.prev_frame_stamp;
         if !(truth_ready && action_ready) && now_wall_secs - arrived < self.match_timeout_secs {
             return None;
+        }
+        if !action_ready {
+            self.action_timeouts += 1;
         }
         self.pending = None;
         let header = self.window.back()?.image.header.clone();
@@ -296,6 +320,7 @@ impl<M: DynamicsModel> DynamicsNode<M> {
             Err(e) => return Some(Err(e)),
         };
         self.published += 1;
+        self.last_estimated = Some(frame);
         Some(Ok(msg::DynamicsEstimate {
             header,
             window_length: self.window.len() as u32,
@@ -411,6 +436,50 @@ mod tests {
         n.on_image(image(1), 0.0);
         n.poll(0.0).unwrap().unwrap();
         assert!(!seen.get(), "truth reached a camera-only module");
+    }
+
+    /// Real time: a frame every 33 ms, the policy's target for each estimated
+    /// frame 10 ms after it; `drop` loses the target of that frame.
+    fn fly_real_time(drop: Option<i32>) -> (DynamicsNode<Blind>, Vec<(i32, f64)>) {
+        let mut n = DynamicsNode::new(Blind(Default::default()), 4, 0.25);
+        let mut estimated = Vec::new();
+        let mut pending_target: Option<(f64, i32)> = None;
+        for k in 1..=12 {
+            let t = k as f64 * 0.033;
+            // the target of the last estimate lands before this frame
+            if let Some((_, frame)) = pending_target.take() {
+                if Some(frame) != drop {
+                    n.on_action(&target(frame, frame as f64));
+                }
+            }
+            n.on_image(image(k), t);
+            for dt in [0.0, 0.005, 0.02] {
+                if let Some(Ok(est)) = n.poll(t + dt) {
+                    let frame = est.header.stamp.sec;
+                    let action = n.window().back().unwrap().action[0];
+                    estimated.push((frame, action));
+                    pending_target = Some((t + 0.01, frame));
+                }
+            }
+        }
+        (n, estimated)
+    }
+
+    #[test]
+    fn a_lost_target_costs_one_estimate_never_a_run_of_them() {
+        let (n, all) = fly_real_time(None);
+        assert_eq!(all.len(), 12);
+        for (frame, action) in &all[1..] {
+            assert_eq!(*action, (*frame - 1) as f64, "each pair holds the frame before's target");
+        }
+        assert_eq!((n.superseded, n.action_timeouts), (0, 0));
+        let (n, lost) = fly_real_time(Some(4));
+        let frames: Vec<i32> = lost.iter().map(|e| e.0).collect();
+        assert_eq!(frames, [1, 2, 3, 4, 6, 7, 8, 9, 10, 11, 12], "only frame 5 is lost");
+        assert_eq!((n.superseded, n.action_timeouts), (1, 0));
+        // frame 6 follows a frame that was never estimated: it takes the latest target
+        assert_eq!(lost[4], (6, 3.0));
+        assert_eq!(lost[5], (7, 6.0));
     }
 
     fn target(sec: i32, vx: f64) -> geometry_msgs::TwistStamped {

@@ -216,6 +216,9 @@ pub struct PolicyNode<P: Policy> {
     pub failures: u64,
     /// Frames acted on without their own truth (it did not come in time).
     pub truth_timeouts: u64,
+    /// Frames replaced by a newer one before they were acted on (real time:
+    /// stale frames are dropped, not queued).
+    pub superseded: u64,
     /// Stamp of the last frame acted on.
     last_acted_secs: Option<f64>,
 }
@@ -234,6 +237,7 @@ impl<P: Policy> PolicyNode<P> {
             published: 0,
             failures: 0,
             truth_timeouts: 0,
+            superseded: 0,
             last_acted_secs: None,
         }
     }
@@ -251,6 +255,9 @@ impl<P: Policy> PolicyNode<P> {
     /// A new camera frame (replaces one not yet acted on); `arrived_secs`
     /// is wall time, as is `poll`'s (waiting is about messages in transit).
     pub fn on_image(&mut self, img: sensor_msgs::Image, arrived_secs: f64) {
+        if self.image.is_some() {
+            self.superseded += 1;
+        }
         self.image = Some((img, arrived_secs));
     }
 

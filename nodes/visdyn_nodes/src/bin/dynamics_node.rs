@@ -113,7 +113,12 @@ fn main() -> Result<()> {
             None => rt.idle(),
         }
     }
-    tracing::info!(published = node.published, "dynamics node done");
+    tracing::info!(
+        published = node.published,
+        superseded = node.superseded,
+        action_timeouts = node.action_timeouts,
+        "dynamics node done (superseded: frames replaced by a newer one before their estimate)"
+    );
     rt.stop((images, targets, projectiles, gates, episodes, out));
     Ok(())
 }

@@ -150,7 +150,9 @@ fn main() -> Result<()> {
     tracing::info!(
         published = node.published,
         failures = node.failures,
-        "policy node done"
+        superseded = node.superseded,
+        truth_timeouts = node.truth_timeouts,
+        "policy node done (superseded: frames replaced by a newer one before it acted)"
     );
     // One JSON line on stdout: the model time per frame, for benchmarks.
     let mut act_ms: Vec<f64> = node.act_secs.iter().map(|s| s * 1e3).collect();
@@ -160,9 +162,10 @@ fn main() -> Result<()> {
         act_ms.get(i).copied().unwrap_or(0.0)
     };
     println!(
-        "{{\"event\":\"policy_stats\",\"policy\":\"{}\",\"frames\":{},\"act_p50_ms\":{:.4},\"act_p99_ms\":{:.4}}}",
+        "{{\"event\":\"policy_stats\",\"policy\":\"{}\",\"frames\":{},\"superseded\":{},\"act_p50_ms\":{:.4},\"act_p99_ms\":{:.4}}}",
         node.policy_name(),
         act_ms.len(),
+        node.superseded,
         pct(0.5),
         pct(0.99)
     );
