@@ -429,7 +429,10 @@ mod tests {
     fn a_model_that_does_not_read_the_truth_is_never_handed_it() {
         let seen = std::rc::Rc::new(std::cell::Cell::new(true));
         let mut n = DynamicsNode::new(Blind(seen.clone()), 2, 0.5);
-        assert!(!n.needs_truth(), "the binary subscribes to the truth topics only then");
+        assert!(
+            !n.needs_truth(),
+            "the binary subscribes to the truth topics only then"
+        );
         let (arr, gate) = truth(1);
         n.on_projectiles(arr);
         n.on_gate(gate);
@@ -470,12 +473,20 @@ mod tests {
         let (n, all) = fly_real_time(None);
         assert_eq!(all.len(), 12);
         for (frame, action) in &all[1..] {
-            assert_eq!(*action, (*frame - 1) as f64, "each pair holds the frame before's target");
+            assert_eq!(
+                *action,
+                (*frame - 1) as f64,
+                "each pair holds the frame before's target"
+            );
         }
         assert_eq!((n.superseded, n.action_timeouts), (0, 0));
         let (n, lost) = fly_real_time(Some(4));
         let frames: Vec<i32> = lost.iter().map(|e| e.0).collect();
-        assert_eq!(frames, [1, 2, 3, 4, 6, 7, 8, 9, 10, 11, 12], "only frame 5 is lost");
+        assert_eq!(
+            frames,
+            [1, 2, 3, 4, 6, 7, 8, 9, 10, 11, 12],
+            "only frame 5 is lost"
+        );
         assert_eq!((n.superseded, n.action_timeouts), (1, 0));
         // frame 6 follows a frame that was never estimated: it takes the latest target
         assert_eq!(lost[4], (6, 3.0));

@@ -512,7 +512,8 @@ mod tests {
             "blind"
         }
         fn act(&mut self, input: &PolicyInput<'_>) -> Result<[f64; 3], PolicyError> {
-            self.0.set((input.projectiles.is_some(), input.gate.is_some()));
+            self.0
+                .set((input.projectiles.is_some(), input.gate.is_some()));
             Ok([0.0; 3])
         }
         fn needs_truth(&self) -> bool {
@@ -524,12 +525,19 @@ mod tests {
     fn a_policy_that_does_not_read_the_truth_is_never_handed_it() {
         let seen = std::rc::Rc::new(std::cell::Cell::new((true, true)));
         let mut n = PolicyNode::new(Blind(seen.clone()), 0.5);
-        assert!(!n.needs_truth(), "the binary subscribes to the truth topics only then");
+        assert!(
+            !n.needs_truth(),
+            "the binary subscribes to the truth topics only then"
+        );
         n.on_gate(gate(5));
         n.on_projectiles(arr(5));
         n.on_image(image(5), 0.0);
         n.poll(0.0).unwrap().unwrap();
-        assert_eq!(seen.get(), (false, false), "truth reached a camera-only policy");
+        assert_eq!(
+            seen.get(),
+            (false, false),
+            "truth reached a camera-only policy"
+        );
         let expert = PolicyNode::new(ExpertPolicy::new(ExpertConfig::default()), 0.5);
         assert!(expert.needs_truth());
     }

@@ -89,7 +89,10 @@ fn main() -> Result<()> {
     // not even subscribe.
     let (projectiles, gates) = if node.needs_truth() {
         let p = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;
-        (Some(p), Some(rt.subscription::<msg::Gate>(&topics::TARGET_GATE)?))
+        (
+            Some(p),
+            Some(rt.subscription::<msg::Gate>(&topics::TARGET_GATE)?),
+        )
     } else {
         (None, None)
     };
