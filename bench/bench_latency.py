@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import statistics
 import subprocess
@@ -94,11 +95,148 @@ def run_graph(policy: str, seconds: float, profile: str, domain: int) -> dict:
     return {"latency": lat, "policy_stats": stats[-1] if stats else {}}
 
 
+def fly_agent(
+    agent: Path,
+    mode: str,
+    seed0: int,
+    episodes: int,
+    profile: str,
+    domain: int,
+    ablation: str = "",
+) -> dict:
+    """The vision-only graph (learned dynamics_node + policy_node on its
+    predictions + cmd_vel_node) flying ``episodes`` seeded episodes with the
+    bridge in ``mode`` (realtime / lockstep): gate rate from the bridge's
+    scoreboard, frames acted on per node from their exit reports."""
+    target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / profile
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+    sim = ["--ros-args", "-p", "use_sim_time:=true"]
+    logs = Path(tempfile.mkdtemp(prefix=f"visdyn_flight_{mode}_"))
+    frame = json.loads((agent / "policy.json").read_text())["config"].get("frame", "world")
+    nodes = [
+        ([str(target / "cmd_vel_node"), *sim], "cmd_vel"),
+        (
+            [str(target / "dynamics_node"), *sim, "-p", "model:=learned",
+             "-p", f"checkpoint:={agent}"],
+            "dynamics",
+        ),
+        (
+            [str(target / "policy_node"), *sim, "-p", "policy:=learned",
+             "-p", "objects:=predicted", "-p", f"checkpoint:={agent}",
+             "-p", f"command_frame:={frame}"],
+            "policy",
+        ),
+    ]  # fmt: skip
+    procs = []
+    for cmd, name in nodes:
+        out = open(logs / f"{name}.out", "w+")
+        err = open(logs / f"{name}.log", "w+")
+        procs.append((subprocess.Popen(cmd, env=env, stdout=out, stderr=err), out, err))
+    board = logs / "scoreboard.json"
+    time.sleep(2.0)  # the models load, the nodes join the domain
+    bridge = subprocess.run(
+        [sys.executable, "-m", "visdyn_bridge.bridge_node", "--ros-args",
+         "-p", f"mode:={mode}", "-p", f"seed:={seed0}", "-p", f"episodes:={episodes}",
+         "-p", f"command_frame:={frame}", "-p", f"scoreboard_path:={board}",
+         "-p", "lockstep_timeout_s:=2.0",
+         *(["-p", "yaw_mode:=face_gate", "-p", f"ablation:={ablation}"] if ablation else [])],
+        env=env, stdout=subprocess.DEVNULL, stderr=open(logs / "bridge.log", "w"),
+        timeout=60 + 40 * episodes,
+    )  # fmt: skip
+    for p, _, _ in procs:
+        p.send_signal(signal.SIGINT)
+    for p, _, _ in procs:
+        try:
+            p.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    records = json.loads(board.read_text()) if board.exists() else []
+    if bridge.returncode != 0 or len(records) != episodes:
+        raise RuntimeError(f"{mode} flight failed (rc {bridge.returncode}); logs in {logs}")
+    _, pout, _ = procs[2]
+    pout.seek(0)
+    stats = [json.loads(ln) for ln in pout if ln.startswith('{"event":"policy_stats"')]
+    _, _, derr = procs[1]
+    derr.seek(0)
+    dyn = {}
+    for ln in derr:
+        if "dynamics node done" in ln:
+            for key in ("published", "superseded", "action_timeouts"):
+                m = re.search(rf"{key}=(\d+)", ln)
+                if m:
+                    dyn[key] = int(m.group(1))
+    steps = sum(r["steps"] for r in records)
+    gates = sum(r["gates_passed"] for r in records)
+    total = sum(r["gate_count"] for r in records)
+    ps = stats[-1] if stats else {}
+    return {
+        "mode": mode,
+        "episodes": episodes,
+        "seeds": [seed0, seed0 + episodes - 1],
+        "gate_rate": gates / max(total, 1),
+        "per_episode_gate_rate": [r["gates_passed"] / r["gate_count"] for r in records],
+        "hit_rate": sum(r["hits"] > 0 for r in records) / episodes,
+        "frames": steps,
+        "policy_acted": ps.get("frames"),
+        "policy_superseded": ps.get("superseded"),
+        "policy_act_p50_ms": ps.get("act_p50_ms"),
+        "policy_act_p99_ms": ps.get("act_p99_ms"),
+        "dynamics": dyn,
+        "logs": str(logs),
+    }
+
+
+def flight_keys(flights: dict) -> dict:
+    """The JSON keys of the real-time vs lockstep flights."""
+    if not flights:
+        return {}
+    lock, real = flights["lockstep"], flights["realtime"]
+    lo, hi = gate_rate_ci(lock["per_episode_gate_rate"])
+    return {
+        "lockstep_gate_rate": round(lock["gate_rate"], 4),
+        "lockstep_gate_rate_ci": [round(lo, 4), round(hi, 4)],
+        "realtime_gate_rate": round(real["gate_rate"], 4),
+        "realtime_inside_lockstep_ci": lo <= real["gate_rate"] <= hi,
+        "flights": {
+            m: {k: v for k, v in f.items() if k != "per_episode_gate_rate"}
+            for m, f in flights.items()
+        },
+    }
+
+
+def gate_rate_ci(per_episode: list[float]) -> tuple[float, float]:
+    """95% percentile-bootstrap CI of the mean per-episode gate rate."""
+    import numpy as np
+
+    x = np.asarray(per_episode)
+    rng = np.random.default_rng(20261213)
+    means = x[rng.integers(0, len(x), size=(2000, len(x)))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--profile", default="release", choices=["release", "debug"])
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "latency.json"))
+    ap.add_argument(
+        "--flights", type=int, default=20, help="episodes per mode for the gate rates (0: none)"
+    )
+    ap.add_argument(
+        "--flight-profile",
+        default="debug",
+        choices=["release", "debug"],
+        help="the build the flights use (debug: what make demo builds, the default one)",
+    )
+    ap.add_argument("--agent", type=Path, default=ROOT / "models" / "shipped" / "vision")
+    ap.add_argument("--flight-seed0", type=int, default=5000, help="validation block (seeds.toml)")
+    ap.add_argument(
+        "--flight-ablation",
+        default="",
+        help="oracle_yaw: fly the agent with the yaw it was trained under (agents trained"
+        " before 2026-12-21), so the gate rates measure the transport, not the yaw",
+    )
     args = ap.parse_args()
     build = ["cargo", "build", "--locked", "-q", "-p", "visdyn_nodes", "--bins"]
     if args.profile == "release":
@@ -112,6 +250,26 @@ def main() -> int:
     hover = run_graph("hover", args.seconds, args.profile, domain)
     print("model: the scripted expert, 20 s ...", flush=True)
     expert = run_graph("scripted_expert", 20.0, args.profile, domain + 1)
+    flights = {}
+    if args.flights > 0:
+        if args.flight_profile != args.profile:
+            fb = ["cargo", "build", "--locked", "-q", "-p", "visdyn_nodes", "--bins"]
+            subprocess.run(
+                fb + (["--release"] if args.flight_profile == "release" else []),
+                cwd=ROOT,
+                check=True,
+            )
+        for k, mode in enumerate(("lockstep", "realtime")):
+            print(f"flights: {args.agent.name}, {args.flights} episodes, {mode} ...", flush=True)
+            flights[mode] = fly_agent(
+                args.agent,
+                mode,
+                args.flight_seed0,
+                args.flights,
+                args.flight_profile,
+                domain + 2 + k,
+                args.flight_ablation,
+            )
     t = [s * 1e3 for s in hover["latency"]["samples_s"]]
     e = [s * 1e3 for s in expert["latency"]["samples_s"]]
     result = {
@@ -128,6 +286,7 @@ def main() -> int:
         "expert_end_to_end_p99_ms": round(pct(e, 0.99), 4),
         "expert_dropped": expert["latency"]["dropped"],
         "targets": {"transport_p99_ms_max": 3.0, "dropped_max": 0},
+        **flight_keys(flights),
         "config": {
             "seconds": args.seconds,
             "profile": args.profile,
@@ -135,6 +294,15 @@ def main() -> int:
             "camera_px": [64, 64],
             "world": "pybullet",
             "transport": "cyclonedds<->rustdds, lo",
+            "flights": {
+                "agent": str(args.agent.relative_to(ROOT))
+                if args.agent.is_relative_to(ROOT)
+                else str(args.agent),
+                "episodes_per_mode": args.flights,
+                "seed0": args.flight_seed0,
+                "profile": args.flight_profile,
+                "ablation": args.flight_ablation,
+            },
         },
         "machine": {
             "loadavg_before": load_before,

@@ -10,7 +10,7 @@ import signal
 import subprocess
 import time
 
-from conftest import NodeProcess, bridge_cmd
+from conftest import NodeProcess, bridge_cmd, sim_node_cmd
 
 from visdyn_bridge import dds, topics
 from visdyn_bridge.msgs import geometry_msgs
@@ -84,3 +84,56 @@ def test_a_stopped_run_keeps_the_scoreboard_of_its_finished_episodes(domain_id, 
         assert len(episodes) >= 2, (sig, log[-2000:])
         assert all(e["outcome"] == "timeout" for e in episodes), episodes
         assert f"{len(episodes)} finished episode(s) kept" in log
+
+
+def fly_lockstep(rust_bin, domain_id, tmp_path, name, intruder: bool):
+    """The fake world in lockstep flown by the scripted expert through
+    cmd_vel_node, optionally with a second /cmd_vel publisher flooding
+    full-speed-backwards commands the whole time."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
+    nodes = [
+        NodeProcess(sim_node_cmd(rust_bin("cmd_vel_node")), env),
+        NodeProcess(sim_node_cmd(rust_bin("policy_node"), "policy:=scripted_expert"), env),
+    ]
+    board = tmp_path / f"board_{name}.json"
+    hostile = dds.RosNode("intruder", domain_id=domain_id) if intruder else None
+    pub = hostile.create_writer(topics.CMD_VEL) if hostile else None
+    try:
+        time.sleep(1.0)
+        bridge = subprocess.Popen(
+            bridge_cmd("fake_world:=true", "mode:=lockstep", "seed:=15", "episodes:=1",
+                       "time_limit_s:=6.0", f"scoreboard_path:={board}"),
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        deadline = time.monotonic() + 90
+        while bridge.poll() is None and time.monotonic() < deadline:
+            if pub is not None:
+                pub.write(geometry_msgs.Twist(linear=geometry_msgs.Vector3(x=-SPEED_CAP_MPS)))
+            time.sleep(0.002)
+        out, err = bridge.communicate(timeout=30)
+    finally:
+        for n in nodes:
+            n.stop()
+        if hostile is not None:
+            hostile.close()
+    assert bridge.returncode == 0, err[-2000:]
+    [ep] = json.loads(board.read_text())
+    return ep, out, err
+
+
+def test_a_second_cmd_vel_publisher_is_refused_counted_and_changes_nothing(
+    rust_bin, domain_id, tmp_path
+):
+    clean, _, _ = fly_lockstep(rust_bin, domain_id, tmp_path, "clean", intruder=False)
+    attacked, out, err = fly_lockstep(rust_bin, domain_id, tmp_path, "attacked", intruder=True)
+    assert clean["foreign_commands"] == 0 and clean["gates_passed"] > 0, clean
+    assert attacked["foreign_commands"] > 50, attacked
+    # the lockstep flight is the same, command for command
+    assert attacked["commands"] == clean["commands"]
+    assert (attacked["outcome"], attacked["gates_passed"]) == (
+        clean["outcome"],
+        clean["gates_passed"],
+    )
+    assert f"foreign commands {attacked['foreign_commands']}" in out
+    assert "second publisher (/intruder;" in err, err[-2000:]
+    assert err.count("second publisher") <= attacked["time_s"] * 2 + 3, "rate limited"

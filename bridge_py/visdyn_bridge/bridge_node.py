@@ -90,6 +90,10 @@ DEFAULTS: dict[str, Any] = {
     "yaw_mode": "command",
     #: The named ablation this graph flies ("" = none; "oracle_yaw").
     "ablation": "",
+    #: The node whose /cmd_vel the drone flies (fully qualified): once it is in
+    #: the graph, commands from any other writer are refused and counted
+    #: (foreign_commands). "" accepts every writer.
+    "command_node": "/cmd_vel_node",
     "fake_world": False,
     "scoreboard_path": "",
     "latency_path": "",
@@ -260,6 +264,8 @@ class EpisodeRecord:
     #: /cmd_vel samples refused during the episode: not finite as the float32
     #: the physics takes (NaN, inf, 1e308); they never reach the world.
     rejected_commands: int = 0
+    #: /cmd_vel samples from a writer other than `command_node`'s, refused.
+    foreign_commands: int = 0
     mode: str = "lockstep"
     realtime_factor: float = 1.0
     trajectory: list[tuple[float, float, float]] = field(default_factory=list)
@@ -296,6 +302,11 @@ class BridgeNode:
         self.rejected_cmds = 0
         self._rejected_logged_at: float | None = None
         self._rejected_since_log = 0
+        self.command_node = str(params.get("command_node", ""))
+        self.foreign_cmds = 0
+        self._foreign_logged_at: float | None = None
+        self._foreign_since_log = 0
+        self._writer_guids: dict[int, bytes] = {}
         #: The episodes finished so far (what a stopped run still reports).
         self.records: list[EpisodeRecord] = []
         self._record: EpisodeRecord | None = None
@@ -365,6 +376,8 @@ class BridgeNode:
         second, and never reach the world."""
         got = False
         for c in self.sub_cmd.take(N=64):
+            if not self._from_command_node(c):
+                continue
             v = (c.linear.x, c.linear.y, c.linear.z)
             if not bool(np.all(np.isfinite(np.asarray(v, dtype=np.float64).astype(np.float32)))):
                 self._reject(v)
@@ -372,6 +385,43 @@ class BridgeNode:
             self.last_cmd = v
             got = True
         return got
+
+    def _from_command_node(self, sample) -> bool:
+        """Whether a /cmd_vel sample comes from `command_node`'s writer (its
+        ros_discovery_info entry). Until that node is in the graph, or
+        without writer identities (rclpy transport), every writer is taken;
+        a sample from another writer is refused, counted and logged at most
+        once a second, naming the node that announced the writer."""
+        info = getattr(sample, "sample_info", None)
+        writers_of = getattr(self.node, "writers_of", None)
+        if not self.command_node or info is None or writers_of is None:
+            return True
+        legit = writers_of(self.command_node)
+        if not legit:
+            return True
+        handle = info.publication_handle
+        guid = self._writer_guids.get(handle)
+        if guid is None:
+            ep = self.sub_cmd.get_matched_publication_data(handle)
+            guid = ep.key.bytes if ep is not None else b""
+            self._writer_guids[handle] = guid
+        if guid in legit:
+            return True
+        self.foreign_cmds += 1
+        if self._record is not None:
+            self._record.foreign_commands += 1
+        self._foreign_since_log += 1
+        now = time.monotonic()
+        if self._foreign_logged_at is None or now - self._foreign_logged_at >= 1.0:
+            who = self.node.node_of_writer(guid) or f"an unannounced writer {guid.hex()}"
+            print(
+                f"visdyn_bridge: refused {self._foreign_since_log} /cmd_vel sample(s) from a"
+                f" second publisher ({who}; the drone flies {self.command_node}'s);"
+                f" {self.foreign_cmds} in all",
+                file=sys.stderr,
+            )
+            self._foreign_logged_at, self._foreign_since_log = now, 0
+        return False
 
     def _reject(self, v: tuple[float, float, float]) -> None:
         self.rejected_cmds += 1
@@ -528,7 +578,8 @@ def scoreboard(records: list[EpisodeRecord]) -> str:
     total = sum(r.gate_count for r in records)
     lines.append(
         f"success {ok}/{len(records)}, gates {gates}/{total}, hits {sum(r.hits for r in records)},"
-        f" refused commands {sum(r.rejected_commands for r in records)}"
+        f" refused commands {sum(r.rejected_commands for r in records)},"
+        f" foreign commands {sum(r.foreign_commands for r in records)}"
     )
     return "\n".join(lines)
 
@@ -592,8 +643,8 @@ def sim_config(params: dict[str, Any]):
         raise RosArgsError(f"parameters: {e}") from e
 
 
-def parse_params(argv: list[str]) -> tuple[str, str, dict[str, Any]]:
-    """(node name, namespace, typed parameters) from a ``--ros-args`` command
+def parse_params(argv: list[str]) -> tuple[str, str, dict[str, Any], RosArgs]:
+    """(node name, namespace, typed parameters, the ROS args) from a ``--ros-args`` command
     line, every value checked (RosArgsError naming the parameter): what the
     node runs with, and what the launcher checks before it starts anything."""
     _, ros = RosArgs.split(argv)
@@ -621,12 +672,12 @@ def parse_params(argv: list[str]) -> tuple[str, str, dict[str, Any]]:
             f"parameter realtime_factor: must be in [0.05, 10], got {params['realtime_factor']!r}"
         )
     sim_config(params)  # the yaw rule and the rest, also for the fake world
-    return name, ns, params
+    return name, ns, params, ros
 
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        name, ns, params = parse_params(sys.argv[1:] if argv is None else argv)
+        name, ns, params, ros = parse_params(sys.argv[1:] if argv is None else argv)
     except RosArgsError as e:
         print(f"visdyn_bridge: {e}", file=sys.stderr)
         return 2

@@ -131,6 +131,8 @@ class RosNode:
             self.participant, self._discovery_topic, qos=make_qos(DISCOVERY_READER_QOS)
         )
         self._peers: dict[bytes, list[str]] = {}
+        #: per peer participant: (node name, the GUIDs of its writers)
+        self._peer_writers: dict[bytes, list[tuple[str, frozenset[bytes]]]] = {}
         self.announce()
 
     # -- endpoints
@@ -224,7 +226,30 @@ class RosNode:
                 (n.node_namespace.rstrip("/") + "/" + n.node_name)
                 for n in sample.node_entities_info_seq
             ]
+            self._peer_writers[key] = [
+                (
+                    n.node_namespace.rstrip("/") + "/" + n.node_name,
+                    frozenset(bytes(g.data)[:16] for g in n.writer_gid_seq),
+                )
+                for n in sample.node_entities_info_seq
+            ]
         return {name for names in self._peers.values() for name in names}
+
+    def writers_of(self, node: str) -> frozenset[bytes]:
+        """The writer GUIDs (16 bytes) that the node named `node` (fully
+        qualified) announces on ros_discovery_info; empty while unknown."""
+        self.discovered_nodes()
+        return frozenset(
+            g for peers in self._peer_writers.values() for n, gs in peers if n == node for g in gs
+        )
+
+    def node_of_writer(self, guid: bytes) -> str | None:
+        """The announced node that owns writer `guid`, if any does."""
+        for peers in self._peer_writers.values():
+            for n, gs in peers:
+                if guid[:16] in gs:
+                    return n
+        return None
 
     def close(self) -> None:
         """Leaves the graph: announces no nodes, then deletes the participant."""
