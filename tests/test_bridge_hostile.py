@@ -13,7 +13,7 @@ import time
 from conftest import NodeProcess, bridge_cmd, sim_node_cmd
 
 from visdyn_bridge import dds, topics
-from visdyn_bridge.msgs import geometry_msgs
+from visdyn_bridge.msgs import builtin_interfaces, geometry_msgs, rosgraph_msgs
 from visdyn_bridge.topics import SPEED_CAP_MPS
 
 FAKE_REALTIME = ("fake_world:=true", "mode:=realtime")
@@ -86,10 +86,12 @@ def test_a_stopped_run_keeps_the_scoreboard_of_its_finished_episodes(domain_id, 
         assert f"{len(episodes)} finished episode(s) kept" in log
 
 
-def fly_lockstep(rust_bin, domain_id, tmp_path, name, intruder: bool):
+def fly_lockstep(rust_bin, domain_id, tmp_path, name, intruder: str | None):
     """The fake world in lockstep flown by the scripted expert through
-    cmd_vel_node, optionally with a second /cmd_vel publisher flooding
-    full-speed-backwards commands the whole time."""
+    cmd_vel_node, optionally with an intruder the whole time: "cmd_vel", a
+    second /cmd_vel publisher flooding full-speed-backwards commands;
+    "clock", a second /clock publisher flooding forged times (far ahead,
+    back at zero)."""
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
     nodes = [
         NodeProcess(sim_node_cmd(rust_bin("cmd_vel_node")), env),
@@ -97,7 +99,16 @@ def fly_lockstep(rust_bin, domain_id, tmp_path, name, intruder: bool):
     ]
     board = tmp_path / f"board_{name}.json"
     hostile = dds.RosNode("intruder", domain_id=domain_id) if intruder else None
-    pub = hostile.create_writer(topics.CMD_VEL) if hostile else None
+    spec = topics.CLOCK if intruder == "clock" else topics.CMD_VEL
+    pub = hostile.create_writer(spec) if hostile else None
+    forged = [
+        geometry_msgs.Twist(linear=geometry_msgs.Vector3(x=-SPEED_CAP_MPS)),
+    ]
+    if intruder == "clock":
+        forged = [
+            rosgraph_msgs.Clock(clock=builtin_interfaces.Time(sec=1000, nanosec=0)),
+            rosgraph_msgs.Clock(clock=builtin_interfaces.Time(sec=0, nanosec=0)),
+        ]
     try:
         time.sleep(1.0)
         bridge = subprocess.Popen(
@@ -106,26 +117,35 @@ def fly_lockstep(rust_bin, domain_id, tmp_path, name, intruder: bool):
             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         deadline = time.monotonic() + 90
+        if intruder == "clock":
+            # the attack comes during the run (the nodes follow the first /clock
+            # writer they hear: the simulator, once it is up)
+            sim_clock = hostile.create_reader(topics.CLOCK)
+            while not sim_clock.take(N=1) and time.monotonic() < deadline:
+                time.sleep(0.005)
         while bridge.poll() is None and time.monotonic() < deadline:
             if pub is not None:
-                pub.write(geometry_msgs.Twist(linear=geometry_msgs.Vector3(x=-SPEED_CAP_MPS)))
+                for m in forged:
+                    pub.write(m)
             time.sleep(0.002)
         out, err = bridge.communicate(timeout=30)
     finally:
+        logs = []
         for n in nodes:
             n.stop()
+            logs.append(n.log_text())
         if hostile is not None:
             hostile.close()
     assert bridge.returncode == 0, err[-2000:]
     [ep] = json.loads(board.read_text())
-    return ep, out, err
+    return ep, out, err, logs
 
 
 def test_a_second_cmd_vel_publisher_is_refused_counted_and_changes_nothing(
     rust_bin, domain_id, tmp_path
 ):
-    clean, _, _ = fly_lockstep(rust_bin, domain_id, tmp_path, "clean", intruder=False)
-    attacked, out, err = fly_lockstep(rust_bin, domain_id, tmp_path, "attacked", intruder=True)
+    clean, _, _, _ = fly_lockstep(rust_bin, domain_id, tmp_path, "clean", None)
+    attacked, out, err, _ = fly_lockstep(rust_bin, domain_id, tmp_path, "attacked", "cmd_vel")
     assert clean["foreign_commands"] == 0 and clean["gates_passed"] > 0, clean
     assert attacked["foreign_commands"] > 50, attacked
     # the lockstep flight is the same, command for command
@@ -137,3 +157,13 @@ def test_a_second_cmd_vel_publisher_is_refused_counted_and_changes_nothing(
     assert f"foreign commands {attacked['foreign_commands']}" in out
     assert "second publisher (/intruder;" in err, err[-2000:]
     assert err.count("second publisher") <= attacked["time_s"] * 2 + 3, "rate limited"
+
+
+def test_a_forged_clock_is_refused_logged_and_changes_nothing(rust_bin, domain_id, tmp_path):
+    clean, _, _, _ = fly_lockstep(rust_bin, domain_id, tmp_path, "clean", None)
+    attacked, _, _, logs = fly_lockstep(rust_bin, domain_id, tmp_path, "forged", "clock")
+    assert attacked["commands"] == clean["commands"], "the nodes kept the simulator's time"
+    assert attacked["outcome"] == clean["outcome"]
+    for log in logs:  # cmd_vel_node, policy_node
+        assert "/clock refused: SecondPublisher" in log, log[-2000:]
+        assert log.count("/clock refused") <= attacked["time_s"] * 2 + 5, "rate limited"

@@ -13,7 +13,7 @@ use ros2_client::{Context, Node, NodeName, NodeOptions, Publisher, Subscription}
 use visdyn_msgs::{rosgraph_msgs, topic::TopicSpec, topics, RosMessage};
 
 use crate::args::RosArgs;
-use crate::clock::NodeClock;
+use crate::clock::{ClockVerdict, NodeClock};
 use crate::logging::Throttle;
 use crate::{
     create_publisher, create_subscription, domain_id_from_env, make_context, NetworkScope,
@@ -37,6 +37,10 @@ pub struct NodeRuntime {
     /// Dropped (malformed or invalid) messages: counted, logged at most
     /// once a second, so a flood of bad input cannot flood the log.
     dropped: Throttle,
+    /// Refused `/clock` messages (backwards, far ahead, a second publisher):
+    /// logged at most once a second.
+    clock_refusals: Throttle,
+    started: Instant,
 }
 
 impl NodeRuntime {
@@ -100,6 +104,8 @@ impl NodeRuntime {
             shutdown,
             _context: context,
             dropped: Throttle::per_second(),
+            clock_refusals: Throttle::per_second(),
+            started: Instant::now(),
         })
     }
 
@@ -112,8 +118,28 @@ impl NodeRuntime {
     /// sim-time node has not heard `/clock`).
     pub fn now_secs(&mut self) -> Option<f64> {
         if let Some(sub) = &self.clock_sub {
-            while let Some(clock) = take_valid(sub, &mut self.dropped, topics::CLOCK.name) {
-                self.clock.on_clock(&clock);
+            while let Some((clock, info)) =
+                take_valid_with_info(sub, &mut self.dropped, topics::CLOCK.name)
+            {
+                let wall = self.started.elapsed().as_secs_f64();
+                let source = info.publisher_gid().to_bytes16();
+                match self.clock.on_clock_from(&clock, source, wall) {
+                    ClockVerdict::Accepted => {}
+                    ClockVerdict::SourceChanged { from_secs, to_secs } => tracing::info!(
+                        from_secs,
+                        to_secs,
+                        "/clock: a new publisher after the last one went silent (a restarted simulation)"
+                    ),
+                    refused => {
+                        if let Some(left_out) = self.clock_refusals.hit() {
+                            tracing::warn!(
+                                left_out,
+                                total_refused = self.clock.refused,
+                                "/clock refused: {refused:?}"
+                            );
+                        }
+                    }
+                }
             }
         }
         self.clock.now_secs()
@@ -203,11 +229,20 @@ fn take_valid<M: RosMessage + 'static>(
     dropped: &mut Throttle,
     topic: &str,
 ) -> Option<M> {
+    take_valid_with_info(sub, dropped, topic).map(|(m, _)| m)
+}
+
+/// [`take_valid`] with the sample's metadata (its publisher's GID).
+fn take_valid_with_info<M: RosMessage + 'static>(
+    sub: &Subscription<M>,
+    dropped: &mut Throttle,
+    topic: &str,
+) -> Option<(M, ros2_client::MessageInfo)> {
     loop {
         let reason = match sub.take() {
             Ok(None) => return None,
-            Ok(Some((msg, _info))) => match msg.validate() {
-                Ok(()) => return Some(msg),
+            Ok(Some((msg, info))) => match msg.validate() {
+                Ok(()) => return Some((msg, info)),
                 Err(e) => e.to_string(),
             },
             Err(e) => format!("undecodable sample: {e:?}"),
