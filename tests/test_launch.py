@@ -154,3 +154,29 @@ def test_a_killed_node_is_reported_and_respawned(rust_bin, domain_id, tmp_path):
     assert "respawning /policy_node" in out, out
     assert len(re.findall(r"started /policy_node", out)) == 2, out
     assert p.returncode == 0, out
+
+
+def test_ctrl_c_mid_run_keeps_the_scoreboard_and_a_complete_bag(rust_bin, domain_id, tmp_path):
+    rust_bin("recorder_node")
+    board, bag = tmp_path / "board.json", tmp_path / "bag"
+    p = launch(domain_id, tmp_path, "fake_world:=true", "mode:=realtime", "episodes:=1000",
+               "time_limit_s:=0.5", "record:=true", f"bag:={bag}",
+               f"scoreboard_path:={board}")  # fmt: skip
+    try:
+        time.sleep(8.0)  # the nodes start, a few 0.5 s episodes are flown
+        assert p.poll() is None, p.communicate()[0][-3000:]
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    episodes = json.loads(board.read_text())
+    assert len(episodes) >= 2, out[-3000:]
+    assert all(e["outcome"] for e in episodes)
+    info = subprocess.run(
+        [str(rust_bin("bag_info")), str(bag)], capture_output=True, text=True, timeout=30
+    )
+    assert info.returncode == 0, info.stderr
+    summary = json.loads(info.stdout)
+    assert summary["complete"], summary
+    assert summary["topics"]["/visdyn/episode"] >= 2 * len(episodes) - 1, summary
