@@ -9,3 +9,5 @@ pub mod expert;
 #[cfg(feature = "learned")]
 pub mod learned;
 pub mod policy;
+#[cfg(feature = "ros")]
+pub mod wiring;

@@ -58,18 +58,7 @@ fn main() -> Result<()> {
     let mut node = DynamicsNode::new(model, window, timeout);
     let images = rt.subscription::<sensor_msgs::Image>(&topics::CAMERA_IMAGE)?;
     let targets = rt.subscription::<geometry_msgs::TwistStamped>(&topics::VELOCITY_TARGET)?;
-    // The privileged topics only for what reads them (the expert, the
-    // privileged policy, the pass-through module): a vision-only graph does
-    // not even subscribe.
-    let (projectiles, gates) = if node.needs_truth() {
-        let p = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;
-        (
-            Some(p),
-            Some(rt.subscription::<msg::Gate>(&topics::TARGET_GATE)?),
-        )
-    } else {
-        (None, None)
-    };
+    let truth = visdyn_nodes::wiring::TruthTopics::subscribe_if(&mut rt, node.needs_truth())?;
     let episodes = rt.subscription::<msg::EpisodeEvent>(&topics::EPISODE)?;
     let out = rt.publisher::<msg::DynamicsEstimate>(&topics::DYNAMICS)?;
     let wall = std::time::Instant::now();
@@ -91,14 +80,9 @@ fn main() -> Result<()> {
         while let Some(t) = rt.take(&targets, topics::VELOCITY_TARGET.name) {
             node.on_action(&t);
         }
-        if let (Some(projectiles), Some(gates)) = (&projectiles, &gates) {
-            while let Some(p) = rt.take(projectiles, topics::PROJECTILES.name) {
-                node.on_projectiles(p);
-            }
-            while let Some(g) = rt.take(gates, topics::TARGET_GATE.name) {
-                node.on_gate(g);
-            }
-        }
+        let (projectiles, gates) = truth.drain(&mut rt);
+        projectiles.into_iter().for_each(|p| node.on_projectiles(p));
+        gates.into_iter().for_each(|g| node.on_gate(g));
         while let Some(img) = rt.take(&images, topics::CAMERA_IMAGE.name) {
             node.on_image(img, now);
         }
@@ -122,6 +106,6 @@ fn main() -> Result<()> {
         action_timeouts = node.action_timeouts,
         "dynamics node done (superseded: frames replaced by a newer one before their estimate)"
     );
-    rt.stop((images, targets, projectiles, gates, episodes, out));
+    rt.stop((images, targets, truth, episodes, out));
     Ok(())
 }

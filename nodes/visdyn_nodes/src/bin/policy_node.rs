@@ -84,18 +84,7 @@ fn main() -> Result<()> {
     }
     let mut node = PolicyNode::new(policy, match_timeout);
     let images = rt.subscription::<sensor_msgs::Image>(&topics::CAMERA_IMAGE)?;
-    // The privileged topics only for what reads them (the expert, the
-    // privileged policy, the pass-through module): a vision-only graph does
-    // not even subscribe.
-    let (projectiles, gates) = if node.needs_truth() {
-        let p = rt.subscription::<msg::ProjectileArray>(&topics::PROJECTILES)?;
-        (
-            Some(p),
-            Some(rt.subscription::<msg::Gate>(&topics::TARGET_GATE)?),
-        )
-    } else {
-        (None, None)
-    };
+    let truth = visdyn_nodes::wiring::TruthTopics::subscribe_if(&mut rt, node.needs_truth())?;
     let episodes = rt.subscription::<msg::EpisodeEvent>(&topics::EPISODE)?;
     let dynamics = node
         .needs_dynamics()
@@ -120,14 +109,9 @@ fn main() -> Result<()> {
                 node.reset_at(visdyn_msgs::time::header_secs(&e.header));
             }
         }
-        if let (Some(projectiles), Some(gates)) = (&projectiles, &gates) {
-            while let Some(p) = rt.take(projectiles, topics::PROJECTILES.name) {
-                node.on_projectiles(p);
-            }
-            while let Some(g) = rt.take(gates, topics::TARGET_GATE.name) {
-                node.on_gate(g);
-            }
-        }
+        let (projectiles, gates) = truth.drain(&mut rt);
+        projectiles.into_iter().for_each(|p| node.on_projectiles(p));
+        gates.into_iter().for_each(|g| node.on_gate(g));
         if let Some(sub) = &dynamics {
             while let Some(d) = rt.take(sub, topics::DYNAMICS.name) {
                 node.on_dynamics(d);
@@ -172,6 +156,6 @@ fn main() -> Result<()> {
         pct(0.5),
         pct(0.99)
     );
-    rt.stop((images, projectiles, gates, episodes, dynamics, target_pub));
+    rt.stop((images, truth, episodes, dynamics, target_pub));
     Ok(())
 }
