@@ -80,6 +80,16 @@ def bridge_cmd(*params: str) -> list[str]:
 
 
 #: The real-time fake-world bridge the fault and visibility tests fly.
+def teleop_cmd(*params: str) -> list[str]:
+    """`python -m visdyn_bridge.teleop --ros-args -p <param> ...`."""
+    import sys
+
+    args = [sys.executable, "-m", "visdyn_bridge.teleop", "--ros-args"]
+    for p in params:
+        args += ["-p", p]
+    return args
+
+
 REALTIME_FAKE_BRIDGE = ("fake_world:=true", "mode:=realtime", "time_limit_s:=60.0")
 
 

@@ -16,12 +16,11 @@ reads the course's or the projectiles' truth.
 
 import dataclasses
 import os
-import sys
 import time
 
 import numpy as np
 import pytest
-from conftest import ROOT, NodeProcess, sim_node_cmd
+from conftest import ROOT, NodeProcess, sim_node_cmd, teleop_cmd
 from cyclonedds.builtin import BuiltinDataReader, BuiltinTopicDcpsSubscription
 
 from visdyn_bridge import dds, topics
@@ -143,18 +142,11 @@ def test_the_vision_graph_and_the_teleop_do_not_subscribe_to_the_truth(
             env,
         ),
         NodeProcess(
-            [
-                sys.executable,
-                "-m",
-                "visdyn_bridge.teleop",
-                "--ros-args",
-                "-p",
+            teleop_cmd(
                 "input:=script",
-                "-p",
                 f"script_path:={script}",
-                "-p",
                 f"run_log_path:={tmp_path / 'human.jsonl'}",
-            ],
+            ),
             env,
         ),
     ]

@@ -10,7 +10,7 @@ import sys
 import time
 
 import pytest
-from conftest import REALTIME_FAKE_BRIDGE, NodeProcess, bridge_cmd, sim_node_cmd
+from conftest import REALTIME_FAKE_BRIDGE, NodeProcess, bridge_cmd, sim_node_cmd, teleop_cmd
 
 from visdyn_bridge.teleop import (
     PilotInput,
@@ -80,24 +80,14 @@ def test_a_scripted_pilot_flies_the_fake_course_in_real_time_and_each_run_is_log
     board = tmp_path / "board.json"
     cmd_vel = NodeProcess(sim_node_cmd(rust_bin("cmd_vel_node")), env)
     teleop = NodeProcess(
-        [
-            sys.executable,
-            "-m",
-            "visdyn_bridge.teleop",
-            "--ros-args",
-            "-p",
+        teleop_cmd(
             "input:=script",
-            "-p",
             f"script_path:={script}",
-            "-p",
             f"run_log_path:={run_log}",
-            "-p",
             "pilot:=test_script",
-            "-p",
             "realtime_factor:=2.0",
-            "-p",
             "episodes:=1",
-        ],
+        ),
         env,
     )
     try:

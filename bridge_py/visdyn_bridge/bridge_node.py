@@ -54,7 +54,7 @@ from visdyn_bridge.msgs import (
     std_msgs,
     visdyn_msgs,
 )
-from visdyn_bridge.rosargs import RosArgs, RosArgsError, typed
+from visdyn_bridge.rosargs import RosArgs, RosArgsError, node_params
 
 EVENT_CODES = {
     "gate_passed": visdyn_msgs.EpisodeEvent.GATE_PASSED,
@@ -647,12 +647,7 @@ def parse_params(argv: list[str]) -> tuple[str, str, dict[str, Any], RosArgs]:
     """(node name, namespace, typed parameters, the ROS args) from a ``--ros-args`` command
     line, every value checked (RosArgsError naming the parameter): what the
     node runs with, and what the launcher checks before it starts anything."""
-    _, ros = RosArgs.split(argv)
-    name = ros.node_name or "visdyn_bridge"
-    ns = ros.namespace or "/"
-    ros.resolve_params(f"{ns.rstrip('/')}/{name}")
-    ros.check_known(name, set(DEFAULTS))
-    params = {k: typed(ros.params, k, v) for k, v in DEFAULTS.items()}
+    ros, name, ns, params = node_params(argv, "visdyn_bridge", DEFAULTS)
     if params["transport"] not in ("cyclonedds", "rclpy"):
         raise RosArgsError(
             f"parameter transport: expected cyclonedds or rclpy, got {params['transport']!r}"

@@ -170,3 +170,17 @@ def typed(params: dict[str, Any], name: str, default: Any) -> Any:
             f"parameter {name}: expected {want.__name__}, got {type(value).__name__} ({value!r})"
         )
     return value
+
+
+def node_params(
+    argv: list[str], default_name: str, defaults: dict[str, Any]
+) -> tuple[RosArgs, str, str, dict[str, Any]]:
+    """A Python node's start: its ROS args, name, namespace and parameters
+    (each checked against the type of its default; unknown ones refused),
+    from a ``--ros-args`` command line."""
+    _, ros = RosArgs.split(argv)
+    name = ros.node_name or default_name
+    ns = ros.namespace or "/"
+    ros.resolve_params(f"{ns.rstrip('/')}/{name}")
+    ros.check_known(name, set(defaults))
+    return ros, name, ns, {k: typed(ros.params, k, v) for k, v in defaults.items()}

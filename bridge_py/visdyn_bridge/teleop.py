@@ -49,7 +49,7 @@ import numpy as np
 
 from visdyn_bridge import dds, topics
 from visdyn_bridge.msgs import geometry_msgs, std_msgs, visdyn_msgs
-from visdyn_bridge.rosargs import RosArgs, RosArgsError, typed
+from visdyn_bridge.rosargs import RosArgs, RosArgsError, node_params
 
 #: The node's parameters and their defaults (types are checked).
 DEFAULTS: dict[str, Any] = {
@@ -387,12 +387,7 @@ class TeleopNode:
 
 
 def parse_params(argv: list[str]) -> tuple[RosArgs, dict[str, Any], str, str]:
-    _, ros = RosArgs.split(argv)
-    name = ros.node_name or "teleop"
-    ns = ros.namespace or "/"
-    ros.resolve_params(f"{ns.rstrip('/')}/{name}")
-    ros.check_known(name, set(DEFAULTS))
-    params = {k: typed(ros.params, k, v) for k, v in DEFAULTS.items()}
+    ros, name, ns, params = node_params(argv, "teleop", DEFAULTS)
     if params["input"] not in INPUTS:
         raise RosArgsError(f"parameter input: expected one of {INPUTS}, got {params['input']!r}")
     if params["input"] == "script" and not params["script_path"]:
