@@ -272,6 +272,25 @@ class EpisodeRecord:
     commands: list[tuple[float, float, float]] = field(default_factory=list)
 
 
+class LogThrottle:
+    """At most one log line a second for a per-message event: ``hit()`` is
+    the number of events the line reports (0: stay quiet), those since the
+    last line included."""
+
+    def __init__(self, period_s: float = 1.0) -> None:
+        self.period_s = period_s
+        self._at: float | None = None
+        self._since = 0
+
+    def hit(self) -> int:
+        self._since += 1
+        now = time.monotonic()
+        if self._at is not None and now - self._at < self.period_s:
+            return 0
+        n, self._at, self._since = self._since, now, 0
+        return n
+
+
 class BridgeNode:
     """The bridge: one world, one ROS node."""
 
@@ -300,12 +319,10 @@ class BridgeNode:
         self.clock_offset_s = 0.0  # /clock stays monotonic across episodes
         self.last_cmd = (0.0, 0.0, 0.0)
         self.rejected_cmds = 0
-        self._rejected_logged_at: float | None = None
-        self._rejected_since_log = 0
+        self._rejected_log = LogThrottle()
         self.command_node = str(params.get("command_node", ""))
         self.foreign_cmds = 0
-        self._foreign_logged_at: float | None = None
-        self._foreign_since_log = 0
+        self._foreign_log = LogThrottle()
         self._writer_guids: dict[int, bytes] = {}
         #: The episodes finished so far (what a stopped run still reports).
         self.records: list[EpisodeRecord] = []
@@ -410,32 +427,27 @@ class BridgeNode:
         self.foreign_cmds += 1
         if self._record is not None:
             self._record.foreign_commands += 1
-        self._foreign_since_log += 1
-        now = time.monotonic()
-        if self._foreign_logged_at is None or now - self._foreign_logged_at >= 1.0:
+        n = self._foreign_log.hit()
+        if n:
             who = self.node.node_of_writer(guid) or f"an unannounced writer {guid.hex()}"
             print(
-                f"visdyn_bridge: refused {self._foreign_since_log} /cmd_vel sample(s) from a"
-                f" second publisher ({who}; the drone flies {self.command_node}'s);"
-                f" {self.foreign_cmds} in all",
+                f"visdyn_bridge: refused {n} /cmd_vel sample(s) from a second publisher ({who};"
+                f" the drone flies {self.command_node}'s); {self.foreign_cmds} in all",
                 file=sys.stderr,
             )
-            self._foreign_logged_at, self._foreign_since_log = now, 0
         return False
 
     def _reject(self, v: tuple[float, float, float]) -> None:
         self.rejected_cmds += 1
         if self._record is not None:
             self._record.rejected_commands += 1
-        self._rejected_since_log += 1
-        now = time.monotonic()
-        if self._rejected_logged_at is None or now - self._rejected_logged_at >= 1.0:
+        n = self._rejected_log.hit()
+        if n:
             print(
-                f"visdyn_bridge: refused {self._rejected_since_log} /cmd_vel sample(s) not finite"
-                f" as float32 (last {v}); {self.rejected_cmds} in all",
+                f"visdyn_bridge: refused {n} /cmd_vel sample(s) not finite as float32"
+                f" (last {v}); {self.rejected_cmds} in all",
                 file=sys.stderr,
             )
-            self._rejected_logged_at, self._rejected_since_log = now, 0
 
     def _wait_for_command(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
