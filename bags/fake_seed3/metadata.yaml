@@ -4,10 +4,10 @@ rosbag2_bagfile_information:
   relative_file_paths:
   - fake_seed3_0.mcap
   duration:
-    nanoseconds: 931536804
+    nanoseconds: 859203250
   starting_time:
-    nanoseconds_since_epoch: 1797194355715612531
-  message_count: 2154
+    nanoseconds_since_epoch: 1797884339648223251
+  message_count: 2129
   topics_with_message_count:
   - topic_metadata:
       name: /camera/image_raw
@@ -162,7 +162,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: ''
-    message_count: 214
+    message_count: 189
   - topic_metadata:
       name: /visdyn/velocity_target
       type: geometry_msgs/msg/TwistStamped
@@ -234,9 +234,9 @@ rosbag2_bagfile_information:
   files:
   - path: fake_seed3_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797194355715612531
+      nanoseconds_since_epoch: 1797884339648223251
     duration:
-      nanoseconds: 931536804
-    message_count: 2154
+      nanoseconds: 859203250
+    message_count: 2129
   custom_data: null
   ros_distro: jazzy

@@ -151,7 +151,7 @@ def test_the_oracle_yaw_is_flown_only_as_its_named_ablation(tmp_path):
     assert (row["a"], row["b"], row["seeds"]) == ("expert (oracle_yaw)", "expert", "2")
     want = sum(x.gates_passed - y.gates_passed for x, y in zip(eps, ref, strict=True)) / 10
     assert float(row["gate_success_diff"]) == pytest.approx(want)
-    assert "scripted expert (oracle_yaw) - scripted expert" in text
+    assert "`expert (oracle_yaw)` - `expert`" in text
 
 
 def test_a_learned_agent_is_flown_by_the_rust_evaluator_and_counted_the_same_way(tmp_path):

@@ -274,12 +274,6 @@ def paired_rows(
     return out
 
 
-def _label(name: str) -> str:
-    """A variant's label, keeping a suffix such as " (oracle_yaw)"."""
-    base, sep, rest = name.partition(" (")
-    return LABELS.get(base, base) + (f" ({rest}" if sep else "")
-
-
 def _pts(x: float) -> str:
     return f"{100 * x:+.0f}"
 
@@ -304,7 +298,7 @@ def paired_markdown(rows: Sequence[Paired], title: str) -> str:
             lo, hi = r.course_time_ci_s
             t = f"{r.course_time_diff_s:+.2f} [{lo:+.2f}, {hi:+.2f}] (n={r.both_completed})"
         lines.append(
-            f"| {_label(r.a)} - {_label(r.b)} | {r.condition} | {r.seeds} |"
+            f"| `{r.a}` - `{r.b}` | {r.condition} | {r.seeds} |"
             f" {_pts(r.gate_diff)} [{_pts(r.gate_ci[0])}, {_pts(r.gate_ci[1])}] |"
             f" {_pts(r.hit_diff)} [{_pts(r.hit_ci[0])}, {_pts(r.hit_ci[1])}] | {t} |"
         )
@@ -419,10 +413,20 @@ def train_binary() -> Path:
 
 
 def _sim_dict(overrides: dict[str, Any]) -> dict[str, Any]:
-    """The SimConfig with the overrides as plain data (``{}``: the full task)."""
+    """The overrides (validated) as nested plain data, the rest left to the
+    defaults (``{}``: the full task); ``train evaluate`` adds the policy's
+    command frame."""
     from visdyn_bridge.sim import SimConfig, with_overrides
 
-    return with_overrides(SimConfig(), overrides).to_dict() if overrides else {}
+    with_overrides(SimConfig(), overrides)
+    nested: dict[str, Any] = {}
+    for dotted, value in overrides.items():
+        node = nested
+        *parents, leaf = dotted.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return nested
 
 
 def _train_error(stderr: str) -> str:
@@ -985,8 +989,8 @@ def evaluate(
         )
     else:
         config["paired_title"] = (
-            "Paired differences (same seeds; 95% CIs by bootstrap over seeds), the proposed"
-            " method minus each:"
+            "Paired differences, `vision` (the proposed method) minus each agent (the variant"
+            " names of `summary.csv`), on the same seeds, 95% CIs by bootstrap over seeds:"
         )
     text = write_outputs(out, episodes, rows, variants, conditions, config, plots=plots)
     return episodes, rows, text
