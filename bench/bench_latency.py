@@ -111,6 +111,8 @@ def fly_agent(
     target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / profile
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
     sim = ["--ros-args", "-p", "use_sim_time:=true"]
+    # the nodes' exit reports (frames estimated, superseded) are info lines
+    env["RUST_LOG"] = env.get("RUST_LOG", "warn") + ",dynamics_node=info,policy_node=info"
     logs = Path(tempfile.mkdtemp(prefix=f"visdyn_flight_{mode}_"))
     frame = json.loads((agent / "policy.json").read_text())["config"].get("frame", "world")
     nodes = [

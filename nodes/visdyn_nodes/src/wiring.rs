@@ -41,3 +41,19 @@ impl TruthTopics {
         (ps, gs)
     }
 }
+
+/// libtorch's intra-op threads for a node's model (`torch_threads`): one by
+/// default. A node shares a small machine with the simulator and the other
+/// model node; with libtorch's default (a thread per core) each inference
+/// fights the others for every core, and on 2 cores the vision graph's
+/// act time went from p50 3.2 / p99 4.7 ms with one thread to 6.9 / 31.7 ms
+/// (research/0029, `make bench-latency`).
+#[cfg(feature = "learned")]
+pub fn torch_threads(rt: &NodeRuntime) -> Result<()> {
+    let n: u64 = rt.args.param("torch_threads", 1u64)?;
+    if n == 0 || n > 256 {
+        anyhow::bail!("parameter torch_threads: must be in 1..=256, got {n}");
+    }
+    tch::set_num_threads(n as i32);
+    Ok(())
+}

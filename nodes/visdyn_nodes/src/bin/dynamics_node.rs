@@ -7,7 +7,8 @@
 //! features), `window_length` (N, default 4; a learned module uses its own N
 //! and P_max), `max_projectiles` (P_max, default 3),
 //! `match_timeout_secs` (wall time a frame waits for its truth, default
-//! 0.25 s), `use_sim_time`.
+//! 0.25 s), `torch_threads` (libtorch threads for the model, default 1: see
+//! `visdyn_nodes::wiring::torch_threads`), `use_sim_time`.
 
 #[cfg(not(feature = "ros"))]
 compile_error!("the node binaries need the `ros` feature (a default one): build them without --no-default-features");
@@ -21,6 +22,7 @@ use visdyn_nodes::learned::LearnedDynamics;
 use visdyn_ros::runtime::NodeRuntime;
 
 const PARAMS: &[&str] = &[
+    "torch_threads",
     "model",
     "window_length",
     "max_projectiles",
@@ -31,6 +33,7 @@ const PARAMS: &[&str] = &[
 
 fn main() -> Result<()> {
     let mut rt = NodeRuntime::start("dynamics_node", PARAMS)?;
+    visdyn_nodes::wiring::torch_threads(&rt)?;
     let model: String = rt.args.param("model", "passthrough".to_string())?;
     let mut window = rt.args.param("window_length", 4u64)? as usize;
     let p_max = rt.args.param("max_projectiles", 3u64)? as usize;

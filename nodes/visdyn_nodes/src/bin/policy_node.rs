@@ -14,7 +14,8 @@
 //! wall time, default 0.25 s), `command_frame` (the frame the drone flies
 //! `/cmd_vel` in, the bridge's parameter of the same name: `world`, the
 //! default, or `heading`; a policy that acts in another frame is refused at
-//! start; `hover` flies in either), `use_sim_time`.
+//! start; `hover` flies in either), `torch_threads` (libtorch threads for the
+//! model, default 1: see `visdyn_nodes::wiring::torch_threads`), `use_sim_time`.
 
 #[cfg(not(feature = "ros"))]
 compile_error!("the node binaries need the `ros` feature (a default one): build them without --no-default-features");
@@ -29,6 +30,7 @@ use visdyn_nodes::policy::{ExpertPolicy, HoverPolicy, Policy, PolicyNode};
 use visdyn_ros::runtime::NodeRuntime;
 
 const PARAMS: &[&str] = &[
+    "torch_threads",
     "policy",
     "match_timeout_secs",
     "checkpoint",
@@ -40,6 +42,7 @@ const PARAMS: &[&str] = &[
 
 fn main() -> Result<()> {
     let mut rt = NodeRuntime::start("policy_node", PARAMS)?;
+    visdyn_nodes::wiring::torch_threads(&rt)?;
     let policy_name: String = rt.args.param("policy", "scripted_expert".to_string())?;
     let match_timeout: f64 = rt.args.param("match_timeout_secs", 0.25)?;
     let policy: Box<dyn Policy> = match policy_name.as_str() {
