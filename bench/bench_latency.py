@@ -11,11 +11,19 @@ cmd_vel_node, DDS back.
   frames no command answered before the next frame;
 - model: the scripted expert's own time per frame in policy_node
   (`act_p50_ms`), from a second run with the expert, whose end-to-end
-  latency is reported too.
+  latency is reported too;
+- loaded: the transport again under a CPU co-load on every core at normal
+  priority (`stress-ng --cpu N` if installed, else Python busy loops):
+  `loaded_transport_p99_ms`, `loaded_dropped`;
+- flights: the vision-only graph (learned dynamics_node + policy_node)
+  on `--flights` validation seeds in lockstep and in real time, with the
+  default (debug) build: `lockstep_gate_rate` [95% CI], `realtime_gate_rate`,
+  frames acted on and superseded per node.
 
-Release builds of the nodes (built here if needed). Prints lines, ends with
-ONE JSON line, writes bench/results/latency.json.
+Release builds of the nodes for the transport (built here if needed).
+Prints lines, ends with ONE JSON line, writes bench/results/latency.json.
 Usage: python bench/bench_latency.py [--seconds 60] [--profile release]
+       [--loaded-seconds 30] [--flights 20] [--flight-ablation oracle_yaw]
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ import argparse
 import json
 import os
 import re
+import shutil
 import signal
 import statistics
 import subprocess
@@ -40,9 +49,11 @@ def pct(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, max(0, round((len(s) - 1) * q)))] if s else float("nan")
 
 
-def run_graph(policy: str, seconds: float, profile: str, domain: int) -> dict:
+def run_graph(policy: str, seconds: float, profile: str, domain: int, rt_priority: int = 0) -> dict:
     target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / profile
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+    if rt_priority:
+        env["VISDYN_RT_PRIORITY"] = str(rt_priority)  # every node and the bridge
     sim = ["--ros-args", "-p", "use_sim_time:=true"]
     logs = tempfile.mkdtemp(prefix="visdyn_latency_")
     cmd_vel = subprocess.Popen(
@@ -188,6 +199,31 @@ def fly_agent(
     }
 
 
+def start_coload() -> tuple[list[subprocess.Popen], str]:
+    """A CPU hog on every core at normal priority: `stress-ng --cpu N` when
+    installed, else one Python busy loop per core."""
+    n = os.cpu_count() or 1
+    if shutil.which("stress-ng"):
+        cmd = ["stress-ng", "--cpu", str(n), "--quiet"]
+        return [subprocess.Popen(cmd, stdout=subprocess.DEVNULL)], f"stress-ng --cpu {n}"
+    spin = [sys.executable, "-c", "while True: pass"]
+    return [subprocess.Popen(spin) for _ in range(n)], f"{n} Python busy loops"
+
+
+def loaded_keys(loaded: dict | None) -> dict:
+    """The JSON keys of the transport run under the co-load."""
+    if loaded is None:
+        return {}
+    t = [s * 1e3 for s in loaded["latency"]["samples_s"]]
+    return {
+        "loaded_transport_p50_ms": round(pct(t, 0.5), 4),
+        "loaded_transport_p99_ms": round(pct(t, 0.99), 4),
+        "loaded_frames": loaded["latency"]["frames"],
+        "loaded_dropped": loaded["latency"]["dropped"],
+        "loaded_targets": {"transport_p99_ms_max": 10.0, "dropped_max_share": 0.005},
+    }
+
+
 def flight_keys(flights: dict) -> dict:
     """The JSON keys of the real-time vs lockstep flights."""
     if not flights:
@@ -231,6 +267,18 @@ def main() -> int:
         choices=["release", "debug"],
         help="the build the flights use (debug: what make demo builds, the default one)",
     )
+    ap.add_argument(
+        "--loaded-seconds",
+        type=float,
+        default=30.0,
+        help="the null-policy transport again under a CPU co-load on every core (0: skip)",
+    )
+    ap.add_argument(
+        "--rt-priority",
+        type=int,
+        default=50,
+        help="also the loaded run with VISDYN_RT_PRIORITY (SCHED_FIFO) for the graph (0: skip)",
+    )
     ap.add_argument("--agent", type=Path, default=ROOT / "models" / "shipped" / "vision")
     ap.add_argument("--flight-seed0", type=int, default=5000, help="validation block (seeds.toml)")
     ap.add_argument(
@@ -250,6 +298,24 @@ def main() -> int:
     domain = 150 + os.getpid() % 50
     print(f"transport: {args.seconds:.0f} s real time at 30 Hz, policy:=hover ...", flush=True)
     hover = run_graph("hover", args.seconds, args.profile, domain)
+    loaded, loaded_rt, coload_tool = None, None, None
+    if args.loaded_seconds > 0:
+        coload, coload_tool = start_coload()
+        try:
+            print(
+                f"transport under a CPU co-load ({coload_tool}): {args.loaded_seconds:.0f} s ...",
+                flush=True,
+            )
+            loaded = run_graph("hover", args.loaded_seconds, args.profile, domain + 9)
+            if args.rt_priority:
+                print(f"... and with SCHED_FIFO {args.rt_priority} for the graph", flush=True)
+                loaded_rt = run_graph(
+                    "hover", args.loaded_seconds, args.profile, domain + 10, args.rt_priority
+                )
+        finally:
+            for c in coload:
+                c.kill()
+                c.wait()
     print("model: the scripted expert, 20 s ...", flush=True)
     expert = run_graph("scripted_expert", 20.0, args.profile, domain + 1)
     flights = {}
@@ -289,6 +355,8 @@ def main() -> int:
         "expert_dropped": expert["latency"]["dropped"],
         "targets": {"transport_p99_ms_max": 3.0, "dropped_max": 0},
         **flight_keys(flights),
+        **loaded_keys(loaded),
+        **{f"rt_{k}": v for k, v in loaded_keys(loaded_rt).items() if k != "loaded_targets"},
         "config": {
             "seconds": args.seconds,
             "profile": args.profile,
@@ -296,6 +364,9 @@ def main() -> int:
             "camera_px": [64, 64],
             "world": "pybullet",
             "transport": "cyclonedds<->rustdds, lo",
+            "loaded_seconds": args.loaded_seconds,
+            "coload": coload_tool,
+            "rt_priority": args.rt_priority,
             "flights": {
                 "agent": str(args.agent.relative_to(ROOT))
                 if args.agent.is_relative_to(ROOT)

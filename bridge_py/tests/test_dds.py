@@ -74,3 +74,17 @@ def test_the_generator_names_the_file_and_line_of_a_bad_msg(tmp_path, monkeypatc
     bad.write_text("float64 x\nNoSuchType[3 y\n")
     with pytest.raises(gen.MsgError, match="Bad.msg:2.*cannot parse type"):
         gen.parse_msg("pkg", bad)
+
+
+def test_a_bad_realtime_priority_is_refused_and_scheduling_stays_normal(monkeypatch, capsys):
+    import os
+
+    from visdyn_bridge import dds
+
+    monkeypatch.delenv(dds.RT_PRIORITY_ENV, raising=False)
+    assert dds.realtime_from_env() is None
+    for bad in ("0", "150", "fast"):
+        monkeypatch.setenv(dds.RT_PRIORITY_ENV, bad)
+        assert dds.realtime_from_env() is None
+        assert "expected 1..99" in capsys.readouterr().err
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER

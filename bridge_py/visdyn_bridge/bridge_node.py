@@ -688,6 +688,7 @@ def main(argv: list[str] | None = None) -> int:
     except RosArgsError as e:
         print(f"visdyn_bridge: {e}", file=sys.stderr)
         return 2
+    dds.realtime_from_env()  # before the DDS threads start: they inherit it
     world = make_world(params)
     if params["transport"] == "rclpy":
         from visdyn_bridge.rclpy_transport import RclpyNode

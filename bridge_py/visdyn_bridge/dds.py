@@ -87,6 +87,39 @@ def make_qos(spec: QosSpec):
     return Qos(reliability, durability, Policy.History.KeepLast(spec.depth))
 
 
+#: Asks for SCHED_FIFO at this priority (1..99) for a node and its threads,
+#: as the Rust nodes read it (visdyn_ros::sched).
+RT_PRIORITY_ENV = "VISDYN_RT_PRIORITY"
+
+
+def realtime_from_env() -> int | None:
+    """SCHED_FIFO for this process's thread (and the DDS threads it starts
+    later) at ``$VISDYN_RT_PRIORITY``, where the OS allows it (CAP_SYS_NICE
+    or an rtprio limit); otherwise a warning and normal scheduling."""
+    import sys
+
+    value = os.environ.get(RT_PRIORITY_ENV)
+    if value is None:
+        return None
+    try:
+        prio = int(value)
+        if not 1 <= prio <= 99:
+            raise ValueError
+    except ValueError:
+        print(f"{RT_PRIORITY_ENV}={value!r}: expected 1..99; normal scheduling", file=sys.stderr)
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except OSError as e:
+        print(
+            f"{RT_PRIORITY_ENV}={prio}: the OS refused SCHED_FIFO ({e}; needs CAP_SYS_NICE or"
+            " an rtprio limit); normal scheduling",
+            file=sys.stderr,
+        )
+        return None
+    return prio
+
+
 def _gid(entity) -> rmw_dds_common.Gid:
     return rmw_dds_common.Gid(data=entity.get_guid().bytes)
 

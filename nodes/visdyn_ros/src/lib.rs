@@ -15,6 +15,7 @@ pub mod context;
 pub mod logging;
 pub mod qos;
 pub mod runtime;
+pub mod sched;
 pub mod typed;
 
 pub use context::{domain_id_from_env, make_context, DomainError, NetworkScope};

@@ -60,6 +60,8 @@ impl NodeRuntime {
         args.resolve_params(&node_name.fully_qualified_name())?;
         args.check_known(&name, known_params)?;
         let use_sim_time = args.param("use_sim_time", false)?;
+        // before any thread starts, so the DDS and spinner threads inherit it
+        crate::sched::realtime_from_env();
 
         let domain = domain_id_from_env()?;
         let context = make_context(domain, &NetworkScope::from_env()?)?;
