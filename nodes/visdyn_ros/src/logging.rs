@@ -78,12 +78,37 @@ impl Visit for MessageVisitor {
     }
 }
 
+/// The DDS stack's modules, whose own per-message warnings (a malformed
+/// sample's field, say) are rate limited like visdyn's.
+pub const DDS_STACK: &[&str] = &["rustdds", "ros2_client"];
+
+static DDS_LEFT_OUT: AtomicU64 = AtomicU64::new(0);
+
+/// How many lines of the DDS stack the rate limit left out so far.
+pub fn dds_left_out() -> u64 {
+    DDS_LEFT_OUT.load(Ordering::Relaxed)
+}
+
 /// Vetoes the events of [`KNOWN_NOISE`] for every layer (counted in
-/// [`suppressed`]).
-pub struct KnownNoise;
+/// [`suppressed`]), and rate limits the rest of the DDS stack's
+/// ([`DDS_STACK`]): at most one line a second per module, the next line
+/// preceded by one saying how many were left out (counted in
+/// [`dds_left_out`]).
+#[derive(Default)]
+pub struct KnownNoise {
+    dds: std::sync::Mutex<std::collections::HashMap<String, Throttle>>,
+}
+
+thread_local! {
+    /// Set while this layer logs its own "left out" line (no recursion).
+    static IN_SUMMARY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
 
 impl<S: Subscriber> Layer<S> for KnownNoise {
     fn event_enabled(&self, event: &Event<'_>, _cx: Context<'_, S>) -> bool {
+        if IN_SUMMARY.with(|f| f.get()) {
+            return true;
+        }
         let mut v = MessageVisitor::default();
         event.record(&mut v);
         let target = v
@@ -92,9 +117,35 @@ impl<S: Subscriber> Layer<S> for KnownNoise {
             .unwrap_or_else(|| event.metadata().target());
         if is_known_noise(target, &v.message) {
             SUPPRESSED.fetch_add(1, Ordering::Relaxed);
-            false
-        } else {
-            true
+            return false;
+        }
+        let Some(module) = DDS_STACK.iter().find(|m| target.starts_with(**m)) else {
+            return true;
+        };
+        let key = target.split("::").take(2).collect::<Vec<_>>().join("::");
+        let verdict = {
+            let mut map = self.dds.lock().unwrap_or_else(|p| p.into_inner());
+            map.entry(key.clone())
+                .or_insert_with(Throttle::per_second)
+                .hit()
+        };
+        match verdict {
+            None => {
+                DDS_LEFT_OUT.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+            Some(0) => true,
+            Some(left_out) => {
+                IN_SUMMARY.with(|f| f.set(true));
+                tracing::warn!(
+                    target: "visdyn_ros::logging",
+                    left_out,
+                    total_left_out = dds_left_out(),
+                    "{key} ({module}): {left_out} more lines in the last second were left out"
+                );
+                IN_SUMMARY.with(|f| f.set(false));
+                true
+            }
         }
     }
 }
@@ -177,7 +228,7 @@ where
 {
     tracing_subscriber::registry()
         .with(filter)
-        .with(KnownNoise)
+        .with(KnownNoise::default())
         .with(output)
 }
 
@@ -287,5 +338,35 @@ mod tests {
             tracing::debug!(target: "rustdds::discovery", "per-datagram detail");
         });
         assert!(seen.lock().unwrap().is_empty());
+    }
+
+    #[test]
+    fn the_dds_stacks_own_per_message_warnings_are_rate_limited_and_counted() {
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let sub = subscriber(
+            tracing_subscriber::EnvFilter::new(DEFAULT_FILTER),
+            Collect(seen.clone()),
+        );
+        let before = dds_left_out();
+        tracing::subscriber::with_default(sub, || {
+            for i in 0..500 {
+                tracing::warn!(
+                    target: "ros2_client::builtin_interfaces",
+                    "Time fractional part at 1 or greater: {i}"
+                );
+                tracing::warn!(target: "visdyn_nodes", "our own line {i}");
+            }
+        });
+        let seen = seen.lock().unwrap();
+        let dds: Vec<_> = seen
+            .iter()
+            .filter(|m| m.starts_with("Time fractional"))
+            .collect();
+        assert!(!dds.is_empty() && dds.len() <= 2, "{dds:?}");
+        assert_eq!(
+            seen.iter().filter(|m| m.starts_with("our own")).count(),
+            500
+        );
+        assert!(dds_left_out() - before >= 498);
     }
 }
