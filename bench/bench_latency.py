@@ -210,18 +210,22 @@ def start_coload() -> tuple[list[subprocess.Popen], str]:
     return [subprocess.Popen(spin) for _ in range(n)], f"{n} Python busy loops"
 
 
-def loaded_keys(loaded: dict | None) -> dict:
-    """The JSON keys of the transport run under the co-load."""
-    if loaded is None:
-        return {}
-    t = [s * 1e3 for s in loaded["latency"]["samples_s"]]
+def transport_keys(run: dict) -> dict:
+    """The JSON keys of one null-policy transport run."""
+    t = [s * 1e3 for s in run["latency"]["samples_s"]]
     return {
-        "loaded_transport_p50_ms": round(pct(t, 0.5), 4),
-        "loaded_transport_p99_ms": round(pct(t, 0.99), 4),
-        "loaded_frames": loaded["latency"]["frames"],
-        "loaded_dropped": loaded["latency"]["dropped"],
-        "loaded_targets": {"transport_p99_ms_max": 10.0, "dropped_max_share": 0.005},
+        "transport_p50_ms": round(pct(t, 0.5), 4),
+        "transport_p99_ms": round(pct(t, 0.99), 4),
+        "transport_max_ms": round(max(t), 4) if t else None,
+        "transport_mean_ms": round(statistics.fmean(t), 4) if t else None,
+        "frames": run["latency"]["frames"],
+        "dropped": run["latency"]["dropped"],
     }
+
+
+def loaded_keys(loaded: dict) -> dict:
+    """The JSON keys of the transport run under the co-load."""
+    return {f"loaded_{k}": v for k, v in transport_keys(loaded).items()}
 
 
 def flight_keys(flights: dict) -> dict:
@@ -273,6 +277,7 @@ def main() -> int:
         default=30.0,
         help="the null-policy transport again under a CPU co-load on every core (0: skip)",
     )
+    ap.add_argument("--repeats", type=int, default=3, help="transport runs (medians reported)")
     ap.add_argument(
         "--rt-priority",
         type=int,
@@ -296,26 +301,34 @@ def main() -> int:
     load_before = os.getloadavg()
     started = time.monotonic()
     domain = 150 + os.getpid() % 50
-    print(f"transport: {args.seconds:.0f} s real time at 30 Hz, policy:=hover ...", flush=True)
-    hover = run_graph("hover", args.seconds, args.profile, domain)
-    loaded, loaded_rt, coload_tool = None, None, None
-    if args.loaded_seconds > 0:
-        coload, coload_tool = start_coload()
-        try:
-            print(
-                f"transport under a CPU co-load ({coload_tool}): {args.loaded_seconds:.0f} s ...",
-                flush=True,
-            )
-            loaded = run_graph("hover", args.loaded_seconds, args.profile, domain + 9)
-            if args.rt_priority:
-                print(f"... and with SCHED_FIFO {args.rt_priority} for the graph", flush=True)
-                loaded_rt = run_graph(
-                    "hover", args.loaded_seconds, args.profile, domain + 10, args.rt_priority
-                )
-        finally:
-            for c in coload:
-                c.kill()
-                c.wait()
+    runs = []
+    coload_tool = None
+    for rep in range(args.repeats):
+        d = domain + 20 * rep
+        print(
+            f"[{rep + 1}/{args.repeats}] transport: {args.seconds:.0f} s real time at 30 Hz,"
+            " policy:=hover ...",
+            flush=True,
+        )
+        keys = transport_keys(run_graph("hover", args.seconds, args.profile, d))
+        if args.loaded_seconds > 0:
+            coload, coload_tool = start_coload()
+            try:
+                print(f"  under a CPU co-load ({coload_tool}) ...", flush=True)
+                loaded = run_graph("hover", args.loaded_seconds, args.profile, d + 9)
+                keys.update(loaded_keys(loaded))
+                if args.rt_priority:
+                    print(f"  ... and with SCHED_FIFO {args.rt_priority}", flush=True)
+                    rt = run_graph(
+                        "hover", args.loaded_seconds, args.profile, d + 10, args.rt_priority
+                    )
+                    keys.update({f"rt_{k}": v for k, v in loaded_keys(rt).items()})
+            finally:
+                for c in coload:
+                    c.kill()
+                    c.wait()
+        keys["loadavg"] = [round(x, 2) for x in os.getloadavg()]
+        runs.append(keys)
     print("model: the scripted expert, 20 s ...", flush=True)
     expert = run_graph("scripted_expert", 20.0, args.profile, domain + 1)
     flights = {}
@@ -338,16 +351,16 @@ def main() -> int:
                 domain + 2 + k,
                 args.flight_ablation,
             )
-    t = [s * 1e3 for s in hover["latency"]["samples_s"]]
     e = [s * 1e3 for s in expert["latency"]["samples_s"]]
     result = {
         "bench": "latency",
-        "transport_p50_ms": round(pct(t, 0.5), 4),
-        "transport_p99_ms": round(pct(t, 0.99), 4),
-        "transport_max_ms": round(max(t), 4) if t else None,
-        "transport_mean_ms": round(statistics.fmean(t), 4) if t else None,
-        "frames": hover["latency"]["frames"],
-        "dropped": hover["latency"]["dropped"],
+        # every transport figure: the median of the repeats (each in "repeats")
+        **{
+            k: statistics.median(r[k] for r in runs)
+            for k in runs[0]
+            if isinstance(runs[0][k], int | float)
+        },
+        "repeats": runs,
         "model_p50_ms": expert["policy_stats"].get("act_p50_ms"),
         "model_p99_ms": expert["policy_stats"].get("act_p99_ms"),
         "expert_end_to_end_p50_ms": round(pct(e, 0.5), 4),
@@ -355,8 +368,7 @@ def main() -> int:
         "expert_dropped": expert["latency"]["dropped"],
         "targets": {"transport_p99_ms_max": 3.0, "dropped_max": 0},
         **flight_keys(flights),
-        **loaded_keys(loaded),
-        **{f"rt_{k}": v for k, v in loaded_keys(loaded_rt).items() if k != "loaded_targets"},
+        "loaded_targets": {"transport_p99_ms_max": 10.0, "dropped_max_share": 0.005},
         "config": {
             "seconds": args.seconds,
             "profile": args.profile,
@@ -386,7 +398,8 @@ def main() -> int:
     }
     print(
         f"transport (null policy): p50 {result['transport_p50_ms']} ms, "
-        f"p99 {result['transport_p99_ms']} ms over {len(t)} frames, dropped {result['dropped']}"
+        f"p99 {result['transport_p99_ms']} ms over {result['frames']} frames,"
+        f" dropped {result['dropped']} (medians of {len(runs)} runs)"
     )
     print(
         f"model (scripted expert act): p50 {result['model_p50_ms']} ms; "
