@@ -324,6 +324,8 @@ class BridgeNode:
         self.foreign_cmds = 0
         self._foreign_log = LogThrottle()
         self._writer_guids: dict[int, bytes] = {}
+        self._legit: frozenset[bytes] = frozenset()
+        self._legit_at = -math.inf
         #: The episodes finished so far (what a stopped run still reports).
         self.records: list[EpisodeRecord] = []
         self._record: EpisodeRecord | None = None
@@ -413,7 +415,12 @@ class BridgeNode:
         writers_of = getattr(self.node, "writers_of", None)
         if not self.command_node or info is None or writers_of is None:
             return True
-        legit = writers_of(self.command_node)
+        # the graph's writers, re-read from discovery at most twice a second
+        # (not once per sample: a flood must not make each one cost a take)
+        now = time.monotonic()
+        if now - self._legit_at >= 0.5:
+            self._legit, self._legit_at = writers_of(self.command_node), now
+        legit = self._legit
         if not legit:
             return True
         handle = info.publication_handle

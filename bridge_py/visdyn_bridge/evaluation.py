@@ -112,6 +112,26 @@ class Episode:
         )
 
 
+def episode_from_record(variant: str, rec: dict[str, Any]) -> Episode:
+    """An episode from a flat record (a ``train evaluate`` JSON line, or an
+    ``episodes.csv`` row: numbers as text): the mean time between gates,
+    when given, stands for each gate's."""
+    tbg = rec.get("mean_time_between_gates_s")
+    passed = int(rec["gates_passed"])
+    return Episode(
+        variant=variant,
+        condition=rec["condition"],
+        seed=int(rec["seed"]),
+        outcome=rec["outcome"],
+        gates_passed=passed,
+        gate_count=int(rec["gate_count"]),
+        hits=int(rec["hits"]),
+        time_s=float(rec["time_s"]),
+        time_between_gates_s=[float(tbg)] * passed if tbg not in (None, "") else [],
+        source=rec["source"],
+    )
+
+
 class EvaluationError(ValueError):
     """Bad arguments or unreadable inputs (the message names them)."""
 
@@ -491,22 +511,7 @@ def read_learned_records(variant: str, path: Path) -> list[Episode]:
     eps: list[Episode] = []
     for lineno, line in enumerate(path.read_text().splitlines(), 1):
         try:
-            rec = json.loads(line)
-            tbg = rec.get("mean_time_between_gates_s")
-            eps.append(
-                Episode(
-                    variant=variant,
-                    condition=rec["condition"],
-                    seed=int(rec["seed"]),
-                    outcome=rec["outcome"],
-                    gates_passed=int(rec["gates_passed"]),
-                    gate_count=int(rec["gate_count"]),
-                    hits=int(rec["hits"]),
-                    time_s=float(rec["time_s"]),
-                    time_between_gates_s=[float(tbg)] * int(rec["gates_passed"]) if tbg else [],
-                    source=rec["source"],
-                )
-            )
+            eps.append(episode_from_record(variant, json.loads(line)))
         except (ValueError, KeyError, TypeError) as e:
             raise EvaluationError(f"{path}:{lineno}: not an episode record ({e})") from e
     return eps
@@ -1019,20 +1024,7 @@ def read_episodes_csv(path: Path) -> list[Episode]:
     except OSError as e:
         raise EvaluationError(f"--reference: {path} unreadable: {e}") from e
     try:
-        return [
-            Episode(
-                variant=r["variant"],
-                condition=r["condition"],
-                seed=int(r["seed"]),
-                outcome=r["outcome"],
-                gates_passed=int(r["gates_passed"]),
-                gate_count=int(r["gate_count"]),
-                hits=int(r["hits"]),
-                time_s=float(r["time_s"]),
-                source=r["source"],
-            )
-            for r in rows
-        ]
+        return [episode_from_record(r["variant"], r) for r in rows]
     except (KeyError, ValueError) as e:
         raise EvaluationError(f"--reference: {path}: not an episodes.csv ({e})") from e
 
