@@ -20,6 +20,9 @@ help:
 	@echo "make pictures  course overviews and onboard strips per preset (docs/img)"
 	@echo "make train-phase1 CONFIG=train/configs/phase1_reduced.toml [NAME=...] [ARGS=...]  phase-1 PPO (docs/training.md)"
 	@echo "make bench-ppo  phase-1 PPO steps/s vs the raw env and SB3 (bench/results/ppo.json)"
+	@echo "make encoder-data  record the encoder's frame datasets once (runs/encoder/frames_*)"
+	@echo "make encoder   pretrain the ViT encoder (DINO + iBOT; train/configs/encoder_dino.toml) [ARGS=--resume runs/encoder_dino]"
+	@echo "make probes    linear probes of the encoders per preset (results/encoder/probes.json)"
 	@echo "make bags      re-record the small test/demo bags in bags/ (lockstep graph + recorder_node)"
 	@echo "make bench-demo  wall time of 'make demo' (set-up warm) vs a 180 s budget, x3 (bench/results/demo.json)"
 	@echo "make bench-bags  recorder drops at 224x224/30 Hz, writer and reader MB/s vs rosbags, player jitter (bench/results/bags.json)"
@@ -87,3 +90,21 @@ train-phase1: setup
 
 bench-ppo: setup
 	@$(ENV) python bench/bench_ppo.py
+
+# The vision encoder in DINOv2's place (docs/training.md, "The frozen encoder").
+.PHONY: encoder-data encoder probes
+encoder-data: setup
+	@$(ENV) python -m visdyn_bridge.frames --out runs/encoder/frames_pretrain --block encoder_pretrain --episodes 300 --every 3 && \
+	  python -m visdyn_bridge.frames --out runs/encoder/frames_probe --block encoder_probe --probe --train-episodes 60 --episodes 24 --every 3
+
+encoder: setup
+	@$(ENV) cargo build --release --locked -p visdyn-train --bin train && \
+	  "$$CARGO_TARGET_DIR/release/train" encoder $(if $(ARGS),$(ARGS),--config train/configs/encoder_dino.toml)
+
+probes: setup
+	@$(ENV) cargo build --release --locked -p visdyn-train --bin train && \
+	  "$$CARGO_TARGET_DIR/release/train" probe --frames runs/encoder/frames_probe \
+	    --encoder vit_dino=models/shipped/encoder/encoder \
+	    --encoder patch_shipped=models/shipped/vision/encoder \
+	    --encoder vit_random=random:models/shipped/encoder/encoder \
+	    --out results/encoder/probes.json

@@ -175,6 +175,30 @@ impl<M: Model> Checkpoint<M> {
     }
 }
 
+/// The `kind` a checkpoint's JSON names (`patch_encoder`, `dinov2`, `policy`, ...),
+/// after checking its format and version: for loaders that accept several kinds.
+pub fn kind_of(path: &Path) -> Result<String, CheckpointError> {
+    let (_, json) = paths(path);
+    let text = std::fs::read_to_string(&json).map_err(|source| CheckpointError::Io {
+        action: "read checkpoint config",
+        path: json.clone(),
+        source,
+    })?;
+    let peek: HeaderPeek = serde_json::from_str(&text).map_err(|e| CheckpointError::Json {
+        path: json.clone(),
+        message: e.to_string(),
+    })?;
+    let (format, version) = (peek.format.unwrap_or_default(), peek.version.unwrap_or(0));
+    if format != FORMAT || version != VERSION {
+        return Err(CheckpointError::Format {
+            path: json,
+            format,
+            version,
+        });
+    }
+    Ok(peek.kind.unwrap_or_default())
+}
+
 /// Reads and checks the JSON beside a checkpoint.
 pub fn read_config<M: Model>(json: &Path) -> Result<M::Config, CheckpointError> {
     let text = std::fs::read_to_string(json).map_err(|source| CheckpointError::Io {

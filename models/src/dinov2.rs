@@ -90,7 +90,7 @@ impl Layer {
 pub struct Dinov2 {
     config: Dinov2Config,
     cls_token: Tensor,
-    _mask_token: Tensor,
+    mask_token: Tensor,
     position_embeddings: Tensor,
     projection: nn::Conv2D,
     layers: Vec<Layer>,
@@ -122,7 +122,7 @@ impl Dinov2 {
         Ok(Self {
             config: config.clone(),
             cls_token: e.var("cls_token", &[1, 1, d], init),
-            _mask_token: e.var("mask_token", &[1, d], nn::Init::Const(0.0)),
+            mask_token: e.var("mask_token", &[1, d], nn::Init::Const(0.0)),
             position_embeddings: e.var("position_embeddings", &[1, g * g + 1, d], init),
             projection,
             layers: (0..c.num_hidden_layers)
@@ -180,12 +180,29 @@ impl Dinov2 {
     }
 
     fn forward_pixels_unchecked(&self, pixel_values: &Tensor) -> Tensor {
+        self.forward_masked(pixel_values, None)
+    }
+
+    /// The model with gradients, for self-supervised pretraining: normalized
+    /// pixel_values `(batch, 3, h, w)` (h, w multiples of patch_size; not checked)
+    /// -> `(batch, 1 + patches, hidden)`, CLS first. `mask` `(batch, patches)` bool:
+    /// the patch embeddings where it is true are replaced by the learned
+    /// `mask_token` (iBOT / DINOv2's masked-patch objective).
+    pub fn forward_masked(&self, pixel_values: &Tensor, mask: Option<&Tensor>) -> Tensor {
         let s = pixel_values.size();
         let (b, h, w) = (s[0], s[2], s[3]);
         let emb = pixel_values
             .apply(&self.projection)
             .flatten(2, -1)
             .transpose(1, 2); // (b, n, d)
+        let emb = match mask {
+            Some(m) => self
+                .mask_token
+                .unsqueeze(0)
+                .expand_as(&emb)
+                .where_self(&m.unsqueeze(-1), &emb),
+            None => emb,
+        };
         let x = Tensor::cat(&[self.cls_token.expand([b, -1, -1], false), emb], 1);
         let mut x = &x + self.interpolate_pos_encoding(x.size()[1] - 1, h, w);
         for layer in &self.layers {

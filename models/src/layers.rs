@@ -186,7 +186,7 @@ impl DecoderBlock {
 }
 
 /// ImageNet mean/std normalization of `(batch, 3, h, w)` images in [0, 1].
-pub(crate) fn imagenet_normalize(images: &Tensor) -> Tensor {
+pub fn imagenet_normalize(images: &Tensor) -> Tensor {
     let opts = (tch::Kind::Float, images.device());
     let mean = Tensor::from_slice(&IMAGENET_MEAN)
         .to_device(opts.1)

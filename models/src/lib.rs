@@ -31,7 +31,7 @@ pub use dinov2::Dinov2;
 pub use dynamics::{Dynamics, DynamicsOutput};
 pub use encoder::{images_from_hwc_u8, images_from_rgb8, VisionEncoder};
 pub use error::{CheckpointError, ConfigError, ModelError, Result};
-pub use layers::{IMAGENET_MEAN, IMAGENET_STD};
+pub use layers::{imagenet_normalize, IMAGENET_MEAN, IMAGENET_STD};
 pub use patch_encoder::PatchEncoder;
 pub use policy::{ObjectTokens, Policy, PolicyInput, PolicyOutput};
 pub use privileged::PrivilegedEncoder;

@@ -14,16 +14,22 @@
 //! - [`rollout`]: the one deterministic flight (the nodes' own logic), for
 //!   phase 1's evaluations, phase 2's flights and `train evaluate`;
 //! - [`evaluate`]: `train evaluate`, a learned agent folder flown through [`rollout`];
-//! - [`tracks`]: predicted vs true object tracks of an agent's dynamics module.
+//! - [`tracks`]: predicted vs true object tracks of an agent's dynamics module;
+//! - [`frames`]: the encoder's recorded image datasets;
+//! - [`pretrain`]: self-supervised pretraining of the ViT encoder (DINO + iBOT);
+//! - [`probe`]: linear probes of what an encoder's tokens say about the scene.
 
 pub mod agent;
 pub mod config;
 pub mod env_pool;
 pub mod evaluate;
+pub mod frames;
 pub mod imitation;
 pub mod phase1;
 pub mod phase2;
 pub mod ppo;
+pub mod pretrain;
+pub mod probe;
 pub mod rollout;
 pub mod run;
 pub mod tracks;

@@ -140,6 +140,43 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Self-supervised pretraining of the vision encoder (DINO + iBOT on the
+    /// simulator's frames; train/src/pretrain.rs): <run>/encoder.{json,safetensors}.
+    Encoder {
+        /// The TOML config (train/configs/encoder_*.toml); with --resume the run's own.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Run folder name under runs/ (default: the config's run.name).
+        #[arg(long)]
+        name: Option<String>,
+        /// Continue the run in this folder from its last checkpoint.
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Override run.steps (with --resume: extend the run; the schedules follow).
+        #[arg(long)]
+        steps: Option<u64>,
+        #[arg(long, default_value = "runs")]
+        runs_dir: PathBuf,
+    },
+    /// Linear probes of image encoders on a probes' frame dataset
+    /// (train/src/probe.rs): gate bearing and distance, projectile presence and
+    /// position, per preset; one JSON document to --out.
+    Probe {
+        /// The probes' dataset (python -m visdyn_bridge.frames --probe).
+        #[arg(long)]
+        frames: PathBuf,
+        /// NAME=CHECKPOINT (a checkpoint base path, e.g. models/shipped/vision/encoder),
+        /// or NAME=random:CHECKPOINT for a random initialisation of its architecture.
+        #[arg(long = "encoder", required = true)]
+        encoders: Vec<String>,
+        /// Seed of the random initialisations.
+        #[arg(long, default_value_t = 0)]
+        seed: i64,
+        #[arg(long, default_value_t = 2)]
+        threads: i32,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Learning curves of a run to <run>/curves.png (train/plot_curves.py).
     Plot { run: PathBuf },
     /// The raw vectorized env rate: the config's EnvPool stepped with uniform random
@@ -271,6 +308,54 @@ fn run_phase2(
     Ok(())
 }
 
+fn run_encoder(
+    config: Option<PathBuf>,
+    name: Option<String>,
+    resume: Option<PathBuf>,
+    steps: Option<u64>,
+    runs_dir: PathBuf,
+) -> anyhow::Result<()> {
+    use visdyn_train::pretrain::{self, PretrainConfig, PretrainOptions};
+    let (mut cfg, run_dir) = match (&resume, &config) {
+        (Some(dir), _) => (PretrainConfig::load(&dir.join("config.toml"))?, dir.clone()),
+        (None, Some(path)) => {
+            let cfg = PretrainConfig::load(path)?;
+            let name = name.unwrap_or_else(|| cfg.run.name.clone());
+            (cfg, runs_dir.join(name))
+        }
+        (None, None) => anyhow::bail!("encoder: give --config FILE or --resume runs/NAME"),
+    };
+    if let Some(n) = steps {
+        cfg.run.steps = n;
+        cfg.validate()?;
+        if resume.is_some() {
+            visdyn_train::run::write_atomic(
+                &run_dir.join("config.toml"),
+                cfg.to_toml().as_bytes(),
+            )?;
+        }
+    }
+    let opts = PretrainOptions {
+        run_dir: run_dir.clone(),
+        resume: resume.is_some(),
+        progress: true,
+        stop: stop_flag()?,
+    };
+    eprintln!("run folder: {}", run_dir.display());
+    let r = pretrain::train(&cfg, &opts)?;
+    println!(
+        "{}",
+        serde_json::json!({
+            "run_dir": run_dir.display().to_string(),
+            "steps": r.steps_done,
+            "final_loss": r.final_loss,
+            "encoder": r.encoder.map(|p| p.display().to_string()),
+            "stopped_early": r.stopped,
+        })
+    );
+    Ok(())
+}
+
 /// `--sim`: SimConfig overrides as a JSON object, checked by the simulator itself.
 fn parse_sim(text: &str) -> anyhow::Result<serde_json::Value> {
     let sim: serde_json::Value = serde_json::from_str(text).context("--sim: not a JSON object")?;
@@ -382,6 +467,45 @@ fn main() -> anyhow::Result<()> {
             runs_dir,
             log_every,
         } => run_phase2(config, name, resume, rounds, runs_dir, log_every),
+        Cmd::Encoder {
+            config,
+            name,
+            resume,
+            steps,
+            runs_dir,
+        } => run_encoder(config, name, resume, steps, runs_dir),
+        Cmd::Probe {
+            frames,
+            encoders,
+            seed,
+            threads,
+            out,
+        } => {
+            tch::set_num_threads(threads);
+            let parsed = encoders
+                .iter()
+                .map(|e| {
+                    let (name, path) = e
+                        .split_once('=')
+                        .with_context(|| format!("--encoder {e:?}: expected NAME=CHECKPOINT"))?;
+                    let (random, path) = match path.strip_prefix("random:") {
+                        Some(p) => (true, p),
+                        None => (false, path),
+                    };
+                    Ok((name.to_string(), PathBuf::from(path), random))
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let doc = visdyn_train::probe::run(&frames, &parsed, seed)?;
+            if let Some(dir) = out.parent() {
+                std::fs::create_dir_all(dir)?;
+            }
+            visdyn_train::run::write_atomic(
+                &out,
+                format!("{}\n", serde_json::to_string_pretty(&doc)?).as_bytes(),
+            )?;
+            eprintln!("probe: -> {}", out.display());
+            Ok(())
+        }
         Cmd::Plot { run } => plot(&run),
         Cmd::EnvRate { config, steps } => env_rate(&config, steps),
         Cmd::Phase1 {
