@@ -343,6 +343,11 @@ pub struct PolicyConfig {
     /// [`SPEED_CAP_BEFORE_FIELD_MPS`], the cap every one of them was trained with.
     #[serde(default = "speed_cap_before_field")]
     pub speed_cap_mps: f64,
+    /// The patch-token grid (rows, columns) of the image encoder it was trained
+    /// with: a loader refuses an encoder with another grid. Absent in
+    /// checkpoints written before the field (and for B3, which has no images).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_grid: Option<[i64; 2]>,
 }
 
 /// The speed cap of the policy checkpoints written before
@@ -371,6 +376,7 @@ impl Default for PolicyConfig {
             log_std_init: -0.5,
             privileged: PrivilegedConfig::default(),
             speed_cap_mps: SPEED_CAP_BEFORE_FIELD_MPS,
+            image_grid: None,
         }
     }
 }
@@ -477,6 +483,10 @@ pub struct DynamicsConfig {
     pub ordering: Ordering,
     /// Weight of the presence (binary cross-entropy) term of the loss.
     pub presence_weight: f64,
+    /// The patch-token grid (rows, columns) of the image encoder it was trained
+    /// with (as [`PolicyConfig::image_grid`]); absent in older checkpoints.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_grid: Option<[i64; 2]>,
 }
 
 /// [`DynamicsConfig`] as checkpoints hold it: the current keys plus the two
@@ -496,6 +506,8 @@ struct DynamicsConfigOnDisk {
     token_dim: i64,
     ordering: Ordering,
     presence_weight: f64,
+    #[serde(default)]
+    image_grid: Option<[i64; 2]>,
     /// Retired: the gate token's loss weight (1 = the plain loss).
     #[serde(default)]
     gate_weight: Option<f64>,
@@ -533,6 +545,7 @@ impl TryFrom<DynamicsConfigOnDisk> for DynamicsConfig {
             token_dim: d.token_dim,
             ordering: d.ordering,
             presence_weight: d.presence_weight,
+            image_grid: d.image_grid,
         })
     }
 }
@@ -552,6 +565,7 @@ impl Default for DynamicsConfig {
             token_dim: 64,
             ordering: Ordering::Matched,
             presence_weight: 1.0,
+            image_grid: None,
         }
     }
 }

@@ -6,7 +6,7 @@
 //! minibatch), DINOv2 patch tokens `(tokens, dim)` when DINOv2 is used (frozen: its
 //! features are computed once per frame, never again in the update).
 
-use tch::{nn, Device, Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 use visdyn_models::{
     images_from_hwc_u8, Checkpoint, Dinov2, ObjectTokens, PatchEncoder, Policy, PolicyConfig,
     PolicyInput, PolicyOutput,
@@ -17,8 +17,9 @@ use crate::config::TrainConfig;
 pub enum Encoder {
     /// Trainable patch encoder (its own var store).
     Patch(Checkpoint<PatchEncoder>),
-    /// Frozen DINOv2.
-    Dinov2 { _vs: nn::VarStore, model: Dinov2 },
+    /// A frozen ViT through DINOv2's interface: the published weights or the
+    /// encoder pretrained here (`train encoder`); saved with the agent.
+    Dinov2(Checkpoint<Dinov2>),
     /// B3: no image.
     None,
 }
@@ -38,7 +39,7 @@ impl Agent {
             Encoder::None
         } else if let Some(w) = &cfg.model.dinov2_weights {
             let (vs, model) = Dinov2::load(w, &cfg.dinov2_config(), device)?;
-            Encoder::Dinov2 { _vs: vs, model }
+            Encoder::Dinov2(Checkpoint { vs, model })
         } else {
             Encoder::Patch(Checkpoint::<PatchEncoder>::new(
                 &cfg.patch_config(),
@@ -111,9 +112,9 @@ impl Agent {
         match &self.encoder {
             Encoder::None => None,
             Encoder::Patch(_) => Some(images.shallow_clone()),
-            Encoder::Dinov2 { model, .. } => Some(tch::no_grad(|| {
+            Encoder::Dinov2(e) => Some(tch::no_grad(|| {
                 let x = images_from_hwc_u8(images).expect("rgb8 images");
-                model.patch_tokens(&x).expect("dinov2 tokens")
+                e.model.patch_tokens(&x).expect("dinov2 tokens")
             })),
         }
     }

@@ -492,6 +492,7 @@ impl TrainConfig {
             Some(_) => self.dinov2_config().hidden_size,
             None => self.patch_config().dim,
         };
+        p.image_grid = (p.image_frames() > 0).then(|| self.image_grid());
         p.privileged.p_max = self.p_max() as i64;
         p.frame = self.command_frame();
         p.speed_cap_mps = f64::from(crate::phase1::speed_cap(self)); // carried in the checkpoint
@@ -518,11 +519,45 @@ impl TrainConfig {
         c
     }
 
+    /// The frozen ViT's architecture: the `dinov2` checkpoint JSON beside
+    /// `model.dinov2_weights` when there is one (the encoder pretrained here,
+    /// `train encoder`), else `model.dinov2`, else ViT-S/14 pooled by 2 (the
+    /// published weights). [`Self::validate`] refuses a `model.dinov2` that
+    /// disagrees with the JSON.
     pub fn dinov2_config(&self) -> Dinov2Config {
+        if let Some(c) = self.dinov2_weights_config().and_then(|r| r.ok()) {
+            return c;
+        }
         self.model.dinov2.clone().unwrap_or(Dinov2Config {
             token_pool: 2,
             ..Dinov2Config::vit_small_14()
         })
+    }
+
+    /// The config of the visdyn checkpoint `model.dinov2_weights` belongs to
+    /// (`None`: a plain weights file, no JSON beside it).
+    fn dinov2_weights_config(&self) -> Option<anyhow::Result<Dinov2Config>> {
+        let w = self.model.dinov2_weights.as_ref()?;
+        let json = w.with_extension("json");
+        json.exists().then(|| {
+            visdyn_models::checkpoint::read_config::<visdyn_models::Dinov2>(&json)
+                .map_err(anyhow::Error::from)
+        })
+    }
+
+    /// The patch-token grid (rows, columns) the image encoder makes.
+    pub fn image_grid(&self) -> [i64; 2] {
+        match &self.model.dinov2_weights {
+            Some(_) => {
+                let c = self.dinov2_config();
+                let g = c.grid() / c.token_pool;
+                [g, g]
+            }
+            None => {
+                let c = self.patch_config();
+                [c.image_height / c.patch_size, c.image_width / c.patch_size]
+            }
+        }
     }
 
     fn sim_get(&self, path: &[&str]) -> Option<&toml::Value> {
@@ -701,6 +736,27 @@ impl TrainConfig {
                     format!("{} holds no policy.safetensors", d.display()),
                 ));
             }
+            // a policy trained on another patch grid is refused before any work
+            let json = d.join("policy.json");
+            if let Ok(pc) = visdyn_models::checkpoint::read_config::<visdyn_models::Policy>(&json) {
+                let ours = self.image_grid();
+                if pc.image_frames() > 0 && pc.image_grid.is_some_and(|g| g != ours) {
+                    let [r, c] = pc.image_grid.unwrap_or_default();
+                    return Err(err(
+                        "model.init_from",
+                        format!(
+                            "{} was trained on {r}x{c} patch tokens ({} x {}); this run's encoder makes {}x{} ({} x {})",
+                            json.display(),
+                            r * c,
+                            pc.image_dim,
+                            ours[0],
+                            ours[1],
+                            ours[0] * ours[1],
+                            self.policy_config().image_dim
+                        ),
+                    ));
+                }
+            }
         }
         if let Some(w) = &m.dinov2_weights {
             if !w.exists() {
@@ -708,6 +764,26 @@ impl TrainConfig {
                     "model.dinov2_weights",
                     format!("{} does not exist", w.display()),
                 ));
+            }
+            match (self.dinov2_weights_config(), &m.dinov2) {
+                (Some(Err(e)), _) => return Err(err("model.dinov2_weights", format!("{e:#}"))),
+                (Some(Ok(file)), Some(given)) if &file != given => {
+                    return Err(err(
+                        "model.dinov2",
+                        format!(
+                            "disagrees with the checkpoint {} (its grid {}x{} of {} wide, \
+                             the table's {}x{} of {}); leave the table out for a visdyn checkpoint",
+                            w.with_extension("json").display(),
+                            file.grid() / file.token_pool,
+                            file.grid() / file.token_pool,
+                            file.hidden_size,
+                            given.grid() / given.token_pool,
+                            given.grid() / given.token_pool,
+                            given.hidden_size
+                        ),
+                    ))
+                }
+                _ => {}
             }
         }
         let pc = self.policy_config();
@@ -1130,6 +1206,7 @@ impl Phase2Config {
             token_dim: 1,
             ordering: self.dynamics.ordering,
             presence_weight: self.dynamics.presence_weight,
+            image_grid: None,
         };
         probe.validate().map_err(|e| err(&e.field, e.message))?;
         Ok(())

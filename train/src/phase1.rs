@@ -208,14 +208,9 @@ pub fn evaluate(
     first_seed: u64,
     episodes: u64,
 ) -> anyhow::Result<EvalResult> {
-    let dinov2_config = cfg.dinov2_config();
     let models = Models::from_agent(
         agent,
         ObjectSource::Privileged,
-        cfg.model
-            .dinov2_weights
-            .as_deref()
-            .map(|w| (w, &dinov2_config)),
         speed_cap(cfg),
         pool.num_envs(),
     )?;
@@ -1165,8 +1160,11 @@ pub fn save_checkpoint(
 ) -> anyhow::Result<()> {
     let (tmp, final_dir) = checkpoint_tmp(run_dir, state.iteration)?;
     agent.policy.save(&tmp.join("policy"))?;
-    if let Encoder::Patch(e) = &agent.encoder {
-        e.save(&tmp.join("encoder"))?;
+    match &agent.encoder {
+        Encoder::Patch(e) => e.save(&tmp.join("encoder"))?,
+        // the frozen ViT goes with the agent, so the folder flies on its own
+        Encoder::Dinov2(e) => e.save(&tmp.join("encoder"))?,
+        Encoder::None => {}
     }
     adam.write_moments(named, &tmp.join("optimizer.safetensors"))?;
     std::fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state)?)?;

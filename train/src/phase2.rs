@@ -562,25 +562,8 @@ fn fly(
 ) -> anyhow::Result<(Windows, FlightStats)> {
     let n = pool.num_envs();
     let n_frames = model.dynamics.model.config().history_frames as usize;
-    let dinov2_config = p1.dinov2_config();
-    let dinov2 = p1
-        .model
-        .dinov2_weights
-        .as_deref()
-        .map(|w| (w, &dinov2_config));
-    let models = Models::from_agent(
-        model.agent,
-        ObjectSource::Predicted,
-        dinov2,
-        speed_cap(p1),
-        n,
-    )?
-    .with_dynamics(
-        &model.dynamics,
-        model.encoder.trainable(),
-        model.agent,
-        dinov2,
-    )?;
+    let models = Models::from_agent(model.agent, ObjectSource::Predicted, speed_cap(p1), n)?
+        .with_dynamics(&model.dynamics, model.encoder.trainable(), model.agent)?;
     let mut out = WindowsBuilder::default();
     let mut windows: Vec<EnvWindow> = (0..n).map(|_| EnvWindow::default()).collect();
     let mut label = |v: &StepView<'_>| -> anyhow::Result<()> {
@@ -718,9 +701,15 @@ fn build_module<'a>(
             None => Checkpoint::<PatchEncoder>::new(&p1.patch_config(), Device::Cpu)?,
         })),
     };
-    let image_dim = match &encoder {
-        DynEncoder::Policy => pc.image_dim,
-        DynEncoder::Trainable(e) => e.model.config().dim,
+    let (image_dim, image_grid) = match &encoder {
+        DynEncoder::Policy => (pc.image_dim, pc.image_grid),
+        DynEncoder::Trainable(e) => {
+            let c = e.model.config();
+            (
+                c.dim,
+                Some([c.image_height / c.patch_size, c.image_width / c.patch_size]),
+            )
+        }
     };
     let dcfg = DynamicsConfig {
         history_frames: cfg.dynamics.history_frames,
@@ -735,6 +724,7 @@ fn build_module<'a>(
         token_dim: pc.d_model,
         ordering: cfg.dynamics.ordering,
         presence_weight: cfg.dynamics.presence_weight,
+        image_grid,
     };
     let model = Model {
         agent,

@@ -23,10 +23,8 @@
 //! PPO's stochastic rollouts (phase 1's batches) are not flights of this kind:
 //! they sample the policy's Gaussian and live in [`crate::phase1`].
 
-use std::path::Path;
-
 use tch::{Device, Tensor};
-use visdyn_models::{Checkpoint, Dinov2, Dinov2Config, Dynamics, PatchEncoder};
+use visdyn_models::{Checkpoint, Dinov2, Dynamics, PatchEncoder};
 use visdyn_nodes::cmd_vel::{CmdVelConfig, CmdVelSafety};
 use visdyn_nodes::learned::{Frame, FrameEncoder, LearnedDynamics, LearnedPolicy, ObjectSource};
 use visdyn_nodes::policy::Policy as _;
@@ -47,13 +45,10 @@ pub struct Models {
 
 impl Models {
     /// A trainer's agent as the nodes would load it, `num_envs` times (copies
-    /// of the weights: the flight does not touch what trains on). `dinov2`:
-    /// the weights file and architecture of the agent's DINOv2 image encoder,
-    /// when it has one (frozen: loaded again from the file).
+    /// of the weights: the flight does not touch what trains on).
     pub fn from_agent(
         agent: &Agent,
         source: ObjectSource,
-        dinov2: Option<(&Path, &Dinov2Config)>,
         speed_cap_mps: f32,
         num_envs: usize,
     ) -> anyhow::Result<Self> {
@@ -62,7 +57,7 @@ impl Models {
                 let encoder = match &agent.encoder {
                     Encoder::None => None,
                     Encoder::Patch(e) => Some(FrameEncoder::Patch(e.snapshot(Device::Cpu)?)),
-                    Encoder::Dinov2 { .. } => Some(dinov2_encoder(dinov2)?),
+                    Encoder::Dinov2(e) => Some(frozen_copy(e)?),
                 };
                 LearnedPolicy::new(
                     agent.policy.snapshot(Device::Cpu)?,
@@ -80,18 +75,17 @@ impl Models {
     }
 
     /// With a dynamics module (copied) and its image encoder: `encoder`, or
-    /// the policy's own (its patch encoder, or DINOv2 from `dinov2`).
+    /// the policy's own (its patch encoder or its frozen ViT).
     pub fn with_dynamics(
         mut self,
         dynamics: &Checkpoint<Dynamics>,
         encoder: Option<&Checkpoint<PatchEncoder>>,
         agent: &Agent,
-        dinov2: Option<(&Path, &Dinov2Config)>,
     ) -> anyhow::Result<Self> {
         let encoder = match (encoder, &agent.encoder) {
             (Some(e), _) => FrameEncoder::Patch(e.snapshot(Device::Cpu)?),
             (None, Encoder::Patch(e)) => FrameEncoder::Patch(e.snapshot(Device::Cpu)?),
-            (None, Encoder::Dinov2 { .. }) => dinov2_encoder(dinov2)?,
+            (None, Encoder::Dinov2(e)) => frozen_copy(e)?,
             (None, Encoder::None) => {
                 anyhow::bail!("the dynamics module needs an image encoder: the policy has none")
             }
@@ -104,11 +98,14 @@ impl Models {
     }
 }
 
-fn dinov2_encoder(dinov2: Option<(&Path, &Dinov2Config)>) -> anyhow::Result<FrameEncoder> {
-    let (weights, config) =
-        dinov2.ok_or_else(|| anyhow::anyhow!("a DINOv2 encoder needs its weights file"))?;
-    let (vs, model) = Dinov2::load(weights, config, Device::Cpu)?;
-    Ok(FrameEncoder::Dinov2 { _vs: vs, model })
+/// A frozen copy of the agent's ViT for a flight.
+fn frozen_copy(e: &Checkpoint<Dinov2>) -> anyhow::Result<FrameEncoder> {
+    let mut copy = e.snapshot(Device::Cpu)?;
+    copy.vs.freeze();
+    Ok(FrameEncoder::Dinov2 {
+        _vs: copy.vs,
+        model: copy.model,
+    })
 }
 
 /// How much to fly.

@@ -23,7 +23,8 @@ fn error_of(text: &str) -> String {
 
 /// Every file in `train/configs/` and every run config of a shipped agent
 /// (`models/shipped/**/phase{1,2}_config.toml`), by name: `phase2_*` is a
-/// phase-2 config, everything else in `train/configs/` a phase-1 one.
+/// phase-2 config, `encoder_*` a pretraining one, everything else in
+/// `train/configs/` a phase-1 one.
 fn committed_configs() -> Vec<(std::path::PathBuf, u8)> {
     let root = common::repo_root();
     let mut out = Vec::new();
@@ -35,7 +36,15 @@ fn committed_configs() -> Vec<(std::path::PathBuf, u8)> {
             "{}: train/configs holds configs only",
             p.display()
         );
-        out.push((p, if name.starts_with("phase2") { 2 } else { 1 }));
+        // 0: the encoder's pretraining (encoder_*), 2: phase 2, 1: phase 1
+        let phase = if name.starts_with("phase2") {
+            2
+        } else if name.starts_with("encoder_") {
+            0
+        } else {
+            1
+        };
+        out.push((p, phase));
     }
     fn shipped(dir: &std::path::Path, out: &mut Vec<(std::path::PathBuf, u8)>) {
         for entry in std::fs::read_dir(dir).unwrap() {
@@ -62,7 +71,10 @@ fn every_committed_and_shipped_config_parses_with_its_phases_parser() {
     let mut phase2 = 0;
     for (p, phase) in &configs {
         let name = p.display();
-        if *phase == 1 {
+        if *phase == 0 {
+            visdyn_train::pretrain::PretrainConfig::load(p)
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+        } else if *phase == 1 {
             // phase 1: everything, the sim table by the simulator too
             let cfg = TrainConfig::load(p).unwrap_or_else(|e| panic!("{name}: {e}"));
             check_config(&cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
@@ -308,4 +320,76 @@ fn impossible_values_name_the_key() {
         let e = error_of(&format!("{}\n{table}", base()));
         assert!(e.contains(key), "{key}: {e}");
     }
+}
+
+#[test]
+fn a_frozen_vit_takes_its_architecture_from_its_checkpoint_and_a_grid_mismatch_is_refused() {
+    use visdyn_models::{Checkpoint, Dinov2, Dinov2Config, Policy, PolicyConfig, PolicyVariant};
+    let tmp = tempfile::tempdir().unwrap();
+    let vit = |patch_size| Dinov2Config {
+        hidden_size: 32,
+        num_hidden_layers: 1,
+        num_attention_heads: 2,
+        mlp_ratio: 2,
+        patch_size,
+        pretrained_image_size: 64,
+        image_size: 64,
+        layer_norm_eps: 1e-6,
+        token_pool: 1,
+    };
+    // a pretrained-here ViT (patch 16: a 4 x 4 grid), as `train encoder` writes it
+    let enc = tmp.path().join("encoder");
+    Checkpoint::<Dinov2>::new(&vit(16), tch::Device::Cpu)
+        .unwrap()
+        .save(&enc)
+        .unwrap();
+    let weights = enc.with_extension("safetensors");
+    let with = |extra: &str| {
+        base().replace(
+            "variant = \"full\"",
+            &format!(
+                "variant = \"full\"\ndinov2_weights = {:?}\n{extra}",
+                weights.display()
+            ),
+        )
+    };
+    let cfg = TrainConfig::from_toml(&with(""), "vit.toml").unwrap();
+    assert_eq!(
+        cfg.dinov2_config(),
+        vit(16),
+        "the architecture from the JSON beside"
+    );
+    assert_eq!(cfg.image_grid(), [4, 4]);
+    assert_eq!(cfg.policy_config().image_grid, Some([4, 4]));
+    assert_eq!(cfg.policy_config().image_dim, 32);
+
+    // a [model.dinov2] table that disagrees with the checkpoint
+    let table =
+        "[model.dinov2]\nhidden_size = 32\nnum_hidden_layers = 1\nnum_attention_heads = 2\n\
+                 mlp_ratio = 2\npatch_size = 8\npretrained_image_size = 64\nimage_size = 64\n\
+                 layer_norm_eps = 1e-6\ntoken_pool = 1\n";
+    let text = with("").replace("[eval]", &format!("{table}\n[eval]"));
+    let err = error_of(&text);
+    assert!(
+        err.contains("model.dinov2") && err.contains("4x4") && err.contains("8x8"),
+        "{err}"
+    );
+
+    // init_from a policy trained on another grid: refused before any work, both named
+    let init = tmp.path().join("init");
+    std::fs::create_dir_all(&init).unwrap();
+    let pc = PolicyConfig {
+        image_dim: 32,
+        image_grid: Some([8, 8]),
+        ..PolicyConfig::for_variant(PolicyVariant::Full)
+    };
+    Checkpoint::<Policy>::new(&pc, tch::Device::Cpu)
+        .unwrap()
+        .save(&init.join("policy"))
+        .unwrap();
+    let err = error_of(&with(&format!("init_from = {:?}", init.display())));
+    assert!(
+        err.contains("model.init_from") && err.contains("8x8") && err.contains("4x4"),
+        "{err}"
+    );
 }

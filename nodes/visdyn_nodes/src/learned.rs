@@ -28,7 +28,7 @@ use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
 use tch::{nn, Device, Kind, Tensor};
-use visdyn_models::checkpoint::paths;
+use visdyn_models::checkpoint::{self, paths};
 use visdyn_models::{
     images_from_rgb8, Checkpoint, CommandFrame, Dinov2, Dinov2Config, Dynamics, ObjectTokens,
     PatchEncoder, Policy as PolicyModel, PolicyInput as ModelInput, PolicyVariant,
@@ -79,24 +79,55 @@ fn model_err(e: impl std::fmt::Display) -> LoadError {
 pub enum FrameEncoder {
     /// The trainable patch encoder (trained in phase 1, or phase 2 for B3).
     Patch(Checkpoint<PatchEncoder>),
-    /// Frozen DINOv2.
+    /// A frozen ViT through DINOv2's interface: the encoder pretrained here
+    /// (`train encoder`) or the published DINOv2 weights.
     Dinov2 { _vs: nn::VarStore, model: Dinov2 },
 }
 
 impl FrameEncoder {
-    /// `dir/name.{json,safetensors}`, or DINOv2 from `dinov2_weights`.
+    /// `dir/name.{json,safetensors}`: a `patch_encoder` or a `dinov2` checkpoint
+    /// (the kind its JSON names). `dinov2_weights`: a weights file in any of
+    /// DINOv2's published layouts instead, with the architecture of
+    /// `dir/name.json` when that is a `dinov2` one, ViT-S/14 otherwise.
     pub fn load(dir: &Path, name: &str, dinov2_weights: Option<&Path>) -> Result<Self, LoadError> {
-        match dinov2_weights {
-            Some(w) => {
-                let (vs, model) = Dinov2::load(w, &Dinov2Config::vit_small_14(), Device::Cpu)
-                    .map_err(model_err)?;
-                Ok(Self::Dinov2 { _vs: vs, model })
+        let base = dir.join(name);
+        if let Some(w) = dinov2_weights {
+            let config = match checkpoint::kind_of(&base) {
+                Ok(kind) if kind == "dinov2" => {
+                    checkpoint::read_config::<Dinov2>(&paths(&base).1).map_err(model_err)?
+                }
+                _ => Dinov2Config::vit_small_14(),
+            };
+            let (vs, model) = Dinov2::load(w, &config, Device::Cpu).map_err(model_err)?;
+            return Ok(Self::Dinov2 { _vs: vs, model });
+        }
+        let base = require(dir, name, "the image encoder checkpoint")?;
+        match checkpoint::kind_of(&base).map_err(model_err)?.as_str() {
+            "dinov2" => {
+                let mut c = Checkpoint::<Dinov2>::load(&base, Device::Cpu).map_err(model_err)?;
+                c.vs.freeze();
+                Ok(Self::Dinov2 {
+                    _vs: c.vs,
+                    model: c.model,
+                })
             }
-            None => {
-                let base = require(dir, name, "the patch encoder checkpoint")?;
-                Ok(Self::Patch(
-                    Checkpoint::<PatchEncoder>::load(&base, Device::Cpu).map_err(model_err)?,
-                ))
+            _ => Ok(Self::Patch(
+                Checkpoint::<PatchEncoder>::load(&base, Device::Cpu).map_err(model_err)?,
+            )),
+        }
+    }
+
+    /// The patch-token grid (rows, columns) it makes of a frame.
+    pub fn grid(&self) -> [i64; 2] {
+        match self {
+            Self::Patch(e) => {
+                let c = e.model.config();
+                [c.image_height / c.patch_size, c.image_width / c.patch_size]
+            }
+            Self::Dinov2 { model, .. } => {
+                let c = model.config();
+                let g = c.grid() / c.token_pool;
+                [g, g]
             }
         }
     }
@@ -135,6 +166,18 @@ impl FrameEncoder {
             Self::Dinov2 { model, .. } => model.patch_tokens(&x).map_err(|e| e.to_string()),
         })
     }
+}
+
+/// "the encoder makes 4x4 patch tokens (16 x 96); the policy was trained on 8x8 (64 x 96)".
+fn grid_mismatch(who: &str, e: &FrameEncoder, trained: Option<[i64; 2]>, dim: i64) -> String {
+    let [r, c] = e.grid();
+    let [tr, tc] = trained.unwrap_or_default();
+    format!(
+        "the encoder makes {r}x{c} patch tokens ({} x {}); the {who} was trained on {tr}x{tc} ({} x {dim})",
+        r * c,
+        e.dim(),
+        tr * tc
+    )
 }
 
 /// Where the policy's object tokens come from.
@@ -263,6 +306,9 @@ impl LearnedPolicy {
                     e.dim(),
                     cfg.image_dim
                 ))
+            }
+            (Some(e), true) if cfg.image_grid.is_some_and(|g| g != e.grid()) => {
+                return Err(grid_mismatch("policy", e, cfg.image_grid, cfg.image_dim))
             }
             (None, true) => {
                 return Err(format!(
@@ -547,6 +593,15 @@ impl LearnedDynamics {
     /// The module from models in memory (the trainer's flights on the module it
     /// trains); the error says why the parts do not fit together.
     pub fn new(dynamics: Checkpoint<Dynamics>, encoder: FrameEncoder) -> Result<Self, String> {
+        let c = dynamics.model.config();
+        if c.image_grid.is_some_and(|g| g != encoder.grid()) {
+            return Err(grid_mismatch(
+                "dynamics module",
+                &encoder,
+                c.image_grid,
+                c.image_dim,
+            ));
+        }
         if encoder.dim() != dynamics.model.config().image_dim {
             return Err(format!(
                 "the dynamics encoder makes {}-wide tokens, the module takes image_dim {}",

@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 
 use tch::Device;
 use visdyn_models::{
-    Checkpoint, CommandFrame, Dynamics, DynamicsConfig, PatchEncoder, PatchEncoderConfig, Policy,
-    PolicyConfig, PolicyVariant,
+    Checkpoint, CommandFrame, Dinov2, Dinov2Config, Dynamics, DynamicsConfig, PatchEncoder,
+    PatchEncoderConfig, Policy, PolicyConfig, PolicyVariant,
 };
 use visdyn_msgs::{
     builtin_interfaces::Time, geometry_msgs, msg, sensor_msgs, std_msgs, RosMessage,
@@ -326,6 +326,87 @@ fn a_missing_or_mismatched_file_names_itself() {
         .err()
         .unwrap();
     assert!(err.to_string().contains("policy.safetensors"), "{err}");
+}
+
+/// A small ViT in DINOv2's architecture at 64 px: patch 8 (an 8 x 8 grid), or 16 (4 x 4).
+fn vit(patch_size: i64) -> Dinov2Config {
+    Dinov2Config {
+        hidden_size: 32,
+        num_hidden_layers: 1,
+        num_attention_heads: 2,
+        mlp_ratio: 2,
+        patch_size,
+        pretrained_image_size: 64,
+        image_size: 64,
+        layer_norm_eps: 1e-6,
+        token_pool: 1,
+    }
+}
+
+#[test]
+fn an_agent_on_a_frozen_vit_loads_from_its_folder_and_a_patch_grid_mismatch_is_refused() {
+    tch::manual_seed(3);
+    let dir = folder("vit");
+    let pc = PolicyConfig {
+        image_dim: 32,
+        image_grid: Some([8, 8]),
+        ..PolicyConfig::for_variant(PolicyVariant::Full)
+    };
+    Checkpoint::<Policy>::new(&pc, Device::Cpu)
+        .unwrap()
+        .save(&dir.join("policy"))
+        .unwrap();
+    // the encoder.json of a dinov2 checkpoint: the folder flies on its own
+    Checkpoint::<Dinov2>::new(&vit(8), Device::Cpu)
+        .unwrap()
+        .save(&dir.join("encoder"))
+        .unwrap();
+    let mut p = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0).unwrap();
+    let (rows, mask) = (vec![0.0f32; 36], vec![0.0f32, 0.0, 0.0, 1.0]);
+    let img = vec![128u8; 64 * 64 * 3];
+    let a = p
+        .act_frame(&Frame {
+            image: &img,
+            height: 64,
+            width: 64,
+            privileged: Some((&rows, &mask)),
+            predicted: None,
+            prev_action: [0.0; 3],
+        })
+        .unwrap();
+    assert!(a.iter().all(|v| v.is_finite() && v.abs() <= 3.0), "{a:?}");
+
+    // the same width on another grid (patch 16: 4 x 4 tokens): refused, both shapes named
+    Checkpoint::<Dinov2>::new(&vit(16), Device::Cpu)
+        .unwrap()
+        .save(&dir.join("encoder"))
+        .unwrap();
+    let err = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("4x4") && err.contains("8x8"), "{err}");
+    // and for the dynamics module
+    let dc = DynamicsConfig {
+        image_dim: 32,
+        image_grid: Some([8, 8]),
+        ..DynamicsConfig::default()
+    };
+    Checkpoint::<Dynamics>::new(&dc, Device::Cpu)
+        .unwrap()
+        .save(&dir.join("dynamics"))
+        .unwrap();
+    Checkpoint::<Dinov2>::new(&vit(16), Device::Cpu)
+        .unwrap()
+        .save(&dir.join("dynamics_encoder"))
+        .unwrap();
+    let err = LearnedDynamics::load(&dir, None).err().unwrap().to_string();
+    assert!(err.contains("4x4") && err.contains("8x8"), "{err}");
+    Checkpoint::<Dinov2>::new(&vit(8), Device::Cpu)
+        .unwrap()
+        .save(&dir.join("dynamics_encoder"))
+        .unwrap();
+    assert!(LearnedDynamics::load(&dir, None).is_ok());
 }
 
 #[test]
