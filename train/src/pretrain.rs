@@ -128,6 +128,12 @@ pub struct DinoConfig {
     pub mask_prob: f64,
     pub mask_ratio: [f64; 2],
     pub freeze_last_layer_steps: u64,
+    /// The student's global crops get a photometric jitter of their own: the
+    /// teacher's patch targets (iBOT) then come from the same crop under
+    /// another colouring, so the patch tokens learn to ignore it. Off: the
+    /// student and the teacher see the same pixels (iBOT as published).
+    #[serde(default)]
+    pub rejitter_student: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -731,12 +737,15 @@ pub fn train(cfg: &PretrainConfig, opts: &PretrainOptions) -> anyhow::Result<Pre
         let (lr, wd, momentum, tt) = schedules(cfg, step);
         let idx = perm.narrow(0, ((step % steps_per_epoch) as i64) * b, b);
         let x = data.images_at(&idx);
-        let aug = |t: Tensor| imagenet_normalize(&color_jitter(&t, &cfg.augment));
-        let globals: Vec<Tensor> = (0..2)
-            .map(|_| aug(random_resized_crop(&x, g, d.global_scale)))
+        let aug = |t: &Tensor| imagenet_normalize(&color_jitter(t, &cfg.augment));
+        let crops: Vec<Tensor> = (0..2)
+            .map(|_| random_resized_crop(&x, g, d.global_scale))
             .collect();
+        let globals: Vec<Tensor> = crops.iter().map(aug).collect();
+        let student_globals: Option<Vec<Tensor>> =
+            d.rejitter_student.then(|| crops.iter().map(aug).collect());
         let locals: Vec<Tensor> = (0..d.local_crops)
-            .map(|_| aug(random_resized_crop(&x, d.local_size, d.local_scale)))
+            .map(|_| aug(&random_resized_crop(&x, d.local_size, d.local_scale)))
             .collect();
         let gcat = Tensor::cat(&globals, 0);
         let use_ibot = d.ibot_weight > 0.0;
@@ -750,7 +759,9 @@ pub fn train(cfg: &PretrainConfig, opts: &PretrainOptions) -> anyhow::Result<Pre
             .map(|tp| ((tp - &center2) / tt).softmax(-1, Kind::Float));
 
         // student
-        let (s_cls, s_patch, _) = student.forward(&gcat, mask.as_ref(), use_ibot);
+        let s_gcat = student_globals.map(|v| Tensor::cat(&v, 0));
+        let (s_cls, s_patch, _) =
+            student.forward(s_gcat.as_ref().unwrap_or(&gcat), mask.as_ref(), use_ibot);
         let mut s_views: Vec<Tensor> = s_cls.chunk(2, 0);
         if d.local_crops > 0 {
             let lcat = Tensor::cat(&locals, 0);

@@ -13,7 +13,8 @@
 //!   filled (nMSE: mean over axes of MSE / the test frames' variance).
 //!
 //! The ridge strength of each target is chosen on the training frames alone
-//! (the last fifth of their flights held out, a grid of 9 strengths), then the
+//! (the last fifth of their flights held out, a grid of 11 strengths from
+//! 1e-4 to 1e4 per feature), then the
 //! probe is refit on all training frames; test frames are never used for a
 //! choice. Labels come from the recorded truth (phase 1's privileged rows):
 //! they score the encoder, never feed it.
@@ -286,7 +287,7 @@ fn ridge_solutions(x: &Tensor, y: &Tensor, lambdas: &[f64]) -> (Vec<Tensor>, Ten
     (ws, b.to_kind(Kind::Float))
 }
 
-const LAMBDAS: [f64; 9] = [1e-4, 1e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 10.0, 100.0];
+const LAMBDAS: [f64; 11] = [1e-4, 1e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 10.0, 100.0, 1e3, 1e4];
 
 impl Features {
     fn new(data: &ProbeData, enc: &ProbeEncoder) -> anyhow::Result<Self> {
