@@ -1,6 +1,8 @@
 """Learning curves of a training run: ``python train/plot_curves.py runs/NAME``
 writes ``runs/NAME/curves.png`` from metrics.csv and eval.csv (``train plot``
-runs this)."""
+runs this); for an encoder run (``train encoder``: a metrics.csv with
+``dino_loss``), the losses, the teacher's entropy and feature spread, the
+schedules and the gate probe of probe.csv."""
 
 from __future__ import annotations
 
@@ -30,6 +32,37 @@ def read(path: Path) -> dict[str, list[float]]:
     return cols
 
 
+def encoder_curves(run: Path, m: dict[str, list[float]], out: Path) -> None:
+    """The curves of a self-supervised encoder run (train/src/pretrain.rs)."""
+    step = m["step"]
+    kl = [d - h for d, h in zip(m["dino_loss"], m["teacher_entropy"], strict=True)]
+    p = read(run / "probe.csv")
+    fig, ax = plt.subplots(2, 3, figsize=(13, 7))
+    ax[0, 0].plot(step, m["loss"], lw=0.6, label="total")
+    ax[0, 0].plot(step, m["dino_loss"], lw=0.6, label="DINO (CLS)")
+    ax[0, 0].plot(step, m["ibot_loss"], lw=0.6, label="iBOT (masked patches)")
+    ax[0, 0].set_title("losses (cross-entropy)", fontsize=10)
+    ax[0, 0].legend(fontsize=7)
+    ax[0, 1].plot(step, kl, lw=0.6)
+    ax[0, 1].set_title("DINO loss - teacher entropy (the distillation KL)", fontsize=10)
+    ax[0, 2].plot(step, m["teacher_entropy"], lw=0.6)
+    ax[0, 2].set_title("teacher entropy (nats; collapse: 0 or ln out_dim)", fontsize=10)
+    ax[1, 0].plot(step, m["feature_std"], lw=0.6)
+    ax[1, 0].set_title("spread of the L2-normed teacher CLS features", fontsize=10)
+    ax[1, 1].plot(step, m["lr"], lw=0.8, label="learning rate")
+    ax[1, 1].set_title("learning rate", fontsize=10)
+    if p:
+        ax[1, 2].plot(p["step"], p["gate_bearing_err_deg"], "o-", ms=3)
+    ax[1, 2].set_title("gate probe (nominal test frames): bearing error, deg", fontsize=10)
+    for a in ax.flat:
+        a.set_xlabel("steps")
+        a.grid(alpha=0.3)
+    fig.suptitle(f"{run.name}")
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    print(f"wrote {out}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run", type=Path)
@@ -40,6 +73,9 @@ def main() -> int:
     if not m:
         print(f"{args.run}/metrics.csv: no rows", file=sys.stderr)
         return 1
+    if "dino_loss" in m:
+        encoder_curves(args.run, m, args.out or args.run / "curves.png")
+        return 0
     step = m["global_step"]
     nan = [float("nan")] * len(step)
     fig, ax = plt.subplots(2, 3, figsize=(13, 7))

@@ -64,9 +64,15 @@ pub enum LoadedEncoder {
 }
 
 impl LoadedEncoder {
-    /// `path` is a checkpoint's base name (`dir/encoder` for `encoder.{json,safetensors}`);
-    /// `random`: the same architecture, initialised from `seed`, weights not read.
+    /// `path` is a checkpoint's base name (`dir/encoder` for `encoder.{json,safetensors}`)
+    /// or an encoder run's folder (its latest checkpoint's teacher); `random`:
+    /// the same architecture, initialised from `seed`, weights not read.
     pub fn load(path: &Path, random: bool, seed: i64) -> anyhow::Result<Self> {
+        if path.join("checkpoints").join("latest").exists() {
+            // an encoder run (finished or not): its latest teacher
+            anyhow::ensure!(!random, "random: takes a checkpoint, not a run folder");
+            return Ok(Self::Vit(crate::pretrain::latest_teacher(path)?));
+        }
         let kind = checkpoint::kind_of(path)?;
         let (_, json) = checkpoint::paths(path);
         Ok(match kind.as_str() {

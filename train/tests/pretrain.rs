@@ -70,7 +70,7 @@ fn train_bin() -> Command {
 
 fn run(cfg_path: &Path, runs: &Path, name: &str) -> Command {
     let mut c = train_bin();
-    c.args(["encoder", "--config"])
+    c.args(["encoder", "--no-plot", "--config"])
         .arg(cfg_path)
         .arg("--runs-dir")
         .arg(runs)
@@ -208,7 +208,7 @@ fn tiny_pretraining_learns_keeps_an_ema_teacher_and_resumes_bit_exact() {
     };
     assert!(killed_at < steps, "the run finished before the kill");
     let st = train_bin()
-        .args(["encoder", "--resume"])
+        .args(["encoder", "--no-plot", "--resume"])
         .arg(&broken)
         .output()
         .unwrap();

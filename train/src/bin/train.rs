@@ -157,6 +157,9 @@ enum Cmd {
         steps: Option<u64>,
         #[arg(long, default_value = "runs")]
         runs_dir: PathBuf,
+        /// Skip the curves PNG at the end.
+        #[arg(long)]
+        no_plot: bool,
     },
     /// Linear probes of image encoders on a probes' frame dataset
     /// (train/src/probe.rs): gate bearing and distance, projectile presence and
@@ -165,8 +168,9 @@ enum Cmd {
         /// The probes' dataset (python -m visdyn_bridge.frames --probe).
         #[arg(long)]
         frames: PathBuf,
-        /// NAME=CHECKPOINT (a checkpoint base path, e.g. models/shipped/vision/encoder),
-        /// or NAME=random:CHECKPOINT for a random initialisation of its architecture.
+        /// NAME=CHECKPOINT (a checkpoint base path, e.g. models/shipped/vision/encoder, or
+        /// an encoder run folder: its latest teacher), or NAME=random:CHECKPOINT for a
+        /// random initialisation of its architecture.
         #[arg(long = "encoder", required = true)]
         encoders: Vec<String>,
         /// Seed of the random initialisations.
@@ -314,6 +318,7 @@ fn run_encoder(
     resume: Option<PathBuf>,
     steps: Option<u64>,
     runs_dir: PathBuf,
+    no_plot: bool,
 ) -> anyhow::Result<()> {
     use visdyn_train::pretrain::{self, PretrainConfig, PretrainOptions};
     let (mut cfg, run_dir) = match (&resume, &config) {
@@ -343,6 +348,11 @@ fn run_encoder(
     };
     eprintln!("run folder: {}", run_dir.display());
     let r = pretrain::train(&cfg, &opts)?;
+    if !no_plot && r.encoder.is_some() {
+        if let Err(e) = plot(&run_dir) {
+            eprintln!("curves not drawn: {e:#}");
+        }
+    }
     println!(
         "{}",
         serde_json::json!({
@@ -473,7 +483,8 @@ fn main() -> anyhow::Result<()> {
             resume,
             steps,
             runs_dir,
-        } => run_encoder(config, name, resume, steps, runs_dir),
+            no_plot,
+        } => run_encoder(config, name, resume, steps, runs_dir, no_plot),
         Cmd::Probe {
             frames,
             encoders,
