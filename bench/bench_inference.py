@@ -5,6 +5,9 @@ Batch 1, CPU, 2 threads on both sides. Measures
 * one control step of the default stack: patch encoder on the new 64x64 frame,
   dynamics module over the last N = 4 frames' tokens and actions, policy (``full``) on
   the current image tokens + the predicted tokens + the previous action;
+* the same step on the frozen ViT pretrained here (``vit_*``: models/shipped/encoder's
+  architecture, 96 wide, 4 layers, patch 8 at 64 px, random weights; the module and
+  the policy take 96-wide tokens);
 * DINOv2 ViT-S/14 at 224 px (random weights of the real architecture, HF layout).
 
 Both sides load the same checkpoints (written here by models/parity/gen_parity.py's
@@ -72,6 +75,15 @@ def write_models(d: Path, with_dinov2: bool):
         m = ref.build(kind, config)
         ref.save_checkpoint(d, name, kind, config, m)
         models[name] = m
+    vit = ref.vit_dino_config()
+    for name, kind, config in (
+        ("vit_encoder", "dinov2", vit),
+        ("vit_dynamics", "dynamics", ref.dynamics_config(image_dim=vit["hidden_size"])),
+        ("vit_policy_full", "policy", ref.policy_config(image_dim=vit["hidden_size"])),
+    ):
+        m = ref.hf_dinov2(config) if kind == "dinov2" else ref.build(kind, config)
+        ref.save_checkpoint(d, name, kind, config, m)
+        models[name] = (config, m) if kind == "dinov2" else m
     if with_dinov2:
         torch.manual_seed(1)
         c = ref.dinov2_config()
@@ -86,6 +98,7 @@ def write_models(d: Path, with_dinov2: bool):
         "history": torch.randn(1, n - 1, 64, 64, generator=g),
         "actions": torch.randn(1, n, 3, generator=g),
         "image224": torch.rand(1, 3, 224, 224, generator=g),
+        "vit_history": torch.randn(1, n - 1, 64, vit["hidden_size"], generator=g),
     }
     save_file(inputs, str(d / "inputs.safetensors"))
     return models, inputs
@@ -102,10 +115,26 @@ def pytorch_side(models, inputs, iters: int, dinov2_iters: int, warmup: int):
         pred, _, mask = dyn(torch.cat([history, current], 1), actions)
         return pol(prev_action, current, pred, mask), pred
 
+    (vc, venc), vdyn, vpol = (
+        models["vit_encoder"],
+        models["vit_dynamics"],
+        models["vit_policy_full"],
+    )
+    vhist = inputs["vit_history"]
+
+    def vit_step():
+        prev_action = actions[:, -1]
+        current = ref.dinov2_patch_tokens(vc, venc, image)[:, None]
+        pred, _, mask = vdyn(torch.cat([vhist, current], 1), actions)
+        return vpol(prev_action, current, pred, mask), pred
+
     with torch.no_grad():
         res = {"default_step_ms": time_ms(step, warmup, iters)}
+        res["vit_step_ms"] = time_ms(vit_step, warmup, iters)
         (mean, _, value), pred = step()
         outs = {"mean": mean, "value": value, "predicted_tokens": pred}
+        (vmean, _, vvalue), vpred = vit_step()
+        outs.update({"vit_mean": vmean, "vit_value": vvalue, "vit_predicted_tokens": vpred})
         if dinov2_iters:
             c, m = models["dinov2"]
             img = inputs["image224"]
@@ -201,6 +230,19 @@ def main(argv=None) -> int:
         "pytorch_default_p99_ms": round(p_def["p99_ms"], 4),
         "default_unchecked_p50_ms": round(r_unc["p50_ms"], 4),
     }
+    r_vit, p_vit = summary(rs["vit_step_ms"]), summary(ps["vit_step_ms"])
+    v_ratios = [
+        percentile(a, 0.5) / percentile(b, 0.5)
+        for a, b in zip(rs["vit_step_ms"], ps["vit_step_ms"], strict=True)
+    ]
+    result.update(
+        {
+            "vit_p50_ms": round(r_vit["p50_ms"], 4),
+            "vit_p99_ms": round(r_vit["p99_ms"], 4),
+            "pytorch_vit_p50_ms": round(p_vit["p50_ms"], 4),
+            "vit_ratio_vs_pytorch": round(statistics.median(v_ratios), 4),
+        }
+    )
     if args.dinov2_iters:
         r_dino, p_dino = summary(rs["dinov2_224_ms"]), summary(ps["dinov2_224_ms"])
         d_ratios = [
@@ -235,6 +277,7 @@ def main(argv=None) -> int:
                 "dynamics": ref.dynamics_config(),
                 "policy": ref.policy_config(),
                 "dinov2": ref.dinov2_config(),
+                "vit": ref.vit_dino_config(),
             },
             "wall_s": round(time.time() - t_start, 1),
         }
@@ -248,6 +291,12 @@ def main(argv=None) -> int:
         f"  p99 {result['pytorch_default_p99_ms']:.3f} ms\n"
         f"  ratio rust/pytorch {result['ratio_vs_pytorch']:.3f}"
         f" (control period {result['control_period_ms']} ms)"
+    )
+    print(
+        f"the same step on the pretrained ViT (96 x 4, patch 8):\n"
+        f"  rust    p50 {result['vit_p50_ms']:.3f} ms  p99 {result['vit_p99_ms']:.3f} ms\n"
+        f"  pytorch p50 {result['pytorch_vit_p50_ms']:.3f} ms\n"
+        f"  ratio rust/pytorch {result['vit_ratio_vs_pytorch']:.3f}"
     )
     if args.dinov2_iters:
         print(

@@ -124,6 +124,21 @@ def dinov2_config(**kw) -> dict:
     return c
 
 
+def vit_dino_config(**kw) -> dict:
+    """The ViT pretrained here (train/configs/encoder_dino.toml, models/shipped/encoder):
+    DINOv2's architecture at 64 px, patch 8 (an 8 x 8 grid)."""
+    c = dinov2_config(
+        hidden_size=96,
+        num_hidden_layers=4,
+        num_attention_heads=3,
+        patch_size=8,
+        pretrained_image_size=64,
+        image_size=64,
+    )
+    c.update(kw)
+    return c
+
+
 # -- building blocks (models/src/layers.rs) ----------------------------------------------
 class Mlp(nn.Module):
     def __init__(self, dim: int, hidden: int, out: int | None = None):

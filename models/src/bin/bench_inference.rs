@@ -1,7 +1,8 @@
 //! The Rust side of `bench/bench_inference.py` (run that, not this): times, at batch 1
 //! on the CPU, one control step of the default stack (patch encoder on the new frame,
 //! dynamics module over the last N frames' tokens and actions, policy on the current
-//! tokens + predicted tokens + previous action) and DINOv2 ViT-S/14 at 224 px, on
+//! tokens + predicted tokens + previous action), the same step on the pretrained ViT
+//! (`vit_*`), and DINOv2 ViT-S/14 at 224 px, on
 //! checkpoints and inputs the Python side wrote. Prints one JSON line of per-iteration
 //! times (ms) and writes the outputs for a parity check.
 
@@ -39,8 +40,14 @@ struct Args {
     outputs: Option<PathBuf>,
 }
 
+/// The stack's image encoder: the patch encoder (the default) or the frozen ViT.
+enum Encoder {
+    Patch(PatchEncoder),
+    Vit(Dinov2),
+}
+
 struct Stack {
-    encoder: PatchEncoder,
+    encoder: Encoder,
     dynamics: Dynamics,
     policy: Policy,
 }
@@ -62,10 +69,10 @@ impl Stack {
         checked: bool,
     ) -> Result<StepOut> {
         let prev_action = actions.select(1, actions.size()[1] - 1);
-        let tokens = if checked {
-            self.encoder.forward(image)?
-        } else {
-            self.encoder.forward_unchecked(image)
+        let tokens = match (&self.encoder, checked) {
+            (Encoder::Patch(e), true) => e.forward(image)?,
+            (Encoder::Patch(e), false) => e.forward_unchecked(image),
+            (Encoder::Vit(e), _) => e.patch_tokens(image)?,
         }; // (1, tokens, dim)
         let current = tokens.unsqueeze(1); // (1, 1, tokens, dim)
         let all = Tensor::cat(&[history, &current], 1); // (1, N, tokens, dim)
@@ -115,7 +122,9 @@ fn main() -> Result<()> {
     let dev = Device::Cpu;
     let d = &args.dir;
     let stack = Stack {
-        encoder: Checkpoint::<PatchEncoder>::load(&d.join("patch_encoder"), dev)?.model,
+        encoder: Encoder::Patch(
+            Checkpoint::<PatchEncoder>::load(&d.join("patch_encoder"), dev)?.model,
+        ),
         dynamics: Checkpoint::<Dynamics>::load(&d.join("dynamics"), dev)?.model,
         policy: Checkpoint::<Policy>::load(&d.join("policy_full"), dev)?.model,
     };
@@ -153,6 +162,22 @@ fn main() -> Result<()> {
     outs.push(("mean".to_string(), step.mean));
     outs.push(("value".to_string(), step.value));
     outs.push(("predicted_tokens".to_string(), step.predicted));
+
+    // the same step on the pretrained ViT (checked inputs, as a node runs it)
+    let vit = Stack {
+        encoder: Encoder::Vit(Checkpoint::<Dinov2>::load(&d.join("vit_encoder"), dev)?.model),
+        dynamics: Checkpoint::<Dynamics>::load(&d.join("vit_dynamics"), dev)?.model,
+        policy: Checkpoint::<Policy>::load(&d.join("vit_policy_full"), dev)?.model,
+    };
+    let vit_history = get("vit_history")?;
+    let samples = time_ms(args.warmup, args.iters, || {
+        vit.step(image, vit_history, actions, true).map(|_| ())
+    })?;
+    results.push(("vit_step_ms", samples));
+    let step = vit.step(image, vit_history, actions, true)?;
+    outs.push(("vit_mean".to_string(), step.mean));
+    outs.push(("vit_value".to_string(), step.value));
+    outs.push(("vit_predicted_tokens".to_string(), step.predicted));
 
     if args.dinov2_iters > 0 {
         let (_vs, dino) = Dinov2::load(
