@@ -53,6 +53,7 @@ fn committed_configs() -> Vec<(std::path::PathBuf, u8)> {
                 _ if p.is_dir() => shipped(&p, out),
                 "phase1_config.toml" => out.push((p, 1)),
                 "phase2_config.toml" => out.push((p, 2)),
+                "pretrain_config.toml" => out.push((p, 0)),
                 _ => {}
             }
         }
