@@ -780,9 +780,8 @@ pub fn train(cfg: &PretrainConfig, opts: &PretrainOptions) -> anyhow::Result<Pre
                 if v == iq {
                     continue;
                 }
-                dino = dino
-                    + (-(q * lp).sum_dim_intlist([-1i64].as_slice(), false, Kind::Float))
-                        .mean(Kind::Float);
+                dino += (-(q * lp).sum_dim_intlist([-1i64].as_slice(), false, Kind::Float))
+                    .mean(Kind::Float);
                 pairs += 1.0;
             }
         }
@@ -851,7 +850,7 @@ pub fn train(cfg: &PretrainConfig, opts: &PretrainOptions) -> anyhow::Result<Pre
         last_loss = loss_v;
         window_imgs += b;
         bar.set_position(step);
-        if step % cfg.run.log_every == 0 || step == total {
+        if step.is_multiple_of(cfg.run.log_every) || step == total {
             let ips = window_imgs as f64 / window_t.elapsed().as_secs_f64().max(1e-9);
             window_t = Instant::now();
             window_imgs = 0;
@@ -880,7 +879,7 @@ pub fn train(cfg: &PretrainConfig, opts: &PretrainOptions) -> anyhow::Result<Pre
             ])?;
         }
         if let Some(pd) = &probe_data {
-            if step % cfg.run.probe_every == 0 || step == total {
+            if step.is_multiple_of(cfg.run.probe_every) || step == total {
                 let r = tch::no_grad(|| {
                     pd.gate_probe(&crate::probe::ProbeEncoder::vit(&teacher.backbone.model))
                 })?;
@@ -900,7 +899,7 @@ pub fn train(cfg: &PretrainConfig, opts: &PretrainOptions) -> anyhow::Result<Pre
             }
         }
         let stop_now = opts.stop.load(AtomicOrdering::SeqCst);
-        if step % cfg.run.checkpoint_every == 0 || step == total || stop_now {
+        if step.is_multiple_of(cfg.run.checkpoint_every) || step == total || stop_now {
             let mut csv_bytes = BTreeMap::new();
             csv_bytes.insert(METRICS.to_string(), metrics.flush()?);
             csv_bytes.insert(PROBE.to_string(), probe_csv.flush()?);
