@@ -320,8 +320,8 @@ fn frozen_dinov2_tokens_are_stored_and_the_run_trains() {
     // a tiny random DINOv2 (2 layers, 32 wide) written as safetensors
     let (dcfg, weights) = common::tiny_dinov2(tmp.path());
     let mut cfg = smoke(2);
-    cfg.model.dinov2_weights = Some(weights);
-    cfg.model.dinov2 = Some(dcfg);
+    cfg.model.dinov2_weights = Some(weights.clone());
+    cfg.model.dinov2 = Some(dcfg.clone());
     let opts = RunOptions {
         run_dir: tmp.path().join("dino"),
         resume: false,
@@ -339,8 +339,22 @@ fn frozen_dinov2_tokens_are_stored_and_the_run_trains() {
     assert_eq!(s.iterations, 2);
     let ck = latest_checkpoint(&opts.run_dir).unwrap().unwrap();
     assert!(ck.join("policy.safetensors").exists());
-    // frozen: no encoder checkpoint (the weights file is the encoder)
-    assert!(!ck.join("encoder.safetensors").exists());
+    // frozen, and saved with the agent (a dinov2 checkpoint: the folder flies on
+    // its own), its weights the file's
+    let saved = visdyn_models::Checkpoint::<visdyn_models::Dinov2>::load(
+        &ck.join("encoder"),
+        tch::Device::Cpu,
+    )
+    .unwrap();
+    assert_eq!(saved.model.config(), &dcfg);
+    let file = common::read_tensors(&weights);
+    let ours: std::collections::HashMap<String, tch::Tensor> =
+        saved.vs.variables().into_iter().collect();
+    assert_eq!(
+        common::max_abs_diff(&ours, &file),
+        0.0,
+        "the frozen weights moved"
+    );
     let policy: visdyn_models::PolicyConfig = serde_json::from_value(
         serde_json::from_str::<serde_json::Value>(
             &std::fs::read_to_string(ck.join("policy.json")).unwrap(),
@@ -350,6 +364,7 @@ fn frozen_dinov2_tokens_are_stored_and_the_run_trains() {
     )
     .unwrap();
     assert_eq!(policy.image_dim, 32);
+    assert_eq!(policy.image_grid, Some([4, 4]));
 }
 
 #[test]
