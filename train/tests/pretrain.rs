@@ -7,10 +7,9 @@ mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use visdyn_train::pretrain::{schedules, PretrainConfig};
-use visdyn_train::run::latest_checkpoint;
 
 /// Records a small frame dataset once per test process (2 flights, every 4th frame).
 fn frames(dir: &Path) -> PathBuf {
@@ -183,29 +182,7 @@ fn tiny_pretraining_learns_keeps_an_ema_teacher_and_resumes_bit_exact() {
         .spawn()
         .unwrap();
     let broken = runs.join("broken");
-    let started = Instant::now();
-    let killed_at = loop {
-        if let Ok(Some(ck)) = latest_checkpoint(&broken) {
-            let it: u64 = ck
-                .file_name()
-                .unwrap()
-                .to_string_lossy()
-                .trim_start_matches("iter-")
-                .parse()
-                .unwrap();
-            if it >= 5 {
-                child.kill().unwrap(); // SIGKILL
-                child.wait().unwrap();
-                break it;
-            }
-        }
-        if started.elapsed() > Duration::from_secs(120) {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("no checkpoint within 120 s");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    };
+    let killed_at = common::kill_after_checkpoint(&mut child, &broken, 5, Duration::from_secs(120));
     assert!(killed_at < steps, "the run finished before the kill");
     let st = train_bin()
         .args(["encoder", "--no-plot", "--resume"])

@@ -65,24 +65,7 @@ fn resume_after_kill_9_is_bit_exact() {
         .spawn()
         .unwrap();
     let broken = runs.join("broken");
-    let t0 = Instant::now();
-    let killed_at = loop {
-        if let Ok(Some(ck)) = latest_checkpoint(&broken) {
-            let name = ck.file_name().unwrap().to_string_lossy().to_string();
-            let it: u64 = name.trim_start_matches("iter-").parse().unwrap();
-            if it >= 2 {
-                child.kill().unwrap(); // SIGKILL
-                child.wait().unwrap();
-                break it;
-            }
-        }
-        if t0.elapsed() > Duration::from_secs(60) {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("no checkpoint within 60 s");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    };
+    let killed_at = common::kill_after_checkpoint(&mut child, &broken, 2, Duration::from_secs(60));
     let after_kill = latest_checkpoint(&broken).unwrap().unwrap();
     if killed_at < 4 {
         assert!(broken.join("imitation_data.bin").exists());

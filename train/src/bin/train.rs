@@ -261,6 +261,64 @@ fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
     Ok(stop)
 }
 
+/// A run's TOML config as `train phase2` and `train encoder` resolve it.
+trait RunConfigFile: Sized {
+    fn load_file(path: &std::path::Path) -> anyhow::Result<Self>;
+    fn run_name(&self) -> String;
+    fn toml_text(&self) -> String;
+}
+
+impl RunConfigFile for Phase2Config {
+    fn load_file(path: &std::path::Path) -> anyhow::Result<Self> {
+        Self::load(path)
+    }
+    fn run_name(&self) -> String {
+        self.run.name.clone()
+    }
+    fn toml_text(&self) -> String {
+        self.to_toml()
+    }
+}
+
+impl RunConfigFile for visdyn_train::pretrain::PretrainConfig {
+    fn load_file(path: &std::path::Path) -> anyhow::Result<Self> {
+        Self::load(path)
+    }
+    fn run_name(&self) -> String {
+        self.run.name.clone()
+    }
+    fn toml_text(&self) -> String {
+        self.to_toml()
+    }
+}
+
+/// The config and run folder: a resumed run's own `config.toml`, or
+/// `--config` with the folder `runs_dir/NAME` (`--name`, else the config's run
+/// name). `edit` applies the command's overrides and says whether it changed
+/// anything; a resumed run's `config.toml` is then rewritten.
+fn resolve_run<C: RunConfigFile>(
+    what: &str,
+    config: Option<PathBuf>,
+    name: Option<String>,
+    resume: Option<&std::path::Path>,
+    runs_dir: PathBuf,
+    edit: impl FnOnce(&mut C) -> anyhow::Result<bool>,
+) -> anyhow::Result<(C, PathBuf)> {
+    let (mut cfg, run_dir) = match (resume, &config) {
+        (Some(dir), _) => (C::load_file(&dir.join("config.toml"))?, dir.to_path_buf()),
+        (None, Some(path)) => {
+            let cfg = C::load_file(path)?;
+            let name = name.unwrap_or_else(|| cfg.run_name());
+            (cfg, runs_dir.join(name))
+        }
+        (None, None) => anyhow::bail!("{what}: give --config FILE or --resume runs/NAME"),
+    };
+    if edit(&mut cfg)? && resume.is_some() {
+        visdyn_train::run::write_atomic(&run_dir.join("config.toml"), cfg.toml_text().as_bytes())?;
+    }
+    Ok((cfg, run_dir))
+}
+
 fn run_phase2(
     config: Option<PathBuf>,
     name: Option<String>,
@@ -269,24 +327,19 @@ fn run_phase2(
     runs_dir: PathBuf,
     log_every: u64,
 ) -> anyhow::Result<()> {
-    let (mut cfg, run_dir) = match (&resume, &config) {
-        (Some(dir), _) => (Phase2Config::load(&dir.join("config.toml"))?, dir.clone()),
-        (None, Some(path)) => {
-            let cfg = Phase2Config::load(path)?;
-            let name = name.unwrap_or_else(|| cfg.run.name.clone());
-            (cfg, runs_dir.join(name))
-        }
-        (None, None) => anyhow::bail!("phase2: give --config FILE or --resume runs/NAME"),
-    };
-    if let Some(r) = rounds {
-        cfg.run.rounds = r;
-        if resume.is_some() {
-            visdyn_train::run::write_atomic(
-                &run_dir.join("config.toml"),
-                cfg.to_toml().as_bytes(),
-            )?;
-        }
-    }
+    let (cfg, run_dir) = resolve_run(
+        "phase2",
+        config,
+        name,
+        resume.as_deref(),
+        runs_dir,
+        |c: &mut Phase2Config| {
+            if let Some(r) = rounds {
+                c.run.rounds = r;
+            }
+            Ok(rounds.is_some())
+        },
+    )?;
     let opts = RunOptions {
         run_dir: run_dir.clone(),
         resume: resume.is_some(),
@@ -321,25 +374,20 @@ fn run_encoder(
     no_plot: bool,
 ) -> anyhow::Result<()> {
     use visdyn_train::pretrain::{self, PretrainConfig, PretrainOptions};
-    let (mut cfg, run_dir) = match (&resume, &config) {
-        (Some(dir), _) => (PretrainConfig::load(&dir.join("config.toml"))?, dir.clone()),
-        (None, Some(path)) => {
-            let cfg = PretrainConfig::load(path)?;
-            let name = name.unwrap_or_else(|| cfg.run.name.clone());
-            (cfg, runs_dir.join(name))
-        }
-        (None, None) => anyhow::bail!("encoder: give --config FILE or --resume runs/NAME"),
-    };
-    if let Some(n) = steps {
-        cfg.run.steps = n;
-        cfg.validate()?;
-        if resume.is_some() {
-            visdyn_train::run::write_atomic(
-                &run_dir.join("config.toml"),
-                cfg.to_toml().as_bytes(),
-            )?;
-        }
-    }
+    let (cfg, run_dir) = resolve_run(
+        "encoder",
+        config,
+        name,
+        resume.as_deref(),
+        runs_dir,
+        |c: &mut PretrainConfig| {
+            if let Some(n) = steps {
+                c.run.steps = n;
+                c.validate()?;
+            }
+            Ok(steps.is_some())
+        },
+    )?;
     let opts = PretrainOptions {
         run_dir: run_dir.clone(),
         resume: resume.is_some(),

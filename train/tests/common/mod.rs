@@ -155,3 +155,32 @@ pub fn tiny_dinov2(dir: &std::path::Path) -> (visdyn_models::Dinov2Config, PathB
     vs.save(&weights).unwrap();
     (dcfg, weights)
 }
+
+/// Waits for `run_dir`'s latest checkpoint to reach iteration `at_least`, then
+/// SIGKILLs `child`; returns the iteration it was killed after (panics after
+/// `within`).
+pub fn kill_after_checkpoint(
+    child: &mut std::process::Child,
+    run_dir: &std::path::Path,
+    at_least: u64,
+    within: Duration,
+) -> u64 {
+    let t0 = std::time::Instant::now();
+    loop {
+        if let Ok(Some(ck)) = visdyn_train::run::latest_checkpoint(run_dir) {
+            let name = ck.file_name().unwrap().to_string_lossy().to_string();
+            let it: u64 = name.trim_start_matches("iter-").parse().unwrap();
+            if it >= at_least {
+                child.kill().unwrap(); // SIGKILL
+                child.wait().unwrap();
+                return it;
+            }
+        }
+        if t0.elapsed() > within {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("no checkpoint {at_least} within {within:?}");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
