@@ -676,11 +676,7 @@ pub fn train(cfg: &PretrainConfig, opts: &PretrainOptions) -> anyhow::Result<Pre
         }
         read_named_into(&s_named, &ck.join("student.safetensors"))?;
         read_named_into(&t_named, &ck.join("teacher.safetensors"))?;
-        let named_params: Vec<(String, Tensor)> = s_named
-            .iter()
-            .map(|(n, t)| (n.clone(), t.shallow_clone()))
-            .collect();
-        adam.load_moments(&named_params, &ck.join("optimizer.safetensors"))?;
+        adam.load_moments(&s_named, &ck.join("optimizer.safetensors"))?;
         adam.step = state.adam_step;
         let c: std::collections::HashMap<String, Tensor> =
             Tensor::read_safetensors(ck.join("center.safetensors"))?
@@ -906,11 +902,7 @@ pub fn train(cfg: &PretrainConfig, opts: &PretrainOptions) -> anyhow::Result<Pre
             let (tmp, fin) = run::checkpoint_tmp(run_dir, step)?;
             write_named(&s_named, &tmp.join("student.safetensors"))?;
             write_named(&t_named, &tmp.join("teacher.safetensors"))?;
-            let named_params: Vec<(String, Tensor)> = s_named
-                .iter()
-                .map(|(n, t)| (n.clone(), t.shallow_clone()))
-                .collect();
-            adam.write_moments(&named_params, &tmp.join("optimizer.safetensors"))?;
+            adam.write_moments(&s_named, &tmp.join("optimizer.safetensors"))?;
             Tensor::write_safetensors(
                 &[
                     ("center", center.shallow_clone()),

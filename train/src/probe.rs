@@ -142,7 +142,6 @@ impl ProbeData {
         let k = set.meta.probe_train_episodes as usize;
         let train_seeds = &distinct[..k.min(distinct.len())];
         let first_holdout = train_seeds[train_seeds.len() - (train_seeds.len() / 5).max(1)];
-        let last_train = *train_seeds.last().unwrap();
         let nominal = set
             .meta
             .conditions
@@ -152,7 +151,7 @@ impl ProbeData {
         let conds: Vec<i64> = Vec::<i64>::try_from(&set.condition)?;
         let (mut train, mut fit, mut holdout) = (vec![], vec![], vec![]);
         for (i, (&s, &c)) in seeds.iter().zip(&conds).enumerate() {
-            if c == nominal && s <= last_train && i < seeds.len() && train_seeds.contains(&s) {
+            if c == nominal && train_seeds.contains(&s) {
                 train.push(i as i64);
                 if s >= first_holdout {
                     holdout.push(i as i64);
@@ -244,7 +243,6 @@ struct Features {
     x_train: Tensor,
     fit: Tensor,
     holdout: Tensor,
-    train: Tensor,
 }
 
 /// A fitted ridge regression (one strength per target column).
@@ -322,7 +320,6 @@ impl Features {
             x_train,
             fit,
             holdout,
-            train: data.train.shallow_clone(),
         })
     }
 
@@ -333,12 +330,18 @@ impl Features {
     /// Ridge for targets `y` of the training frames (rows in `train` order):
     /// strength chosen on the holdout flights by mean squared error, refit on all.
     fn ridge(&self, y: &Tensor) -> anyhow::Result<Ridge> {
-        self.ridge_rows(y, None)
+        self.ridge_rows(y, None)?.ok_or_else(|| {
+            anyhow::anyhow!(
+                "too few training frames for a probe ({} fit, {} held out)",
+                self.x_fit.size()[0],
+                self.x_hold.size()[0]
+            )
+        })
     }
 
-    /// As [`Self::ridge`], on the training rows `rows` only (positions in train).
-    fn ridge_rows(&self, y: &Tensor, rows: Option<&Tensor>) -> anyhow::Result<Ridge> {
-        let _ = &self.train;
+    /// As [`Self::ridge`], on the training rows `rows` only (positions in train);
+    /// `None` when they leave fewer than 2 frames to fit or none to hold out.
+    fn ridge_rows(&self, y: &Tensor, rows: Option<&Tensor>) -> anyhow::Result<Option<Ridge>> {
         let (xf, yf, xh, yh, xa, ya) = match rows {
             None => (
                 self.x_fit.shallow_clone(),
@@ -371,11 +374,7 @@ impl Features {
             }
         };
         if xf.size()[0] < 2 || xh.size()[0] < 1 {
-            bail!(
-                "too few training frames for a probe ({} fit, {} held out)",
-                xf.size()[0],
-                xh.size()[0]
-            );
+            return Ok(None);
         }
         // each target column's strength: the lowest held-out nMSE
         let (ws, b) = ridge_solutions(&xf, &yf, &LAMBDAS);
@@ -412,11 +411,11 @@ impl Features {
                 full[at].narrow(1, c as i64, 1)
             })
             .collect();
-        Ok(Ridge {
+        Ok(Some(Ridge {
             w: Tensor::cat(&cols, 1),
             b,
             lambdas: chosen.iter().map(|&i| LAMBDAS[i]).collect(),
-        })
+        }))
     }
 }
 
@@ -469,7 +468,8 @@ pub fn probe_encoder(
         let filled = m_train.gt(0.5).nonzero().squeeze_dim(1);
         let pos_train = rows.index_select(0, &data.train).narrow(1, 0, 3);
         position.push(if filled.size()[0] >= 20 {
-            Some(fx.ridge_rows(&pos_train.index_select(0, &filled), Some(&filled))?)
+            // None where the filled frames leave none to hold out (nMSE null)
+            fx.ridge_rows(&pos_train.index_select(0, &filled), Some(&filled))?
         } else {
             None
         });

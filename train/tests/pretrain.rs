@@ -282,3 +282,68 @@ fn bad_datasets_are_refused_before_any_work_naming_both_shapes() {
     let err = refuse(&tiny_config(&tmp.path().join("nothing"), 2), "none");
     assert!(err.contains("visdyn_bridge.frames"), "{err}");
 }
+
+#[test]
+fn the_probes_score_every_preset_and_refuse_a_pretraining_set() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("probe");
+    let st = Command::new(common::python())
+        .args([
+            "-m",
+            "visdyn_bridge.frames",
+            "--probe",
+            "--block",
+            "encoder_probe",
+        ])
+        .args([
+            "--train-episodes",
+            "5",
+            "--episodes",
+            "1",
+            "--every",
+            "4",
+            "--workers",
+            "1",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let enc = tmp.path().join("patch");
+    tch::manual_seed(0);
+    visdyn_models::Checkpoint::<visdyn_models::PatchEncoder>::new(
+        &Default::default(),
+        tch::Device::Cpu,
+    )
+    .unwrap()
+    .save(&enc)
+    .unwrap();
+    let doc = visdyn_train::probe::run(&out, &[("patch".into(), enc.clone(), false)], 0).unwrap();
+    let presets = &doc["encoders"]["patch"]["presets"];
+    for p in visdyn_bridge_presets() {
+        let s = &presets[p];
+        let bearing = s["gate_bearing_err_deg"].as_f64().unwrap_or(f64::NAN);
+        assert!((0.0..=180.0).contains(&bearing), "{p}: {s}");
+        assert!(
+            s["gate_distance_err_m"].as_f64().unwrap() >= 0.0,
+            "{p}: {s}"
+        );
+        assert!(s["frames"].as_i64().unwrap() > 0, "{p}: {s}");
+    }
+    // a pretraining set is not a probes' one
+    let pre = frames(tmp.path());
+    let err = visdyn_train::probe::run(&pre, &[("patch".into(), enc, false)], 0)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("not a probes' dataset"), "{err}");
+}
+
+fn visdyn_bridge_presets() -> [&'static str; 5] {
+    ["nominal", "wind", "lighting", "scenery", "all"]
+}
