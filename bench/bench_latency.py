@@ -15,6 +15,10 @@ cmd_vel_node, DDS back.
 - loaded: the transport again under a CPU co-load on every core at normal
   priority (`stress-ng --cpu N` if installed, else Python busy loops):
   `loaded_transport_p99_ms`, `loaded_dropped`;
+- view: the transport again with `view_node` and one connected viewer
+  (a Foxglove WebSocket client subscribed to every channel, decoding all),
+  right after each plain run: `view_transport_p99_ms`, and
+  `view_transport_p99_ratio` (with / without, median over the pairs);
 - flights: the vision-only graph (learned dynamics_node + policy_node)
   on `--flights` validation seeds in lockstep and in real time, with the
   default (debug) build: `lockstep_gate_rate` [95% CI], `realtime_gate_rate`,
@@ -49,7 +53,25 @@ def pct(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, max(0, round((len(s) - 1) * q)))] if s else float("nan")
 
 
-def run_graph(policy: str, seconds: float, profile: str, domain: int, rt_priority: int = 0) -> dict:
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_graph(
+    policy: str,
+    seconds: float,
+    profile: str,
+    domain: int,
+    rt_priority: int = 0,
+    view: bool = False,
+) -> dict:
+    """One real-time run of the null (or expert) graph; with `view`, the
+    view node and one viewer (a Foxglove client decoding every channel)
+    beside it."""
     target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / profile
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
     if rt_priority:
@@ -69,8 +91,35 @@ def run_graph(policy: str, seconds: float, profile: str, domain: int, rt_priorit
         stdout=policy_out,
         stderr=open(f"{logs}/policy.log", "w"),
     )
+    viewers = []
+    if view:
+        port = free_port()
+        viewers.append(
+            subprocess.Popen(
+                [str(target / "view_node"), *sim, "-p", f"port:={port}"],
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=open(f"{logs}/view.log", "w"),
+            )
+        )
+        client_out = open(f"{logs}/viewer.out", "w+")
+        viewers.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "visdyn_bridge.foxglove_client",
+                    f"ws://127.0.0.1:{port}",
+                    "--seconds",
+                    str(seconds + 30),
+                ],
+                env=env,
+                stdout=client_out,
+                stderr=open(f"{logs}/viewer.log", "w"),
+            )  # fmt: skip
+        )
     lat_path = Path(logs) / "latency.json"
-    time.sleep(1.0)  # let the nodes join the domain
+    time.sleep(3.0 if view else 1.0)  # let the nodes join the domain (and the viewer connect)
     # Episodes follow one another (a hovering drone is soon hit) until the
     # wall-clock budget is spent; SIGINT stops the bridge, which still
     # writes its latency record.
@@ -96,14 +145,22 @@ def run_graph(policy: str, seconds: float, profile: str, domain: int, rt_priorit
     time.sleep(seconds)
     bridge.send_signal(signal.SIGINT)
     bridge.wait(timeout=30)
-    for p in (pol, cmd_vel):
+    for p in (pol, cmd_vel, *viewers[:1]):
         p.terminate()
-    for p in (pol, cmd_vel):
+    for p in (pol, cmd_vel, *viewers[:1]):
         p.wait(timeout=10)
+    viewer = {}
+    if view:
+        viewers[1].wait(timeout=60)  # the server went: the client reports and ends
+        client_out.seek(0)
+        lines = [ln for ln in client_out if ln.startswith("{")]
+        viewer = json.loads(lines[-1]) if lines else {}
+        if not viewer.get("messages"):
+            raise RuntimeError(f"the viewer received nothing; logs in {logs}")
     policy_out.seek(0)
     stats = [json.loads(ln) for ln in policy_out if ln.startswith('{"event":"policy_stats"')]
     lat = json.loads(lat_path.read_text())
-    return {"latency": lat, "policy_stats": stats[-1] if stats else {}}
+    return {"latency": lat, "policy_stats": stats[-1] if stats else {}, "viewer": viewer}
 
 
 def fly_agent(
@@ -279,6 +336,12 @@ def main() -> int:
     )
     ap.add_argument("--repeats", type=int, default=3, help="transport runs (medians reported)")
     ap.add_argument(
+        "--view-seconds",
+        type=float,
+        default=60.0,
+        help="the null-policy transport again with view_node and one connected viewer (0: skip)",
+    )
+    ap.add_argument(
         "--rt-priority",
         type=int,
         default=50,
@@ -293,7 +356,17 @@ def main() -> int:
         " before 2026-12-21), so the gate rates measure the transport, not the yaw",
     )
     args = ap.parse_args()
-    build = ["cargo", "build", "--locked", "-q", "-p", "visdyn_nodes", "--bins"]
+    build = [
+        "cargo",
+        "build",
+        "--locked",
+        "-q",
+        "-p",
+        "visdyn_nodes",
+        "-p",
+        "visdyn_view",
+        "--bins",
+    ]
     if args.profile == "release":
         build.append("--release")
     print(f"building the nodes ({args.profile}) ...", flush=True)
@@ -311,6 +384,13 @@ def main() -> int:
             flush=True,
         )
         keys = transport_keys(run_graph("hover", args.seconds, args.profile, d))
+        if args.view_seconds > 0:
+            print(
+                f"  with the view node and one viewer ({args.view_seconds:.0f} s) ...", flush=True
+            )
+            viewed = run_graph("hover", args.view_seconds, args.profile, d + 11, view=True)
+            keys.update({f"view_{k}": v for k, v in transport_keys(viewed).items()})
+            keys["view_client_messages"] = viewed["viewer"]["messages"]
         if args.loaded_seconds > 0:
             coload, coload_tool = start_coload()
             try:
@@ -352,14 +432,30 @@ def main() -> int:
                 args.flight_ablation,
             )
     e = [s * 1e3 for s in expert["latency"]["samples_s"]]
+    medians = {
+        k: statistics.median(r[k] for r in runs)
+        for k in runs[0]
+        if isinstance(runs[0][k], int | float)
+    }
+    view_ratio = {}
+    if args.view_seconds > 0:
+        # the view's cost: p99 with it / without it, per repeat (each pair
+        # run back to back), the median of those ratios
+        view_ratio = {
+            "view_transport_p99_ratio": round(
+                statistics.median(r["view_transport_p99_ms"] / r["transport_p99_ms"] for r in runs),
+                3,
+            ),
+            "view_transport_p50_ratio": round(
+                statistics.median(r["view_transport_p50_ms"] / r["transport_p50_ms"] for r in runs),
+                3,
+            ),
+        }
     result = {
         "bench": "latency",
         # every transport figure: the median of the repeats (each in "repeats")
-        **{
-            k: statistics.median(r[k] for r in runs)
-            for k in runs[0]
-            if isinstance(runs[0][k], int | float)
-        },
+        **medians,
+        **view_ratio,
         "repeats": runs,
         "model_p50_ms": expert["policy_stats"].get("act_p50_ms"),
         "model_p99_ms": expert["policy_stats"].get("act_p99_ms"),
@@ -379,6 +475,9 @@ def main() -> int:
             "loaded_seconds": args.loaded_seconds,
             "coload": coload_tool,
             "rt_priority": args.rt_priority,
+            "view_seconds": args.view_seconds,
+            "view": "view_node (same profile) + one viewer decoding every channel"
+            " (visdyn_bridge.foxglove_client)",
             "flights": {
                 "agent": str(args.agent.relative_to(ROOT))
                 if args.agent.is_relative_to(ROOT)
@@ -401,6 +500,12 @@ def main() -> int:
         f"p99 {result['transport_p99_ms']} ms over {result['frames']} frames,"
         f" dropped {result['dropped']} (medians of {len(runs)} runs)"
     )
+    if view_ratio:
+        print(
+            f"with the view node + one viewer: p99 {result['view_transport_p99_ms']} ms,"
+            f" dropped {result['view_dropped']}; p99 ratio with/without"
+            f" {view_ratio['view_transport_p99_ratio']} (median of {len(runs)} pairs)"
+        )
     print(
         f"model (scripted expert act): p50 {result['model_p50_ms']} ms; "
         f"expert end to end p50 {result['expert_end_to_end_p50_ms']} ms"

@@ -9,6 +9,7 @@
 #   ROS       visdyn-ros         DDS, no libtorch
 #   trainer   visdyn-train       models + logic (+ learned) + bag format: no DDS
 #   tools     visdyn_bag_tools   DDS + logic + bag format, no libtorch
+#   view      visdyn_view        DDS + bag format + the Foxglove SDK, no libtorch, no node logic
 #   nodes     visdyn_nodes bins  everything (learned + ros)
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -38,6 +39,7 @@ forbid visdyn-models "$(deps_of visdyn-models)" "${dds[@]}" visdyn_nodes visdyn-
 forbid visdyn-ros "$(deps_of visdyn-ros)" "${torch[@]}"
 forbid visdyn-train "$(deps_of visdyn-train)" "${dds[@]}"
 forbid visdyn_bag_tools "$(deps_of visdyn_bag_tools)" "${torch[@]}"
+forbid visdyn_view "$(deps_of visdyn_view)" "${torch[@]}"
 
 if [ "$fail" = 0 ]; then
   echo "check-deps: ok (messages and bag format without DDS or libtorch; trainer without DDS; libtorch only in models, trainer and the learned nodes)"

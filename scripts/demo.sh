@@ -16,6 +16,11 @@
 # projectiles); without weights the scripted expert; the screen says which. VISDYN_DEMO_POLICY=expert forces
 # the expert on the full task. Everything stays on loopback, in a network namespace of
 # its own where possible. VISDYN_DEMO_OUT moves the output folder (bench/bench_demo.py).
+# VISDYN_DEMO_VIEW=1 watches it live: the graph flies in real time with the
+# view node (view:=true) serving Foxglove on ws://127.0.0.1:8765 (docs/view.md;
+# no private network namespace then, so the viewer on this machine can reach
+# it; DDS stays on loopback by configuration). Either way the flight is also
+# written as a Foxglove scene file (runs/demo/scene.mcap, bag_view).
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -50,16 +55,34 @@ for a in "${policy_args[@]}"; do
   case $a in checkpoint:=*) frame=$(python scripts/policy_frame.py "${a#checkpoint:=}") ;; esac
 done
 policy_args+=(command_frame:="$frame")
-echo "==> demo: visdyn_sim.launch.yaml, PyBullet, lockstep, seed $seed, $episodes episode(s)"
+mode=lockstep
+isolate=(scripts/isolated.sh)
+view_args=()
+if [ "${VISDYN_DEMO_VIEW:-0}" = 1 ]; then
+  mode=realtime
+  isolate=()
+  view_args=(view:=true view_port:="${VISDYN_DEMO_VIEW_PORT:-8765}")
+fi
+echo "==> demo: visdyn_sim.launch.yaml, PyBullet, $mode, seed $seed, $episodes episode(s)"
 echo "    policy: $what"
-ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-42} scripts/isolated.sh python -m visdyn_bridge.launch \
+if [ "${#view_args[@]}" -gt 0 ]; then
+  echo "    live view: Foxglove -> Open connection -> Foxglove WebSocket -> ws://127.0.0.1:${VISDYN_DEMO_VIEW_PORT:-8765}"
+  echo "    (layout: ros_ws/src/visdyn_bringup/foxglove/visdyn.layout.json)"
+fi
+ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-42} "${isolate[@]}" python -m visdyn_bridge.launch \
   ros_ws/src/visdyn_bringup/launch/visdyn_sim.launch.yaml seed:="$seed" episodes:="$episodes" \
-  "${policy_args[@]}" record:=true bag:="$out/bag" scoreboard_path:="$out/scoreboard.json"
+  mode:="$mode" "${policy_args[@]}" record:=true bag:="$out/bag" \
+  scoreboard_path:="$out/scoreboard.json" "${view_args[@]}"
 echo
 echo "==> the recorded bag"
 "$CARGO_TARGET_DIR/debug/bag_info" "$out/bag" | tail -n 15
 echo "==> the flight as a GIF"
 python scripts/flight_gif.py "$out/bag" "$out/flight.gif"
+echo "==> the flight as a Foxglove scene file"
+"$CARGO_TARGET_DIR/debug/bag_view" "$out/bag" --scene-out "$out/scene.mcap" >/dev/null
 echo
 echo "demo: flew the ROS 2 graph with $what."
 echo "  scoreboard $out/scoreboard.json, bag $out/bag, video $out/flight.gif"
+echo "  watch it in Foxglove (docs/view.md): open $out/scene.mcap (File -> Open local file),"
+echo "  or replay the bag live: $CARGO_TARGET_DIR/debug/bag_view $out/bag, then connect to ws://127.0.0.1:8765;"
+echo "  or fly it live: VISDYN_DEMO_VIEW=1 make demo, and connect while it flies"

@@ -57,3 +57,11 @@ def test_demo_flies_records_and_renders(tmp_path, domain_id, rust_bin):
     with Image.open(out / "flight.gif") as gif:
         assert gif.is_animated and gif.n_frames > 10
         assert gif.size[0] > gif.size[1] > 0  # onboard view beside the top-down plot
+
+    # the flight as a Foxglove scene file, and where to watch it
+    from mcap.reader import make_reader
+
+    with (out / "scene.mcap").open("rb") as fh:
+        scene = [m for _s, ch, m in make_reader(fh).iter_messages() if ch.topic == "/view/scene"]
+    assert len(scene) >= ep["steps"]
+    assert "scene.mcap" in res.stdout and "ws://127.0.0.1:8765" in res.stdout

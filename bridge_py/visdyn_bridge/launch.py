@@ -46,6 +46,7 @@ PACKAGE_SHARE = {
 RUST_PACKAGES = {
     "visdyn_nodes": {"cmd_vel_node", "policy_node", "dynamics_node"},
     "visdyn_bag_tools": {"recorder_node", "player_node", "bag_eval"},
+    "visdyn_view": {"view_node"},
 }
 PYTHON_EXECUTABLES = {
     ("visdyn_bridge", "bridge_node"): "visdyn_bridge.bridge_node",

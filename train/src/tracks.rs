@@ -17,8 +17,11 @@
 //! distance of their decoded positions; the rest are false positives (or, on the
 //! true side, misses).
 //!
-//! Output: `tracks.csv` (one row per step and slot) and a JSON summary
-//! (`tracks.json`: probe R^2, mean decoded position errors, counts).
+//! Output: `tracks.csv` (one row per step and slot), a JSON summary
+//! (`tracks.json`: probe R^2, mean decoded position errors, counts), and the
+//! probes themselves (`decoder.json`, kind `visdyn.token_decoder`: what the
+//! live view draws the module's estimates in metres with; a display aid,
+//! never a flight input).
 
 use std::io::Write;
 use std::path::Path;
@@ -110,6 +113,12 @@ impl Probe {
         let eye = Tensor::eye(d as i64 + 1, (Kind::Double, tch::Device::Cpu)) * 1e-6;
         let w = Tensor::linalg_solve(&(ata + eye), &a.transpose(0, 1).matmul(&b), true);
         Ok(Self { w })
+    }
+
+    /// The weights, row-major (d + 1 rows of x, y, z; the last row the bias).
+    fn weights(&self) -> Vec<[f64; 3]> {
+        let flat = Vec::<f64>::try_from(&self.w.reshape([-1])).expect("double tensor");
+        flat.chunks(3).map(|c| [c[0], c[1], c[2]]).collect()
     }
 
     fn apply(&self, token: &[f32]) -> [f32; 3] {
@@ -225,6 +234,32 @@ pub fn tracks(spec: &TracksSpec<'_>, out_dir: &Path) -> anyhow::Result<TracksSum
         .then(|| Probe::fit(&px, &py, "projectile"))
         .transpose()?;
 
+    std::fs::create_dir_all(out_dir)?;
+    let decoder = serde_json::json!({
+        "kind": "visdyn.token_decoder",
+        "version": 1,
+        "what": "linear probes from the policy's privileged tokens to the slot's relative \
+                 position (m, in `frame`): [token, 1] @ weights; for drawing the dynamics \
+                 module's estimates, not a flight input",
+        "agent": spec.agent.display().to_string(),
+        "token_dim": gx.first().map_or(0, |r| r.len()),
+        "p_max": gate,
+        "frame": encoder.frame().name(),
+        "gate": gate_probe.weights(),
+        "projectile": proj_probe.as_ref().map(Probe::weights),
+        "fitted_on": {
+            "condition": spec.condition,
+            "first_seed": spec.seed + 1,
+            "episodes": spec.probe_episodes,
+            "samples_gate": gx.len(),
+            "samples_projectile": px.len(),
+        },
+    });
+    std::fs::write(
+        out_dir.join("decoder.json"),
+        serde_json::to_string_pretty(&decoder)? + "\n",
+    )?;
+
     // ---- the tracked episode
     let mut steps: Vec<Step> = Vec::new();
     let records = evaluate_observed(&eval(spec.seed, 1), &mut |v: &StepView<'_>| {
@@ -249,7 +284,6 @@ pub fn tracks(spec: &TracksSpec<'_>, out_dir: &Path) -> anyhow::Result<TracksSum
         .map(|r| r.outcome.clone())
         .unwrap_or_default();
 
-    std::fs::create_dir_all(out_dir)?;
     let mut csv = std::io::BufWriter::new(std::fs::File::create(out_dir.join("tracks.csv"))?);
     writeln!(
         csv,

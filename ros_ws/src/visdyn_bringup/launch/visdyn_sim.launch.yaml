@@ -19,6 +19,10 @@ launch:
 # record:=true records every topic into the bag folder `bag`.
 - arg: {name: record, default: "false"}
 - arg: {name: bag, default: "runs/bags/visdyn_sim"}
+# view:=true serves the graph to Foxglove (view_node, ws://127.0.0.1:view_port;
+# docs/view.md); loopback only.
+- arg: {name: view, default: "false"}
+- arg: {name: view_port, default: "8765"}
 - arg: {name: gates, default: "5"}
 - arg: {name: time_limit_s, default: "20.0"}
 - arg: {name: projectiles, default: "true"}
@@ -29,6 +33,16 @@ launch:
 # face_gate only as the named ablation (ablation:=oracle_yaw).
 - arg: {name: yaw_mode, default: "command"}
 - arg: {name: ablation, default: ""}
+
+- node:
+    pkg: visdyn_view
+    exec: view_node
+    name: view_node
+    if: "$(var view)"
+    output: screen
+    param:
+    - {name: use_sim_time, value: true}
+    - {name: port, value: "$(var view_port)"}
 
 - node:
     pkg: visdyn_bag_tools
