@@ -141,6 +141,9 @@ def run_graph(
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=open(f"{logs}/bridge.log", "w"),
+        # SIGINT as Ctrl-C even when this benchmark runs as a background job
+        # (which starts its children with SIGINT ignored): it stops the bridge
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     time.sleep(seconds)
     bridge.send_signal(signal.SIGINT)

@@ -5,8 +5,9 @@ channels, made by the same code, as `view_node` serves over WebSocket),
 decodes the Foxglove messages by the protobuf schemas stored in it, takes
 the scene at a moment (`--at`: a fraction of the flight), and draws it with
 matplotlib beside the onboard camera frame of that moment: the gates (the
-target green), the drone and its path, the projectiles, the velocity target
-and /cmd_vel arrows. This is our drawing of the served data, not a
+target green), the drone and its path, the projectiles (truth) and the
+dynamics module's estimates (with `bag_view --estimate-decoder`), the
+velocity target and /cmd_vel arrows. This is our drawing of the served data, not a
 screenshot of the Foxglove app.
 
     python scripts/view_picture.py runs/demo/scene.mcap docs/img/view_scene.png --at 0.6
@@ -46,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("scene", type=Path, help="an MCAP file from bag_view --scene-out")
     ap.add_argument("out", type=Path)
     ap.add_argument("--at", type=float, default=0.6, help="moment, as a fraction of the flight")
+    ap.add_argument("--time", type=float, help="moment, as the scene's stamp in s (overrides --at)")
     args = ap.parse_args(argv)
     import matplotlib
 
@@ -58,7 +60,10 @@ def main(argv: list[str] | None = None) -> int:
     if not scenes:
         print(f"{args.scene}: no scene with the drone in it", file=sys.stderr)
         return 1
-    t, scene = scenes[min(len(scenes) - 1, int(args.at * len(scenes)))]
+    if args.time is not None:
+        t, scene = min(scenes, key=lambda s: abs(s[0] / 1e9 - args.time))
+    else:
+        t, scene = scenes[min(len(scenes) - 1, int(args.at * len(scenes)))]
     tfs = [m for ts, m in data.get("/view/tf", []) if ts <= t]
     images = [(ts, m) for ts, m in data.get("/view/camera", []) if ts <= t]
 
@@ -99,7 +104,16 @@ def main(argv: list[str] | None = None) -> int:
     if "projectiles/truth" in ents:
         for sp in ents["projectiles/truth"].spheres:
             p = sp.pose.position
-            ax.scatter(p.x, p.y, p.z, color=(1, 0.15, 0.15), s=30)
+            ax.scatter(p.x, p.y, p.z, color=(1, 0.15, 0.15), s=30, label="projectile (truth)")
+    if "estimates" in ents:
+        est = ents["estimates"].spheres
+        for k, sp in enumerate(est):
+            p = sp.pose.position
+            gate = k == len(est) - 1  # the last sphere is the gate's estimate
+            ax.scatter(p.x, p.y, p.z, facecolors="none", s=80 if gate else 50,
+                       edgecolors=(0.1, 0.8, 0.2) if gate else (1.0, 0.5, 0.1), linewidths=1.5,
+                       label="gate, module's estimate" if gate else (
+                           "projectile, module's estimate" if k == 0 else None))  # fmt: skip
     if "commands" in ents:
         for arrow, name in zip(
             ents["commands"].arrows, ("velocity target", "/cmd_vel"), strict=False

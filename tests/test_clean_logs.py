@@ -1,5 +1,5 @@
 """A clean run logs nothing alarming: the Rust nodes of a lockstep flight
-(fake world) and the recorder beside them start, fly, and stop on SIGTERM with
+(fake world) and the recorder and the view node beside them start, fly, and stop on SIGTERM with
 exit code 0 and without one ERROR or WARN line in their logs (the DDS stack's
 known false alarms, `visdyn_ros::logging::KNOWN_NOISE`, are left out; the
 shutdown order of `NodeRuntime::stop` avoids the others). A user can then
@@ -24,6 +24,8 @@ def test_a_clean_flight_and_exit_log_no_error_or_warning(rust_bin, domain_id, tm
         "recorder_node": NodeProcess(
             sim_node_cmd(rust_bin("recorder_node"), f"output:={tmp_path / 'bag'}"), env
         ),
+        # the live view with nobody watching (port 0: any free one)
+        "view_node": NodeProcess(sim_node_cmd(rust_bin("view_node"), "port:=0"), env),
     }
     board = tmp_path / "board.json"
     try:

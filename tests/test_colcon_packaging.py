@@ -18,6 +18,7 @@ PACKAGES = [
     ROOT / "bridge_py",
     ROOT / "nodes" / "visdyn_nodes",
     ROOT / "nodes" / "visdyn_bag_tools",
+    ROOT / "nodes" / "visdyn_view",
     ROOT / "ros_ws/src/visdyn_bringup",
 ]
 
@@ -48,7 +49,7 @@ def install(tmp_path_factory):
         cwd=tmp_path_factory.mktemp("ws"),
     )
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
-    for name in ("visdyn_bridge", "visdyn_nodes", "visdyn_bag_tools", "visdyn_bringup"):
+    for name in ("visdyn_bridge", "visdyn_nodes", "visdyn_bag_tools", "visdyn_view", "visdyn_bringup"):
         assert f"Finished <<< {name}" in res.stdout, res.stdout[-3000:]
     return install_base
 
@@ -61,6 +62,7 @@ def install(tmp_path_factory):
         ("visdyn_nodes", "dynamics_node"),
         ("visdyn_bag_tools", "recorder_node"),
         ("visdyn_bag_tools", "player_node"),
+        ("visdyn_view", "view_node"),
     ],
 )
 def test_every_rust_node_runs_from_where_ros2_run_looks(install, pkg, exe):
@@ -99,6 +101,7 @@ def test_the_launch_file_and_params_are_installed_in_share(install):
     share = install / "visdyn_bringup" / "share" / "visdyn_bringup"
     assert (share / "launch" / "visdyn_sim.launch.yaml").is_file()
     assert (share / "config" / "visdyn.params.yaml").is_file()
+    assert (share / "foxglove" / "visdyn.layout.json").is_file()
     for pkg in ("visdyn_bridge", "visdyn_nodes", "visdyn_bringup"):
         marker = install / pkg / "share" / "ament_index" / "resource_index" / "packages" / pkg
         assert marker.is_file(), marker

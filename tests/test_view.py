@@ -332,6 +332,17 @@ def test_bag_view_serves_a_bag_and_writes_a_scene_file(rust_bin, tmp_path):
     assert summary["truncated"] and summary["view"]["undecodable"] == 0
 
 
+@pytest.mark.parametrize("launch_file", ["visdyn_sim.launch.yaml", "visdyn_teleop.launch.yaml"])
+def test_view_true_adds_the_view_node_to_either_launch(launch_file):
+    from visdyn_bridge.launch import command, parse_launch
+
+    path = LAUNCH.parent / launch_file
+    assert "view_node" not in [n.name for n in parse_launch(path, {})]
+    nodes = {n.name: n for n in parse_launch(path, {"view": "true", "view_port": "9001"})}
+    cmd = command(nodes["view_node"])
+    assert cmd[0].endswith("/view_node") and "port:=9001" in cmd and "use_sim_time:=true" in cmd
+
+
 def test_the_shipped_layout_names_only_served_channels():
     """The layout's panels read channels the view serves (its topics or
     forwarded ROS topics), so it opens with data, not empty panels."""

@@ -1,4 +1,4 @@
-"""visdyn_bringup: installs the launch files and parameters (ament_python)."""
+"""visdyn_bringup: installs the launch files, parameters and the Foxglove layout (ament_python)."""
 
 from glob import glob
 
@@ -13,6 +13,7 @@ setup(
         ("share/visdyn_bringup", ["package.xml"]),
         ("share/visdyn_bringup/launch", glob("launch/*.launch.yaml")),
         ("share/visdyn_bringup/config", glob("config/*.yaml")),
+        ("share/visdyn_bringup/foxglove", glob("foxglove/*.json")),
     ],
     license="Apache-2.0",
     description="Launch files of visdyn",
