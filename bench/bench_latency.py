@@ -19,10 +19,12 @@ cmd_vel_node, DDS back.
   (a Foxglove WebSocket client subscribed to every channel, decoding all),
   right after each plain run: `view_transport_p99_ms`, and
   `view_transport_p99_ratio` (with / without, median over the pairs);
-- flights: the vision-only graph (learned dynamics_node + policy_node)
-  on `--flights` validation seeds in lockstep and in real time, with the
-  default (debug) build: `lockstep_gate_rate` [95% CI], `realtime_gate_rate`,
-  frames acted on and superseded per node.
+- flights: every learned variant's graph (`--flight-variants`: vision, rma
+  and b3 with the learned dynamics_node, privileged, b1 and b2 on the policy
+  alone) on `--flights` validation seeds in lockstep and in real time, with
+  the default (debug) build: `lockstep_gate_rate` [95% CI],
+  `realtime_gate_rate`, frames acted on and superseded per node; the
+  vision-only agent's at the top level, each variant's under `variants`.
 
 Release builds of the nodes for the transport (built here if needed).
 Prints lines, ends with ONE JSON line, writes bench/results/latency.json.
@@ -166,6 +168,13 @@ def run_graph(
     return {"latency": lat, "policy_stats": stats[-1] if stats else {}, "viewer": viewer}
 
 
+#: How each learned variant's graph is wired: with the dynamics module in
+#: the loop (the policy on its predictions), or the policy alone (on the
+#: privileged truth for `privileged`, on images only for B1 / B2).
+ON_THE_MODULE = {"vision", "rma", "b3"}
+VARIANTS = ("vision", "rma", "privileged", "b1", "b2", "b3")
+
+
 def fly_agent(
     agent: Path,
     mode: str,
@@ -174,11 +183,13 @@ def fly_agent(
     profile: str,
     domain: int,
     ablation: str = "",
+    variant: str = "vision",
 ) -> dict:
-    """The vision-only graph (learned dynamics_node + policy_node on its
-    predictions + cmd_vel_node) flying ``episodes`` seeded episodes with the
-    bridge in ``mode`` (realtime / lockstep): gate rate from the bridge's
-    scoreboard, frames acted on per node from their exit reports."""
+    """A learned variant's graph (policy_node, with the learned dynamics_node
+    for the variants on the module, + cmd_vel_node) flying ``episodes``
+    seeded episodes with the bridge in ``mode`` (realtime / lockstep): gate
+    rate from the bridge's scoreboard, frames acted on per node from their
+    exit reports."""
     target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / profile
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
     sim = ["--ros-args", "-p", "use_sim_time:=true"]
@@ -186,6 +197,7 @@ def fly_agent(
     env["RUST_LOG"] = env.get("RUST_LOG", "warn") + ",dynamics_node=info,policy_node=info"
     logs = Path(tempfile.mkdtemp(prefix=f"visdyn_flight_{mode}_"))
     frame = json.loads((agent / "policy.json").read_text())["config"].get("frame", "world")
+    module = variant in ON_THE_MODULE
     nodes = [
         ([str(target / "cmd_vel_node"), *sim], "cmd_vel"),
         (
@@ -195,16 +207,18 @@ def fly_agent(
         ),
         (
             [str(target / "policy_node"), *sim, "-p", "policy:=learned",
-             "-p", "objects:=predicted", "-p", f"checkpoint:={agent}",
-             "-p", f"command_frame:={frame}"],
+             "-p", f"objects:={'predicted' if module else 'privileged'}",
+             "-p", f"checkpoint:={agent}", "-p", f"command_frame:={frame}"],
             "policy",
         ),
     ]  # fmt: skip
-    procs = []
+    if not module:  # no dynamics module in this variant's loop
+        del nodes[1]
+    procs = {}
     for cmd, name in nodes:
         out = open(logs / f"{name}.out", "w+")
         err = open(logs / f"{name}.log", "w+")
-        procs.append((subprocess.Popen(cmd, env=env, stdout=out, stderr=err), out, err))
+        procs[name] = (subprocess.Popen(cmd, env=env, stdout=out, stderr=err), out, err)
     board = logs / "scoreboard.json"
     time.sleep(2.0)  # the models load, the nodes join the domain
     bridge = subprocess.run(
@@ -216,9 +230,9 @@ def fly_agent(
         env=env, stdout=subprocess.DEVNULL, stderr=open(logs / "bridge.log", "w"),
         timeout=60 + 40 * episodes,
     )  # fmt: skip
-    for p, _, _ in procs:
+    for p, _, _ in procs.values():
         p.send_signal(signal.SIGINT)
-    for p, _, _ in procs:
+    for p, _, _ in procs.values():
         try:
             p.wait(timeout=15)
         except subprocess.TimeoutExpired:
@@ -226,13 +240,14 @@ def fly_agent(
     records = json.loads(board.read_text()) if board.exists() else []
     if bridge.returncode != 0 or len(records) != episodes:
         raise RuntimeError(f"{mode} flight failed (rc {bridge.returncode}); logs in {logs}")
-    _, pout, _ = procs[2]
+    _, pout, _ = procs["policy"]
     pout.seek(0)
     stats = [json.loads(ln) for ln in pout if ln.startswith('{"event":"policy_stats"')]
-    _, _, derr = procs[1]
-    derr.seek(0)
     dyn = {}
-    for ln in derr:
+    derr = procs["dynamics"][2] if "dynamics" in procs else None
+    if derr is not None:
+        derr.seek(0)
+    for ln in derr or []:
         if "dynamics node done" in ln:
             for key in ("published", "superseded", "action_timeouts"):
                 m = re.search(rf"{key}=(\d+)", ln)
@@ -243,6 +258,7 @@ def fly_agent(
     total = sum(r["gate_count"] for r in records)
     ps = stats[-1] if stats else {}
     return {
+        "variant": variant,
         "mode": mode,
         "episodes": episodes,
         "seeds": [seed0, seed0 + episodes - 1],
@@ -288,10 +304,8 @@ def loaded_keys(loaded: dict) -> dict:
     return {f"loaded_{k}": v for k, v in transport_keys(loaded).items()}
 
 
-def flight_keys(flights: dict) -> dict:
-    """The JSON keys of the real-time vs lockstep flights."""
-    if not flights:
-        return {}
+def variant_keys(flights: dict) -> dict:
+    """One variant's real-time vs lockstep keys."""
     lock, real = flights["lockstep"], flights["realtime"]
     lo, hi = gate_rate_ci(lock["per_episode_gate_rate"])
     return {
@@ -304,6 +318,20 @@ def flight_keys(flights: dict) -> dict:
             for m, f in flights.items()
         },
     }
+
+
+def flight_keys(by_variant: dict) -> dict:
+    """The JSON keys of the real-time vs lockstep flights: the vision-only
+    agent's at the top level (the issue's keys), every variant's under
+    `variants`."""
+    if not by_variant:
+        return {}
+    out = dict(variant_keys(by_variant["vision"])) if "vision" in by_variant else {}
+    out["variants"] = {v: variant_keys(f) for v, f in by_variant.items()}
+    out["every_variant_realtime_inside_lockstep_ci"] = all(
+        k["realtime_inside_lockstep_ci"] for k in out["variants"].values()
+    )
+    return out
 
 
 def gate_rate_ci(per_episode: list[float]) -> tuple[float, float]:
@@ -351,6 +379,12 @@ def main() -> int:
         help="also the loaded run with VISDYN_RT_PRIORITY (SCHED_FIFO) for the graph (0: skip)",
     )
     ap.add_argument("--agent", type=Path, default=ROOT / "models" / "shipped" / "vision")
+    ap.add_argument(
+        "--flight-variants",
+        type=lambda t: [v.strip() for v in t.split(",") if v.strip()],
+        default=list(VARIANTS),
+        help="the learned variants flown (their agents beside --agent: models/shipped/<variant>)",
+    )
     ap.add_argument("--flight-seed0", type=int, default=5000, help="validation block (seeds.toml)")
     ap.add_argument(
         "--flight-ablation",
@@ -376,7 +410,8 @@ def main() -> int:
     subprocess.run(build, cwd=ROOT, check=True)
     load_before = os.getloadavg()
     started = time.monotonic()
-    domain = 150 + os.getpid() % 50
+    # every run below uses domain + an offset of at most 53 (repeats x 20 + 13): <= 232
+    domain = 150 + os.getpid() % 20
     runs = []
     coload_tool = None
     for rep in range(args.repeats):
@@ -423,17 +458,22 @@ def main() -> int:
                 cwd=ROOT,
                 check=True,
             )
-        for k, mode in enumerate(("lockstep", "realtime")):
-            print(f"flights: {args.agent.name}, {args.flights} episodes, {mode} ...", flush=True)
-            flights[mode] = fly_agent(
-                args.agent,
-                mode,
-                args.flight_seed0,
-                args.flights,
-                args.flight_profile,
-                domain + 2 + k,
-                args.flight_ablation,
-            )
+        for j, variant in enumerate(args.flight_variants):
+            agent = args.agent if variant == "vision" else args.agent.parent / variant
+            flights[variant] = {}
+            for k, mode in enumerate(("lockstep", "realtime")):
+                print(f"flights: {variant} ({agent.name}), {args.flights} episodes, {mode} ...",
+                      flush=True)  # fmt: skip
+                flights[variant][mode] = fly_agent(
+                    agent,
+                    mode,
+                    args.flight_seed0,
+                    args.flights,
+                    args.flight_profile,
+                    domain + 2 + 2 * j + k,
+                    args.flight_ablation,
+                    variant,
+                )
     e = [s * 1e3 for s in expert["latency"]["samples_s"]]
     medians = {
         k: statistics.median(r[k] for r in runs)
@@ -485,6 +525,7 @@ def main() -> int:
                 "agent": str(args.agent.relative_to(ROOT))
                 if args.agent.is_relative_to(ROOT)
                 else str(args.agent),
+                "variants": args.flight_variants,
                 "episodes_per_mode": args.flights,
                 "seed0": args.flight_seed0,
                 "profile": args.flight_profile,

@@ -42,6 +42,15 @@ def launch(domain_id, tmp_path, *args) -> subprocess.Popen:
     )  # fmt: skip
 
 
+def finish(p: subprocess.Popen, timeout: float = 120) -> str:
+    """The launch's output once it ended by itself: exit code 0, the view
+    node stopped cleanly."""
+    out, _ = p.communicate(timeout=timeout)
+    assert p.returncode == 0, out[-3000:]
+    assert "/view_node stopped (code 0)" in out, out[-3000:]
+    return out
+
+
 def connect(port: int, deadline_s: float = 30.0, **kw) -> FoxgloveClient:
     """The first client that gets through (the node may still be starting)."""
     deadline = time.monotonic() + deadline_s
@@ -96,13 +105,10 @@ def test_a_viewer_of_a_flying_graph_sees_what_its_bag_holds(rust_bin, domain_id,
         topics = [*VIEW_TOPICS, "/odom", "/camera/image_raw", "/visdyn/projectiles"]
         got = collect(client, topics, until=lambda: p.poll() is not None)
         client.close()
-        out, _ = p.communicate(timeout=120)
+        out = finish(p)
     finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 0, out[-3000:]
+        p.kill()
     assert f"view_node: serving on ws://127.0.0.1:{port}" in out, out[-3000:]
-    assert "/view_node stopped (code 0)" in out, out[-3000:]
     truth = bag_messages(bag)
     by = {}
     for m in got:
@@ -196,12 +202,9 @@ def test_a_slow_and_a_vanishing_viewer_leave_the_lockstep_flight_bit_identical(
         # a viewer that takes 100 ms per message, far slower than the lockstep graph
         collect(slow, VIEW_TOPICS, until=lambda: p.poll() is not None, slow_s=0.1)
         slow.close()
-        out_b, _ = p.communicate(timeout=300)
+        finish(p, timeout=300)
     finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 0, out_b[-3000:]
-    assert "/view_node stopped (code 0)" in out_b, out_b[-3000:]
+        p.kill()
     # the server says it drops for the slow viewer
     log = (tmp_path / "logs" / "view_node.log").read_text()
     assert "outbox for client" in log and "full" in log, log[-3000:]
@@ -268,13 +271,10 @@ def test_a_client_sending_garbage_gets_an_error_and_the_graph_flies_on(
         assert first.topic == "/view/scene" and first.value.entities
         good.close()
         bad.close()
-        out, _ = p.communicate(timeout=120)
+        finish(p)
     finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 0, out[-3000:]
+        p.kill()
     assert "Invalid message" in (tmp_path / "logs" / "view_node.log").read_text()
-    assert "/view_node stopped (code 0)" in out
     assert json.loads(board.read_text())[0]["outcome"]
 
 

@@ -120,3 +120,47 @@ pub fn raw_topic(
         )
         .with_context(|| format!("topic {name}"))
 }
+
+/// The topics a node's `topics` parameter names (comma-separated; empty:
+/// every topic of the table, `visdyn_msgs::topics::ALL`); a name that is not
+/// one of the system's topics is refused, naming the known ones.
+pub fn topic_specs(list: &str) -> anyhow::Result<Vec<&'static visdyn_msgs::topic::TopicSpec>> {
+    use visdyn_msgs::topics::ALL;
+    if list.trim().is_empty() {
+        return Ok(ALL.iter().collect());
+    }
+    list.split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|name| {
+            ALL.iter().find(|t| t.name == name).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "parameter topics: {name:?} is not a topic of the system (known: {})",
+                    ALL.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
+                )
+            })
+        })
+        .collect()
+}
+
+/// A raw reader for each of `specs`, on the DDS topic of `names[k]` (the
+/// spec's name after remaps), with the topic table's QoS.
+pub fn raw_readers(
+    participant: &rustdds::DomainParticipant,
+    subscriber: &rustdds::Subscriber,
+    specs: &[&visdyn_msgs::topic::TopicSpec],
+    names: &[String],
+) -> anyhow::Result<Vec<rustdds::no_key::SimpleDataReader<RawSample, RawAdapter>>> {
+    use anyhow::Context as _;
+    specs
+        .iter()
+        .zip(names)
+        .map(|(spec, name)| {
+            let qos: rustdds::QosPolicies = (&visdyn_ros::qos::qos_profile(spec.qos)).into();
+            let topic = raw_topic(participant, name, spec.type_name, &qos)?;
+            subscriber
+                .create_simple_datareader_no_key::<RawSample, RawAdapter>(&topic, Some(qos))
+                .with_context(|| format!("reader {name}"))
+        })
+        .collect()
+}

@@ -22,13 +22,11 @@
 use std::sync::mpsc::{sync_channel, TrySendError};
 use std::time::{SystemTime, UNIX_EPOCH};
 
-use anyhow::{bail, Context as _, Result};
+use anyhow::{Context as _, Result};
 use rustdds::no_key::SimpleDataReader;
 use rustdds::QosPolicies;
-use visdyn_bag_tools::dds::{raw_topic, RawAdapter, RawSample};
+use visdyn_bag_tools::dds::{raw_readers, RawAdapter, RawSample};
 use visdyn_bags::writer::{BagWriter, Compression, TopicId, TopicInfo, WriterOptions};
-use visdyn_msgs::topics;
-use visdyn_ros::qos::qos_profile;
 use visdyn_ros::runtime::NodeRuntime;
 
 const PARAMS: &[&str] = &[
@@ -78,29 +76,7 @@ fn main() -> Result<()> {
     let max_secs: f64 = rt.args.param("max_bag_duration", 0.0)?;
     let queue: u64 = rt.args.param("queue_messages", 2000u64)?;
 
-    let specs: Vec<_> = if topic_list.trim().is_empty() {
-        topics::ALL.to_vec()
-    } else {
-        let mut v = Vec::new();
-        for name in topic_list
-            .split(',')
-            .map(str::trim)
-            .filter(|s| !s.is_empty())
-        {
-            match topics::ALL.iter().find(|t| t.name == name) {
-                Some(t) => v.push(*t),
-                None => bail!(
-                    "parameter topics: {name:?} is not a topic of the system (known: {})",
-                    topics::ALL
-                        .iter()
-                        .map(|t| t.name)
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ),
-            }
-        }
-        v
-    };
+    let specs = visdyn_bag_tools::dds::topic_specs(&topic_list)?;
 
     let mut writer = BagWriter::create(
         &output,
@@ -118,23 +94,23 @@ fn main() -> Result<()> {
     let subscriber = participant
         .create_subscriber(&QosPolicies::qos_none())
         .context("DDS subscriber")?;
-    let mut readers: Vec<(
+    let names: Vec<String> = specs.iter().map(|s| rt.args.remap(s.name)).collect();
+    let mut ids = Vec::new();
+    for (spec, name) in specs.iter().zip(&names) {
+        let mut info = TopicInfo::of(spec);
+        info.name = name.clone();
+        ids.push(writer.add_topic(info)?);
+    }
+    let readers: Vec<(
         TopicId,
         &'static str,
         SimpleDataReader<RawSample, RawAdapter>,
-    )> = Vec::new();
-    for spec in &specs {
-        let name = rt.args.remap(spec.name);
-        let mut info = TopicInfo::of(spec);
-        info.name = name.clone();
-        let id = writer.add_topic(info)?;
-        let qos: QosPolicies = (&qos_profile(spec.qos)).into();
-        let topic = raw_topic(&participant, &name, spec.type_name, &qos)?;
-        let reader = subscriber
-            .create_simple_datareader_no_key::<RawSample, RawAdapter>(&topic, Some(qos))
-            .with_context(|| format!("reader {name}"))?;
-        readers.push((id, spec.name, reader));
-    }
+    )> = ids
+        .into_iter()
+        .zip(specs.iter().map(|s| s.name))
+        .zip(raw_readers(&participant, &subscriber, &specs, &names)?)
+        .map(|((id, name), reader)| (id, name, reader))
+        .collect();
 
     // The writer runs on its own thread behind a bounded queue: a slow disk
     // shows as counted drops, never as unbounded memory.

@@ -30,9 +30,7 @@ use foxglove::websocket::{Client, ServerListener};
 use foxglove::{Context, WebSocketServerHandle};
 use rustdds::no_key::SimpleDataReader;
 use rustdds::QosPolicies;
-use visdyn_bag_tools::dds::{raw_topic, RawAdapter, RawSample};
-use visdyn_msgs::topics;
-use visdyn_ros::qos::qos_profile;
+use visdyn_bag_tools::dds::{raw_readers, RawAdapter, RawSample};
 use visdyn_ros::runtime::NodeRuntime;
 use visdyn_view::view::{TopicMap, View};
 
@@ -100,29 +98,7 @@ fn main() -> Result<()> {
         }
     };
 
-    let specs: Vec<&'static visdyn_msgs::topic::TopicSpec> = if topic_list.trim().is_empty() {
-        topics::ALL.iter().collect()
-    } else {
-        let mut v = Vec::new();
-        for name in topic_list
-            .split(',')
-            .map(str::trim)
-            .filter(|s| !s.is_empty())
-        {
-            match topics::ALL.iter().find(|t| t.name == name) {
-                Some(t) => v.push(t),
-                None => bail!(
-                    "parameter topics: {name:?} is not a topic of the system (known: {})",
-                    topics::ALL
-                        .iter()
-                        .map(|t| t.name)
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ),
-            }
-        }
-        v
-    };
+    let specs = visdyn_bag_tools::dds::topic_specs(&topic_list)?;
     let names: Vec<String> = specs.iter().map(|s| rt.args.remap(s.name)).collect();
     let ctx = Context::new();
     let topic_map = TopicMap::new(names.iter().cloned().zip(specs.iter().copied()));
@@ -190,15 +166,11 @@ fn main() -> Result<()> {
     let subscriber = participant
         .create_subscriber(&QosPolicies::qos_none())
         .context("DDS subscriber")?;
-    let mut readers: Vec<(usize, SimpleDataReader<RawSample, RawAdapter>)> = Vec::new();
-    for (k, spec) in specs.iter().enumerate() {
-        let qos: QosPolicies = (&qos_profile(spec.qos)).into();
-        let topic = raw_topic(&participant, &names[k], spec.type_name, &qos)?;
-        let reader = subscriber
-            .create_simple_datareader_no_key::<RawSample, RawAdapter>(&topic, Some(qos))
-            .with_context(|| format!("reader {}", names[k]))?;
-        readers.push((k, reader));
-    }
+    let readers: Vec<(usize, SimpleDataReader<RawSample, RawAdapter>)> =
+        raw_readers(&participant, &subscriber, &specs, &names)?
+            .into_iter()
+            .enumerate()
+            .collect();
 
     // The view runs behind a bounded queue: a view slower than the graph
     // drops (counted), the DDS side never waits for it.
