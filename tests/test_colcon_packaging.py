@@ -49,7 +49,9 @@ def install(tmp_path_factory):
         cwd=tmp_path_factory.mktemp("ws"),
     )
     assert res.returncode == 0, (res.stdout + res.stderr)[-4000:]
-    for name in ("visdyn_bridge", "visdyn_nodes", "visdyn_bag_tools", "visdyn_view", "visdyn_bringup"):
+    for name in (
+        "visdyn_bridge", "visdyn_nodes", "visdyn_bag_tools", "visdyn_view", "visdyn_bringup"
+    ):  # fmt: skip
         assert f"Finished <<< {name}" in res.stdout, res.stdout[-3000:]
     return install_base
 
