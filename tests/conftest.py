@@ -5,12 +5,20 @@ from __future__ import annotations
 
 import itertools
 import os
+import signal
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 _domains = itertools.count()
+
+# Run as a background job (`cmd &` without job control, as CI wrappers and
+# detached runs do), this process starts with SIGINT ignored, and every node
+# it starts inherits that: the tests' Ctrl-C would reach no one. A handler
+# here is reset to the default in each child at exec, so SIGINT stops them.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def rust_bin_dir() -> Path:
