@@ -14,7 +14,7 @@ help:
 	@echo "make fmt       format Rust and Python"
 	@echo "make bench-sim the simulator benchmark (bench/results/sim.json)"
 	@echo "make bench-inference  policy + dynamics and DINOv2 in Rust vs PyTorch (bench/results/inference.json)"
-	@echo "make bench-latency  camera publish -> /cmd_vel through the graph, 60 s real time (bench/results/latency.json)"
+	@echo "make bench-latency [ARGS=--flight-ablation oracle_yaw]  transport (with and without the view), every learned variant real time vs lockstep (bench/results/latency.json)"
 	@echo "make expert-eval  the scripted expert on 100 seeds x presets (docs/sim.md)"
 	@echo "make evaluate  variants x condition presets -> results/eval (table, CSV, plots); EPISODES=100"
 	@echo "make pictures  course overviews and onboard strips per preset (docs/img)"
@@ -68,7 +68,7 @@ bench-inference: setup
 	@$(ENV) python bench/bench_inference.py
 
 bench-latency: setup
-	@$(ENV) scripts/isolated.sh python bench/bench_latency.py
+	@$(ENV) scripts/isolated.sh python bench/bench_latency.py $(ARGS)
 
 EPISODES ?= 100
 evaluate: setup

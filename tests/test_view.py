@@ -176,7 +176,7 @@ def test_a_viewer_of_a_flying_graph_sees_what_its_bag_holds(rust_bin, domain_id,
     assert any("done" in m.value.message for m in by["/view/events"])
 
 
-def flight(domain_id, tmp_path, name, *extra) -> tuple[dict, str]:
+def flight(domain_id, tmp_path, name, *extra) -> tuple[Path, subprocess.Popen]:
     bag = tmp_path / name
     p = launch(domain_id, tmp_path, "seed:=11", "record:=true", f"bag:={bag}", *extra)
     return bag, p

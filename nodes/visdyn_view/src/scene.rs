@@ -54,15 +54,17 @@ struct Quat {
 }
 
 impl Quat {
+    const IDENTITY: Quat = Quat {
+        w: 1.0,
+        x: 0.0,
+        y: 0.0,
+        z: 0.0,
+    };
+
     fn of(q: &geometry_msgs::Quaternion) -> Self {
         let n = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt();
         if !(n.is_finite() && n > 1e-9) {
-            return Quat {
-                w: 1.0,
-                x: 0.0,
-                y: 0.0,
-                z: 0.0,
-            };
+            return Quat::IDENTITY;
         }
         Quat {
             w: q.w / n,
@@ -279,7 +281,7 @@ impl Scene {
             self.path.drain(..drop);
         }
         self.path.push(position);
-        let ident = Quat::pointing([1.0, 0.0, 0.0]);
+        let ident = Quat::IDENTITY;
         let tf = |parent: &str, child: &str, t: [f64; 3], q: Quat| fx::FrameTransform {
             timestamp: Some(stamp(stamp_ns)),
             parent_frame_id: parent.into(),
@@ -478,7 +480,7 @@ impl Scene {
             let mut e = entity("drone", FRAME_BASE);
             e.timestamp = Some(stamp(d.stamp_ns));
             e.frame_locked = true;
-            let ident = Quat::pointing([1.0, 0.0, 0.0]);
+            let ident = Quat::IDENTITY;
             e.cubes.push(fx::CubePrimitive {
                 pose: Some(pose([0.0; 3], ident)),
                 size: Some(v3([0.3, 0.3, 0.06])),
@@ -538,7 +540,7 @@ impl Scene {
             let mut e = entity("path", FRAME_MAP);
             e.lines.push(fx::LinePrimitive {
                 r#type: fx::line_primitive::Type::LineStrip as i32,
-                pose: Some(pose([0.0; 3], Quat::pointing([1.0, 0.0, 0.0]))),
+                pose: Some(pose([0.0; 3], Quat::IDENTITY)),
                 thickness: 2.0,
                 scale_invariant: true,
                 points: self
@@ -563,7 +565,7 @@ impl Scene {
         e.timestamp = Some(stamp(self.projectiles_stamp_ns));
         for p in &self.projectiles {
             e.spheres.push(fx::SpherePrimitive {
-                pose: Some(pose(p.position, Quat::pointing([1.0, 0.0, 0.0]))),
+                pose: Some(pose(p.position, Quat::IDENTITY)),
                 size: Some(v3([2.0 * p.radius; 3])),
                 color: Some(color(1.0, 0.15, 0.15, 0.9)),
             });
@@ -574,7 +576,7 @@ impl Scene {
             // truth's colours (projectiles orange-red, the gate green)
             let mut e = entity("estimates", FRAME_MAP);
             e.timestamp = Some(stamp(*t));
-            let ident = Quat::pointing([1.0, 0.0, 0.0]);
+            let ident = Quat::IDENTITY;
             for (_slot, presence, p) in &est.projectiles {
                 e.spheres.push(fx::SpherePrimitive {
                     pose: Some(pose(*p, ident)),

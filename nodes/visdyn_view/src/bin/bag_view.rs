@@ -160,7 +160,9 @@ fn main() -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
-        ctrlc_like(move || stop.store(true, Ordering::SeqCst));
+        if let Err(e) = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst)) {
+            eprintln!("bag_view: no signal handler ({e}); Ctrl-C kills it");
+        }
     }
     if !args.no_wait {
         eprintln!("bag_view: waiting for a viewer (Foxglove: Open connection -> Foxglove WebSocket -> {url})");
@@ -207,11 +209,4 @@ fn main() -> Result<()> {
     );
     server.stop().wait_blocking();
     Ok(())
-}
-
-/// SIGINT/SIGTERM call `f` (the ROS plumbing's handler, without a node).
-fn ctrlc_like(f: impl Fn() + Send + 'static) {
-    if let Err(e) = ctrlc::set_handler(f) {
-        eprintln!("bag_view: no signal handler ({e}); Ctrl-C kills it");
-    }
 }
