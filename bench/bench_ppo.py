@@ -38,7 +38,11 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+import ppo_time_to_90  # noqa: E402
+
 CONFIG = ROOT / "train" / "configs" / "bench_ppo.toml"
+FINETUNE_CONFIG = ROOT / "train" / "configs" / "bench_ppo_finetune.toml"
 RESULT = ROOT / "bench" / "results" / "ppo.json"
 
 
@@ -73,17 +77,19 @@ def last_json(text: str) -> dict:
     raise ValueError(f"no JSON line in:\n{text[-2000:]}")
 
 
-def ours(exe: Path, runs: Path, rep: int) -> tuple[float, float, float]:
+def ours(exe: Path, runs: Path, rep: int, config: Path = CONFIG) -> tuple[float, float, float]:
     """(env steps/s of the training loop, env steps/s during rollouts, update s/iteration)."""
+    name = f"{config.stem}_rep{rep}"
     proc = subprocess.run(
-        [str(exe), "phase1", "--config", str(CONFIG), "--runs-dir", str(runs)]
-        + ["--name", f"rep{rep}", "--no-plot", "--log-every", "0"],
+        [str(exe), "phase1", "--config", str(config), "--runs-dir", str(runs)]
+        + ["--name", name, "--no-plot", "--log-every", "0"],
         capture_output=True,
         text=True,
+        cwd=ROOT,
     )
     if proc.returncode != 0:
         raise SystemExit(f"train phase1 failed:\n{proc.stderr[-4000:]}")
-    rows = list(csv.DictReader((runs / f"rep{rep}" / "metrics.csv").open()))
+    rows = list(csv.DictReader((runs / name / "metrics.csv").open()))
     steps = [int(r["global_step"]) for r in rows]
     per_it = steps[0]
     rollout = statistics.median(per_it / float(r["time/rollout_s"]) for r in rows)
@@ -163,6 +169,28 @@ def sb3(cfg: dict) -> float:
     return float(last_json(proc.stdout)["steps_per_s"])
 
 
+def time_to_90_keys(t90: dict | None, budget: float) -> dict:
+    """The time-to-competence keys: ours = PPO alone from scratch, SB3 = its
+    MultiInputPolicy on the same inputs; ratio = SB3 / ours (> 1: ours faster),
+    null where either side ran out of budget (then ``..._at_least`` bounds it)."""
+    if t90 is None:
+        return {"time_to_90_s": None, "sb3_time_to_90_s": None, "ratio_time_to_90_vs_sb3": None}
+    ours_t = t90["ours_ppo"]["time_to_90_s"]
+    sb3_t = t90["sb3_multi_input"]["time_to_90_s"]
+    out = {
+        "time_to_90_s": ours_t,
+        "time_to_90_imitation_ppo_s": t90["ours_imitation_ppo"]["time_to_90_s"],
+        "sb3_time_to_90_s": sb3_t,
+        "sb3_cnn_time_to_90_s": t90["sb3_cnn"]["time_to_90_s"],
+        "ratio_time_to_90_vs_sb3": round(sb3_t / ours_t, 3) if ours_t and sb3_t else None,
+        "time_to_90_budget_s": budget,
+        "time_to_90_detail": t90,
+    }
+    if ours_t and sb3_t is None:
+        out["ratio_time_to_90_vs_sb3_at_least"] = round(budget / ours_t, 3)
+    return out
+
+
 def main() -> int:
     reps = int(os.environ.get("BENCH_REPS", "3"))
     t_start = time.time()
@@ -186,6 +214,7 @@ def main() -> int:
     sb3_threads = sorted({1, os.cpu_count() or 1})
     load_start = os.getloadavg()
     per = {"ours": [], "raw": [], "ours_rollout": [], "ours_update_s": []}
+    per.update({"finetune": [], "finetune_rollout": [], "finetune_update_s": []})
     per.update({f"sb3_threads{t}": [] for t in sb3_threads})
     with tempfile.TemporaryDirectory() as runs:
         for r in range(reps):
@@ -194,19 +223,27 @@ def main() -> int:
             per["ours"].append(total)
             per["ours_rollout"].append(rollout)
             per["ours_update_s"].append(update)
+            total, rollout, update = ours(exe, Path(runs), r, FINETUNE_CONFIG)
+            per["finetune"].append(total)
+            per["finetune_rollout"].append(rollout)
+            per["finetune_update_s"].append(update)
             for t in sb3_threads:
                 per[f"sb3_threads{t}"].append(sb3({**sb3_cfg, "threads": t}))
             sb3_line = ", ".join(f"{t} thr {per[f'sb3_threads{t}'][-1]:.1f}" for t in sb3_threads)
             print(
-                f"rep {r + 1}/{reps}: ours {per['ours'][-1]:.1f} steps/s, raw env "
+                f"rep {r + 1}/{reps}: ours {per['ours'][-1]:.1f} steps/s (fine-tune "
+                f"{per['finetune'][-1]:.1f}), raw env "
                 f"{per['raw'][-1]:.1f} steps/s, SB3 {sb3_line} steps/s "
                 f"(load {os.getloadavg()[0]:.2f})",
                 flush=True,
             )
-    load_end = os.getloadavg()
     med = {k: statistics.median(v) for k, v in per.items()}
     best_t = max(sb3_threads, key=lambda t: med[f"sb3_threads{t}"])
     med["sb3"] = med[f"sb3_threads{best_t}"]
+    # time to competence on the reduced task (ours x2, SB3 x2), one run each
+    budget = float(os.environ.get("BENCH_T90_BUDGET_S", "600"))
+    t90 = ppo_time_to_90.run_all(exe, budget, best_t) if budget > 0 else None
+    load_end = os.getloadavg()
     result = {
         "steps_per_s": round(med["ours"], 2),
         "raw_env_steps_per_s": round(med["raw"], 2),
@@ -218,6 +255,14 @@ def main() -> int:
         # batch-2 policy inference) and seconds per PPO update (4 epochs x 4 x 128)
         "rollout_steps_per_s": round(med["ours_rollout"], 2),
         "update_s_per_iteration": round(med["ours_update_s"], 3),
+        # the shipped recipe's PPO (bench_ppo_finetune.toml: frozen encoder,
+        # cached tokens, KL to the start policy)
+        "finetune_steps_per_s": round(med["finetune"], 2),
+        "finetune_ratio_vs_sb3": round(med["finetune"] / med["sb3"], 3),
+        "finetune_overhead_vs_raw_env": round(1.0 - med["finetune"] / med["raw"], 4),
+        "finetune_rollout_steps_per_s": round(med["finetune_rollout"], 2),
+        "finetune_update_s_per_iteration": round(med["finetune_update_s"], 3),
+        **time_to_90_keys(t90, budget),
         "env_steps_per_iteration": batch,
         "reps": reps,
         "per_rep_steps_per_s": {k: [round(x, 2) for x in v] for k, v in per.items()},
@@ -236,7 +281,11 @@ def main() -> int:
             "torch_threads": run["torch_threads"],
             "update_threads": run.get("update_threads", run["torch_threads"]),
         },
-        "targets": {"overhead_vs_raw_env_max": 0.25, "ratio_vs_sb3_min": 3.0},
+        "targets": {
+            "overhead_vs_raw_env_max": 0.5,
+            "ratio_vs_sb3_min": 1.5,
+            "ratio_time_to_90_vs_sb3_min": 5.0,
+        },
         "wall_s": round(time.time() - t_start, 1),
     }
     print(

@@ -3,8 +3,9 @@
 //!
 //! Frames are stored as the encoder needs them: raw rgb8 `(h, w, 3)` for the
 //! trainable patch encoder (it is trained, so it must see the images in every
-//! minibatch), DINOv2 patch tokens `(tokens, dim)` when DINOv2 is used (frozen: its
-//! features are computed once per frame, never again in the update).
+//! minibatch), patch tokens `(tokens, dim)` when the encoder is frozen
+//! (DINOv2, or the patch encoder under `model.freeze = ["encoder"]`): its
+//! features are computed once per frame, never again in the update.
 
 use tch::{Device, Kind, Tensor};
 use visdyn_models::{
@@ -28,6 +29,9 @@ pub struct Agent {
     pub policy: Checkpoint<Policy>,
     pub encoder: Encoder,
     pub frames: i64,
+    /// The patch encoder is frozen (`model.freeze`): frames are stored as its
+    /// tokens, computed once.
+    pub cache_tokens: bool,
 }
 
 /// The frames an input holds: `(batch, frames, ...frame rep)`.
@@ -58,10 +62,13 @@ impl Agent {
                 }
             }
         });
+        let cache_tokens =
+            matches!(encoder, Encoder::Patch(_)) && cfg.model.freeze.iter().any(|p| p == "encoder");
         Ok(Self {
             policy,
             encoder,
             frames,
+            cache_tokens,
         })
     }
 
@@ -106,11 +113,15 @@ impl Agent {
         out
     }
 
-    /// rgb8 `(n, h, w, 3)` -> the stored frame: the same bytes (patch encoder) or
-    /// DINOv2 tokens; `None` for B3.
+    /// rgb8 `(n, h, w, 3)` -> the stored frame: the same bytes (trained patch
+    /// encoder) or the frozen encoder's tokens; `None` for B3.
     pub fn frame_rep(&self, images: &Tensor) -> Option<Tensor> {
         match &self.encoder {
             Encoder::None => None,
+            Encoder::Patch(e) if self.cache_tokens => Some(tch::no_grad(|| {
+                let x = images.permute([0, 3, 1, 2]).to_kind(Kind::Float) / 255.0;
+                e.model.forward_unchecked(&x)
+            })),
             Encoder::Patch(_) => Some(images.shallow_clone()),
             Encoder::Dinov2(e) => Some(tch::no_grad(|| {
                 let x = images_from_hwc_u8(images).expect("rgb8 images");
@@ -122,7 +133,7 @@ impl Agent {
     /// `(batch, frames, ...rep)` -> image tokens `(batch, frames, tokens, dim)`.
     pub fn image_tokens(&self, hist: &Tensor) -> Tensor {
         match &self.encoder {
-            Encoder::Patch(e) => {
+            Encoder::Patch(e) if !self.cache_tokens => {
                 let s = hist.size(); // (b, f, h, w, 3)
                 let flat = hist.reshape([s[0] * s[1], s[2], s[3], s[4]]);
                 let x = flat.permute([0, 3, 1, 2]).to_kind(Kind::Float) / 255.0;

@@ -41,6 +41,10 @@ pub struct TrainConfig {
     /// The DAgger warm start before PPO.
     #[serde(default)]
     pub imitation: ImitationConfig,
+    /// PPO fine-tuning of a pre-trained (imitation) policy: value warm-up,
+    /// regulariser to the policy PPO starts from, actor learning-rate warm-up.
+    #[serde(default)]
+    pub finetune: FinetuneConfig,
     /// Test hooks.
     #[serde(default)]
     pub debug: DebugConfig,
@@ -249,6 +253,98 @@ pub struct ImitationConfig {
     /// independent per step; in [0, 1).
     #[serde(default)]
     pub token_noise_corr: f64,
+}
+
+/// PPO fine-tuning of the policy PPO starts from (the end of this run's
+/// imitation iterations, or `model.init_from`): the recipe the field uses to
+/// keep RL from undoing what imitation taught (docs/training.md, "Fine-tuning").
+/// Counted in PPO iterations (iteration 1 is the first after imitation).
+///
+/// 1. `value_warmup_iterations`: only the value head (`policy/critic.*`)
+///    trains, the actor is frozen (PIRLNav's critic-only phase: the first
+///    policy-gradient steps then see a value that fits the policy's returns);
+/// 2. `actor_lr_warmup_iterations`: then the actor's parts join, their
+///    learning rate ramped linearly from 0 to the schedule's;
+/// 3. throughout: `+ kl_coef(j) * KL(pi || pi_ref)`, pi_ref the frozen policy
+///    PPO started from (kept in the run folder, `reference/`), the coefficient
+///    linear from `kl_coef` to `kl_coef_end` over `kl_anneal_iterations`
+///    after the warm-up (Wolczyk et al. 2024: forgetting is the failure of
+///    fine-tuning; a KL to the pre-trained policy keeps it);
+/// 4. `init_log_std`: the policy's exploration noise set to this at PPO's
+///    start (imitation's NLL leaves it at the remaining error).
+///
+/// All zero / none (the default): plain PPO.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FinetuneConfig {
+    #[serde(default)]
+    pub value_warmup_iterations: u64,
+    #[serde(default)]
+    pub actor_lr_warmup_iterations: u64,
+    #[serde(default)]
+    pub kl_coef: f64,
+    /// Default: `kl_coef` (constant).
+    #[serde(default)]
+    pub kl_coef_end: Option<f64>,
+    /// 0: constant `kl_coef`.
+    #[serde(default)]
+    pub kl_anneal_iterations: u64,
+    #[serde(default)]
+    pub init_log_std: Option<f64>,
+}
+
+/// What [`FinetuneConfig`] says for PPO iteration `j` (1-based).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FinetunePhase {
+    /// Only the value head trains.
+    pub critic_only: bool,
+    /// The actor's learning rate as a fraction of the schedule's.
+    pub actor_lr_frac: f64,
+    /// The coefficient of KL(pi || pi_ref).
+    pub kl_coef: f64,
+}
+
+impl FinetuneConfig {
+    /// Any of its parts is on (the run keeps a reference policy).
+    pub fn active(&self) -> bool {
+        self.uses_reference()
+            || self.value_warmup_iterations > 0
+            || self.init_log_std.is_some()
+            || self.actor_lr_warmup_iterations > 0
+    }
+
+    pub fn uses_reference(&self) -> bool {
+        self.kl_coef > 0.0 || self.kl_coef_end.is_some_and(|k| k > 0.0)
+    }
+
+    pub fn phase(&self, j: u64) -> FinetunePhase {
+        let w = self.value_warmup_iterations;
+        let critic_only = j <= w;
+        let after = j.saturating_sub(w); // 1.. after the warm-up
+        let actor_lr_frac = if critic_only {
+            0.0
+        } else if self.actor_lr_warmup_iterations > 0 {
+            (after as f64 / self.actor_lr_warmup_iterations as f64).min(1.0)
+        } else {
+            1.0
+        };
+        let end = self.kl_coef_end.unwrap_or(self.kl_coef);
+        let kl_coef = if critic_only || self.kl_anneal_iterations == 0 {
+            if critic_only {
+                self.kl_coef
+            } else {
+                end
+            }
+        } else {
+            let f = ((after - 1) as f64 / self.kl_anneal_iterations as f64).min(1.0);
+            self.kl_coef + (end - self.kl_coef) * f
+        };
+        FinetunePhase {
+            critic_only,
+            actor_lr_frac,
+            kl_coef,
+        }
+    }
 }
 
 /// The imitation loss's policy term (see [`ImitationConfig::loss`]).
@@ -739,6 +835,32 @@ impl TrainConfig {
             // a policy trained on another patch grid is refused before any work
             let json = d.join("policy.json");
             if let Ok(pc) = visdyn_models::checkpoint::read_config::<visdyn_models::Policy>(&json) {
+                // its frame, variant and object rows must be this run's env's
+                let mine = self.policy_config();
+                let mismatch = if pc.variant != mine.variant {
+                    Some(format!(
+                        "is a {} policy; this run trains {}",
+                        pc.variant.name(),
+                        mine.variant.name()
+                    ))
+                } else if pc.frame != mine.frame {
+                    Some(format!(
+                        "acts in the {} frame; this run's env (sim.control.command_frame) \
+                         is {}",
+                        pc.frame.name(),
+                        mine.frame.name()
+                    ))
+                } else if pc.uses_objects() && pc.privileged.p_max != mine.privileged.p_max {
+                    Some(format!(
+                        "reads {} projectile rows; this run's env gives {}",
+                        pc.privileged.p_max, mine.privileged.p_max
+                    ))
+                } else {
+                    None
+                };
+                if let Some(m) = mismatch {
+                    return Err(err("model.init_from", format!("{} {m}", json.display())));
+                }
                 let ours = self.image_grid();
                 if pc.image_frames() > 0 && pc.image_grid.is_some_and(|g| g != ours) {
                     let [r, c] = pc.image_grid.unwrap_or_default();
@@ -847,6 +969,76 @@ impl TrainConfig {
         }
         if self.eval.every > 0 && self.eval.episodes < 1 {
             return Err(err("eval.episodes", "must be >= 1 when eval.every > 0"));
+        }
+        self.validate_finetune()
+    }
+
+    /// `[finetune]`: every coefficient finite and >= 0, every warm-up and
+    /// schedule inside the run's PPO iterations, a reference to regularise to.
+    fn validate_finetune(&self) -> Result<(), ConfigError> {
+        let f = &self.finetune;
+        let ppo_iterations =
+            self.num_iterations() - self.imitation.iterations.min(self.num_iterations());
+        for (k, v) in [
+            ("finetune.kl_coef", Some(f.kl_coef)),
+            ("finetune.kl_coef_end", f.kl_coef_end),
+        ] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(err(k, format!("must be a finite number >= 0, got {v}")));
+                }
+            }
+        }
+        if let Some(s) = f.init_log_std {
+            if !(s.is_finite() && (-10.0..=2.0).contains(&s)) {
+                return Err(err(
+                    "finetune.init_log_std",
+                    format!("must be a finite log standard deviation in [-10, 2], got {s}"),
+                ));
+            }
+        }
+        if f.value_warmup_iterations >= ppo_iterations && f.value_warmup_iterations > 0 {
+            return Err(err(
+                "finetune.value_warmup_iterations",
+                format!(
+                    "must be shorter than the run's {ppo_iterations} PPO iterations (the actor \
+                     would never train), got {}",
+                    f.value_warmup_iterations
+                ),
+            ));
+        }
+        let after = ppo_iterations - f.value_warmup_iterations.min(ppo_iterations);
+        for (k, v) in [
+            (
+                "finetune.actor_lr_warmup_iterations",
+                f.actor_lr_warmup_iterations,
+            ),
+            ("finetune.kl_anneal_iterations", f.kl_anneal_iterations),
+        ] {
+            if v > after {
+                return Err(err(
+                    k,
+                    format!(
+                        "must fit in the {after} PPO iterations after the value warm-up, got {v}"
+                    ),
+                ));
+            }
+        }
+        if f.kl_anneal_iterations > 0 && f.kl_coef_end.is_none() {
+            return Err(err(
+                "finetune.kl_anneal_iterations",
+                "anneals towards finetune.kl_coef_end, which is not set",
+            ));
+        }
+        let has_start = self.imitation.iterations > 0 || self.model.init_from.is_some();
+        if (f.uses_reference() || f.value_warmup_iterations > 0 || f.init_log_std.is_some())
+            && !has_start
+        {
+            return Err(err(
+                "finetune",
+                "fine-tunes a pre-trained policy: needs imitation.iterations > 0 or \
+                 model.init_from",
+            ));
         }
         Ok(())
     }

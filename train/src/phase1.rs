@@ -10,20 +10,21 @@ use anyhow::Context;
 use tch::{Device, Kind, Tensor};
 
 use crate::agent::{Agent, Encoder, FrameHistory, NoiseProcess};
+use crate::config::FinetunePhase;
 use crate::config::TrainConfig;
 use crate::env_pool::{check_sim_config, default_python, EnvPool, EpisodeStats, Obs, PoolSpec};
 use crate::ppo::{
-    explained_variance, gae, gaussian_entropy, gaussian_log_prob, optimizer_step, ppo_loss, Adam,
-    LossCoefs,
+    explained_variance, gae, gaussian_entropy, gaussian_kl, gaussian_log_prob,
+    optimizer_step_scaled, ppo_loss, Adam, LossCoefs,
 };
 use crate::rollout::{Ablation, Budget, Models};
 use crate::run::{
     checkpoint_tmp, ensure_finite, fmt_f, open_run, progress_bar, publish_checkpoint, say,
-    CheckpointState, Csv, STATE_FORMAT, STATE_VERSION,
+    CheckpointState, Csv, Provenance, PROVENANCE_FORMAT, STATE_FORMAT, STATE_VERSION,
 };
 use visdyn_nodes::learned::ObjectSource;
 
-pub const METRICS_COLUMNS: [&str; 24] = [
+pub const METRICS_COLUMNS: [&str; 27] = [
     "iteration",
     "global_step",
     "charts/learning_rate",
@@ -48,6 +49,9 @@ pub const METRICS_COLUMNS: [&str; 24] = [
     "charts/expert_dodge_frac",
     "losses/imitation_se_dodge",
     "losses/imitation_se_steer",
+    "losses/kl_ref",
+    "charts/kl_coef",
+    "charts/actor_lr_frac",
 ];
 /// Columns that depend on the wall clock (excluded when runs are compared).
 pub const WALL_CLOCK_COLUMNS: [&str; 5] = [
@@ -69,7 +73,7 @@ pub const EPISODE_COLUMNS: [&str; 10] = [
     "gate_count",
     "hits",
 ];
-pub const EVAL_COLUMNS: [&str; 9] = [
+pub const EVAL_COLUMNS: [&str; 11] = [
     "iteration",
     "global_step",
     "episodes",
@@ -79,6 +83,8 @@ pub const EVAL_COLUMNS: [&str; 9] = [
     "return_mean",
     "length_mean",
     "time/eval_s",
+    "hit_rate",
+    "crash_rate",
 ];
 const KEEP_CHECKPOINTS: usize = 3;
 
@@ -188,13 +194,23 @@ pub struct EvalResult {
 }
 
 impl EvalResult {
-    pub fn success_rate(&self) -> f64 {
+    fn rate(&self, f: impl Fn(&EpisodeStats) -> bool) -> f64 {
         let n = self.episodes.len().max(1) as f64;
-        self.episodes
-            .iter()
-            .filter(|e| e.outcome == "success")
-            .count() as f64
-            / n
+        self.episodes.iter().filter(|e| f(e)).count() as f64 / n
+    }
+
+    pub fn success_rate(&self) -> f64 {
+        self.rate(|e| e.outcome == "success")
+    }
+
+    /// Episodes with at least one projectile hit.
+    pub fn hit_rate(&self) -> f64 {
+        self.rate(|e| e.hits > 0)
+    }
+
+    /// Episodes ended by a collision or leaving the arena.
+    pub fn crash_rate(&self) -> f64 {
+        self.rate(|e| e.outcome == "crash" || e.outcome == "out_of_bounds")
     }
 }
 
@@ -271,6 +287,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
     let mut envs = Envs::start(cfg, &agent, state.as_ref(), iteration0 < k_im)?;
     let mut im_data = imitation_data(cfg, run_dir, &envs, state.as_ref(), iteration0)?;
     let mut eval_pool: Option<EnvPool> = None;
+    let mut reference: Option<Agent> = None;
 
     let bar = progress_bar(
         opts.progress,
@@ -290,11 +307,36 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
 
     for iteration in (iteration0 + 1)..=num_iterations {
         let it_start = Instant::now();
-        tch::manual_seed(iteration_seed(cfg.run.seed, iteration));
         let schedule = Schedule::of(cfg, iteration);
+        // fine-tuning: its phase in PPO iteration j = iteration - k_im; the
+        // policy PPO starts from, kept (made at PPO's first iteration; before
+        // the iteration's seed, as its initialisation draws from libtorch's
+        // generator: a resumed run loads it at another iteration)
+        let finetune = schedule.finetune;
+        if finetune.is_some() && cfg.finetune.active() && reference.is_none() {
+            reference = Some(start_finetune(cfg, run_dir, &agent)?);
+        }
+        tch::manual_seed(iteration_seed(cfg.run.seed, iteration));
         if !schedule.imitating {
             envs.drop_expert_labels(cfg)?;
         }
+        let lr_scale: Option<Vec<f64>> = finetune.map(|ph| {
+            named
+                .iter()
+                .map(|(name, t)| {
+                    let critic = name.starts_with("policy/critic.");
+                    // the frozen actor builds no graph in the critic-only phase
+                    let _ = t
+                        .shallow_clone()
+                        .set_requires_grad(critic || !ph.critic_only);
+                    if critic {
+                        1.0
+                    } else {
+                        ph.actor_lr_frac
+                    }
+                })
+                .collect()
+        });
 
         // ---- rollout ---------------------------------------------------------
         let batch = collect(
@@ -311,7 +353,14 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         let update_threads = cfg.run.update_threads.unwrap_or(cfg.run.torch_threads);
         tch::set_num_threads(update_threads);
         let mut step = |loss: &Tensor| {
-            optimizer_step(&params, &mut adam, loss, cfg.ppo.max_grad_norm, schedule.lr)
+            optimizer_step_scaled(
+                &params,
+                &mut adam,
+                loss,
+                cfg.ppo.max_grad_norm,
+                schedule.lr,
+                lr_scale.as_deref(),
+            )
         };
         let update = if schedule.imitating {
             imitation_update(
@@ -324,7 +373,14 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                 &mut step,
             )?
         } else {
-            ppo_update(cfg, &agent, &batch, iteration, run_dir, &mut step)?
+            let ph = finetune.expect("a PPO iteration");
+            let reg = match &reference {
+                Some(r) if ph.kl_coef > 0.0 => {
+                    Some((reference_outputs(cfg, r, &batch), ph.kl_coef))
+                }
+                _ => None,
+            };
+            ppo_update(cfg, &agent, &batch, iteration, run_dir, ph, reg, &mut step)?
         };
         tch::set_num_threads(cfg.run.torch_threads);
         let update_s = it_start.elapsed().as_secs_f64() - rollout_s;
@@ -431,7 +487,7 @@ fn resume(
     );
     load_weights(agent, ck)?;
     adam.load_moments(named, &ck.join("optimizer.safetensors"))?;
-    adam.step = state.adam_step;
+    adam.restore_step(state.adam_step);
     for (name, len) in &state.csv_bytes {
         Csv::truncate(&run_dir.join(name), *len)?;
     }
@@ -443,6 +499,8 @@ fn resume(
 #[derive(Debug, Clone, Copy)]
 pub struct Schedule {
     pub imitating: bool,
+    /// PPO iterations: the fine-tune's phase ([`crate::config::FinetuneConfig`]).
+    pub finetune: Option<FinetunePhase>,
     /// The probability that an env flies the expert's action (0 under PPO).
     pub beta: f64,
     pub lr: f64,
@@ -472,6 +530,7 @@ impl Schedule {
         };
         Self {
             imitating,
+            finetune: (!imitating).then(|| cfg.finetune.phase(iteration - k_im)),
             beta,
             lr,
         }
@@ -541,6 +600,9 @@ impl Logs {
             fmt_f(u.on_policy.dodge_frac),
             fmt_f(u.on_policy.se_dodge),
             fmt_f(u.on_policy.se_steer),
+            fmt_f(mean(&u.kl_ref)),
+            fmt_f(schedule.finetune.map(|f| f.kl_coef)),
+            fmt_f(schedule.finetune.map(|f| f.actor_lr_frac)),
         ])?;
         Ok(format!(
             "return {} success {} episodes {} sps {sps:.0} wall {wall:.0}s",
@@ -570,10 +632,14 @@ impl Logs {
             fmt_f(f(&|x| x.episode_return)),
             fmt_f(f(&|x| x.length as f64)),
             fmt_f(Some(eval_s)),
+            fmt_f(Some(res.hit_rate())),
+            fmt_f(Some(res.crash_rate())),
         ])?;
         Ok(format!(
-            "success {:.2} gates {:.2} return {:.2} ({} episodes)",
+            "success {:.2} hit {:.2} crash {:.2} gates {:.2} return {:.2} ({} episodes)",
             res.success_rate(),
+            res.hit_rate(),
+            res.crash_rate(),
             f(&|x| x.gates_passed as f64).unwrap_or(0.0),
             f(&|x| x.episode_return).unwrap_or(0.0),
             e.len()
@@ -896,6 +962,8 @@ struct UpdateStats {
     imitation_loss: Option<f64>,
     imitation_entropy: Option<f64>,
     on_policy: OnPolicyError,
+    /// Fine-tuning: KL(pi || pi_ref) of each minibatch.
+    kl_ref: Vec<f64>,
 }
 
 /// The imitation iterations' update: the policy's mean fitted to the expert's
@@ -988,12 +1056,19 @@ fn imitation_update(
 
 /// PPO's update (CleanRL's): `update_epochs` epochs of shuffled minibatches of
 /// the clipped surrogate + value + entropy loss, stopping early past `target_kl`.
+///
+/// Fine-tuning ([`FinetunePhase`]): in the critic-only phase the loss is the
+/// value term alone; `reg` = (pi_ref's mean and log std on the batch, coef)
+/// adds `coef * KL(pi || pi_ref)`.
+#[allow(clippy::too_many_arguments)]
 fn ppo_update(
     cfg: &TrainConfig,
     agent: &Agent,
     b: &Batch,
     iteration: u64,
     run_dir: &Path,
+    phase: FinetunePhase,
+    reg: Option<((Tensor, Tensor), f64)>,
     step: &mut dyn FnMut(&Tensor) -> f64,
 ) -> anyhow::Result<UpdateStats> {
     let batch_size = cfg.batch_size();
@@ -1030,6 +1105,22 @@ fn ppo_update(
                 &entropy,
                 coefs,
             );
+            if phase.critic_only {
+                parts.loss = &parts.v_loss * coefs.vf_coef;
+            }
+            if let Some(((ref_mean, ref_log_std), coef)) = &reg {
+                let kl = gaussian_kl(
+                    &out.mean,
+                    &out.log_std,
+                    &ref_mean.index_select(0, &idx),
+                    &ref_log_std.index_select(0, &idx),
+                )
+                .mean(Kind::Float);
+                stats.kl_ref.push(kl.double_value(&[]));
+                if !phase.critic_only {
+                    parts.loss = &parts.loss + &kl * *coef;
+                }
+            }
             if cfg.debug.inject_nan_at_iteration == Some(iteration) {
                 parts.loss = &parts.loss * f64::NAN;
             }
@@ -1055,6 +1146,64 @@ fn ppo_update(
         }
     }
     Ok(stats)
+}
+
+/// Fine-tuning starts (PPO's first iteration): `finetune.init_log_std` set,
+/// then the policy as it is now kept in `<run>/reference/` (PPO's start,
+/// pi_ref of the regulariser), and loaded as a frozen agent. A resumed run
+/// finds the folder and loads it as it was.
+fn start_finetune(cfg: &TrainConfig, run_dir: &Path, agent: &Agent) -> anyhow::Result<Agent> {
+    let dir = run_dir.join(REFERENCE);
+    if !dir.join("policy.safetensors").exists() {
+        if let Some(v) = cfg.finetune.init_log_std {
+            tch::no_grad(|| {
+                let vars = agent.policy.vs.variables();
+                let t = vars.get("log_std").expect("the policy's log_std");
+                let _ = t.shallow_clone().fill_(v);
+            });
+        }
+        let tmp = run_dir.join(format!(".tmp-{REFERENCE}"));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp)?;
+        agent.policy.save(&tmp.join("policy"))?;
+        if let Encoder::Patch(e) = &agent.encoder {
+            e.save(&tmp.join("encoder"))?;
+        }
+        std::fs::rename(&tmp, &dir)
+            .with_context(|| format!("keeping the fine-tune's reference in {}", dir.display()))?;
+    }
+    let r = Agent::new(cfg, Device::Cpu)?;
+    load_weights(&r, &dir)
+        .with_context(|| format!("the fine-tune's reference {}", dir.display()))?;
+    r.policy.vs.variables().values().for_each(|t| {
+        let _ = t.shallow_clone().set_requires_grad(false);
+    });
+    Ok(r)
+}
+
+/// `<run>/reference/`: the policy PPO started from (fine-tuning's pi_ref).
+pub const REFERENCE: &str = "reference";
+
+/// pi_ref's mean and log std on every sample of the batch (no gradient), in
+/// minibatch-sized chunks.
+fn reference_outputs(cfg: &TrainConfig, r: &Agent, b: &Batch) -> (Tensor, Tensor) {
+    let n = b.actions.size()[0];
+    let chunk = cfg.minibatch_size() as i64;
+    let (mut means, mut stds) = (Vec::new(), Vec::new());
+    tch::no_grad(|| {
+        for start in (0..n).step_by(chunk as usize) {
+            let len = chunk.min(n - start);
+            let out = r.forward(
+                b.hist.as_ref().map(|h| h.narrow(0, start, len)).as_ref(),
+                &b.privileged.narrow(0, start, len),
+                &b.mask.narrow(0, start, len),
+                &b.prev.narrow(0, start, len),
+            );
+            means.push(out.mean);
+            stds.push(out.log_std);
+        }
+    });
+    (Tensor::cat(&means, 0), Tensor::cat(&stds, 0))
 }
 
 /// The imitation loss of a minibatch: `(total, squared error)`. The policy part is
@@ -1169,8 +1318,42 @@ pub fn save_checkpoint(
     adam.write_moments(named, &tmp.join("optimizer.safetensors"))?;
     std::fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state)?)?;
     std::fs::write(tmp.join("config.toml"), cfg.to_toml())?;
+    provenance(cfg, run_dir, state)?.write(&tmp)?;
     publish_checkpoint(&tmp, &final_dir, KEEP_CHECKPOINTS)?;
     Ok(())
+}
+
+/// The checkpoint's [`Provenance`]: this run's imitation and PPO iterations
+/// and env steps up to `state`, on top of those of `model.init_from`.
+pub fn provenance(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    state: &CheckpointState,
+) -> anyhow::Result<Provenance> {
+    let from = match &cfg.model.init_from {
+        Some(d) => Provenance::read(d)?.map(Box::new),
+        None => None,
+    };
+    let (im0, ppo0, steps0) = Provenance::counts(&from);
+    let im = state.iteration.min(cfg.imitation.iterations);
+    Ok(Provenance {
+        format: PROVENANCE_FORMAT.into(),
+        version: 1,
+        phase: "phase1".into(),
+        run: run_dir.display().to_string(),
+        checkpoint: format!("iter-{:06}", state.iteration),
+        seed: cfg.run.seed,
+        imitation_iterations: im0 + im,
+        ppo_iterations: ppo0 + state.iteration - im,
+        env_steps: steps0 + state.global_step,
+        phase2_rounds: None,
+        from,
+        from_path: cfg
+            .model
+            .init_from
+            .as_ref()
+            .map(|d| d.display().to_string()),
+    })
 }
 
 /// Loads a checkpoint's weights into the agent (names and shapes checked).

@@ -53,7 +53,7 @@ use crate::ppo::{optimizer_step, Adam};
 use crate::rollout::{Ablation, Budget, Models, StepView};
 use crate::run::{
     checkpoint_tmp, ensure_finite, fmt_f, latest_checkpoint, open_run, progress_bar,
-    publish_checkpoint, Csv,
+    publish_checkpoint, Csv, Provenance, PROVENANCE_FORMAT,
 };
 
 /// The phase-1 checkpoint folder `policy.checkpoint` names (a run folder: its latest).
@@ -852,7 +852,7 @@ pub fn train(cfg: &Phase2Config, opts: &RunOptions) -> anyhow::Result<Phase2Summ
         );
         load_params(&named, &ck.join("trainable.safetensors"))?;
         adam.load_moments(&named, &ck.join("optimizer.safetensors"))?;
-        adam.step = state.adam_step;
+        adam.restore_step(state.adam_step);
         round0 = state.round;
         updates = state.updates;
         env_steps = state.env_steps;
@@ -1050,6 +1050,26 @@ fn save_checkpoint(
     adam.write_moments(named, &tmp.join("optimizer.safetensors"))?;
     std::fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state)?)?;
     std::fs::write(tmp.join("config.toml"), cfg.to_toml())?;
+    // where the agent's parts came from: its frozen policy's training, then
+    // these rounds
+    let ck1 = policy_checkpoint(&cfg.policy.checkpoint)?;
+    let from = Provenance::read(&ck1)?.map(Box::new);
+    let (im, ppo, steps) = Provenance::counts(&from);
+    Provenance {
+        format: PROVENANCE_FORMAT.into(),
+        version: 1,
+        phase: "phase2".into(),
+        run: run_dir.display().to_string(),
+        checkpoint: format!("iter-{:06}", state.round),
+        seed: cfg.run.seed,
+        imitation_iterations: im,
+        ppo_iterations: ppo,
+        env_steps: steps,
+        phase2_rounds: Some(state.round),
+        from,
+        from_path: Some(ck1.display().to_string()),
+    }
+    .write(&tmp)?;
     publish_checkpoint(&tmp, &final_dir, KEEP_CHECKPOINTS)?;
     Ok(())
 }

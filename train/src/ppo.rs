@@ -155,6 +155,21 @@ pub fn gaussian_log_prob(action: &Tensor, mean: &Tensor, log_std: &Tensor) -> Te
     lp.sum_dim_intlist(-1, false, Kind::Float)
 }
 
+/// KL(N(mean, std) || N(ref_mean, ref_std)) of diagonal Gaussians, summed over
+/// the action dims: `(batch,)` (the fine-tune's regulariser to the policy PPO
+/// started from).
+pub fn gaussian_kl(
+    mean: &Tensor,
+    log_std: &Tensor,
+    ref_mean: &Tensor,
+    ref_log_std: &Tensor,
+) -> Tensor {
+    let var = (log_std * 2.0).exp();
+    let ref_var = (ref_log_std * 2.0).exp();
+    let kl = ref_log_std - log_std + (var + (mean - ref_mean).square()) / (ref_var * 2.0) - 0.5;
+    kl.sum_dim_intlist(-1, false, Kind::Float)
+}
+
 /// Entropy of the diagonal Gaussian summed over the action dims: `(batch,)`.
 pub fn gaussian_entropy(log_std: &Tensor) -> Tensor {
     (log_std + 0.5 + HALF_LOG_2PI).sum_dim_intlist(-1, false, Kind::Float)
@@ -185,14 +200,25 @@ pub fn explained_variance(y_pred: &[f32], y_true: &[f32]) -> f64 {
 /// Adam over a fixed list of parameters, with its state in plain tensors so a
 /// checkpoint can hold it (tch's optimizer state is not exportable). Same update as
 /// `torch.optim.Adam` (not AdamW; no weight decay; no amsgrad).
+///
+/// Each parameter keeps its own step count for the bias correction (as
+/// `torch.optim.Adam`'s per-parameter `state["step"]`), so a part that joins
+/// late ([`Self::step_scaled`] with scale 0 until then: a fine-tune's frozen
+/// actor) starts with Adam's first-step size, not an uncorrected one.
 #[derive(Debug)]
 pub struct Adam {
     pub beta1: f64,
     pub beta2: f64,
     pub eps: f64,
+    /// Calls of [`Self::step`] / [`Self::step_scaled`].
     pub step: i64,
+    /// Updates each parameter has had.
+    pub steps: Vec<i64>,
     pub exp_avg: Vec<Tensor>,
     pub exp_avg_sq: Vec<Tensor>,
+    /// Parameters whose step count was not in the loaded moments (an older
+    /// checkpoint): they take [`Self::restore_step`]'s.
+    missing_steps: Vec<bool>,
 }
 
 impl Adam {
@@ -202,8 +228,21 @@ impl Adam {
             beta2: 0.999,
             eps,
             step: 0,
+            steps: vec![0; params.len()],
             exp_avg: params.iter().map(|p| p.zeros_like()).collect(),
             exp_avg_sq: params.iter().map(|p| p.zeros_like()).collect(),
+            missing_steps: vec![false; params.len()],
+        }
+    }
+
+    /// A resumed run's step count (the checkpoint's `adam_step`); parameters
+    /// whose own count the moments file did not hold take it too.
+    pub fn restore_step(&mut self, step: i64) {
+        self.step = step;
+        for (s, m) in self.steps.iter_mut().zip(&self.missing_steps) {
+            if *m {
+                *s = step;
+            }
         }
     }
 
@@ -221,6 +260,7 @@ impl Adam {
                 format!("exp_avg_sq/{name}"),
                 self.exp_avg_sq[k].shallow_clone(),
             ));
+            opt.push((format!("step/{name}"), Tensor::from_slice(&[self.steps[k]])));
         }
         Tensor::write_safetensors(&opt, path)
     }
@@ -251,21 +291,39 @@ impl Adam {
                 );
                 *dst = t.to_kind(p.kind());
             }
+            match file.get(&format!("step/{name}")) {
+                Some(t) => {
+                    self.steps[k] = t.int64_value(&[0]);
+                    self.missing_steps[k] = false;
+                }
+                None => self.missing_steps[k] = true,
+            }
         }
         Ok(())
     }
 
     /// One update with learning rate `lr` from the parameters' `.grad()`.
     pub fn step(&mut self, params: &[Tensor], lr: f64) {
+        self.step_scaled(params, lr, None)
+    }
+
+    /// [`Self::step`] with parameter k's learning rate `lr * scale[k]`; a
+    /// parameter of scale 0 is left alone (no update, its moments and step
+    /// count untouched).
+    pub fn step_scaled(&mut self, params: &[Tensor], lr: f64, scale: Option<&[f64]>) {
         self.step += 1;
-        let bc1 = 1.0 - self.beta1.powi(self.step as i32);
-        let bc2 = 1.0 - self.beta2.powi(self.step as i32);
         tch::no_grad(|| {
             for (k, p) in params.iter().enumerate() {
                 let g = p.grad();
-                if !g.defined() {
+                let s = scale.map_or(1.0, |s| s[k]);
+                if !g.defined() || s == 0.0 {
                     continue;
                 }
+                self.steps[k] += 1;
+                let n = self.steps[k] as i32;
+                let bc1 = 1.0 - self.beta1.powi(n);
+                let bc2 = 1.0 - self.beta2.powi(n);
+                let lr = lr * s;
                 let m = &mut self.exp_avg[k];
                 let v = &mut self.exp_avg_sq[k];
                 let _ = m.g_mul_scalar_(self.beta1);
@@ -290,6 +348,19 @@ pub fn optimizer_step(
     max_norm: f64,
     lr: f64,
 ) -> f64 {
+    optimizer_step_scaled(params, adam, loss, max_norm, lr, None)
+}
+
+/// [`optimizer_step`] with per-parameter learning-rate scales
+/// ([`Adam::step_scaled`]; 0 leaves a parameter as it is).
+pub fn optimizer_step_scaled(
+    params: &[Tensor],
+    adam: &mut Adam,
+    loss: &Tensor,
+    max_norm: f64,
+    lr: f64,
+    scale: Option<&[f64]>,
+) -> f64 {
     for p in params {
         let mut g = p.grad();
         if g.defined() {
@@ -298,7 +369,7 @@ pub fn optimizer_step(
     }
     loss.backward();
     let norm = clip_grad_norm(params, max_norm);
-    adam.step(params, lr);
+    adam.step_scaled(params, lr, scale);
     norm
 }
 

@@ -677,7 +677,7 @@ pub fn train(cfg: &PretrainConfig, opts: &PretrainOptions) -> anyhow::Result<Pre
         read_named_into(&s_named, &ck.join("student.safetensors"))?;
         read_named_into(&t_named, &ck.join("teacher.safetensors"))?;
         adam.load_moments(&s_named, &ck.join("optimizer.safetensors"))?;
-        adam.step = state.adam_step;
+        adam.restore_step(state.adam_step);
         let c: std::collections::HashMap<String, Tensor> =
             Tensor::read_safetensors(ck.join("center.safetensors"))?
                 .into_iter()

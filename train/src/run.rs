@@ -269,3 +269,72 @@ pub fn ensure_finite(value: f64, what: &str, at: &str, run_dir: &Path) -> anyhow
          last good checkpoint: {kept}"
     )
 }
+
+/// `provenance.json` of a checkpoint (and of a shipped agent folder): where its
+/// weights came from and how much training is in them, counted from scratch
+/// through every start it was trained from (`from`: an `init_from` policy, a
+/// phase-2 run's frozen policy). Written by the trainer with each checkpoint;
+/// `scripts/ship_model.sh` adds `shipped`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    pub format: String,
+    pub version: u32,
+    /// `phase1` or `phase2`.
+    pub phase: String,
+    /// The run folder, as the trainer was given it.
+    pub run: String,
+    /// The checkpoint folder's name (`iter-000150`, `round-0010`).
+    pub checkpoint: String,
+    pub seed: u64,
+    /// DAgger iterations, PPO iterations and env steps of phase 1 in these
+    /// weights, including those of `from`.
+    pub imitation_iterations: u64,
+    pub ppo_iterations: u64,
+    pub env_steps: u64,
+    /// Phase 2: the dynamics module's rounds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub phase2_rounds: Option<u64>,
+    /// The provenance of the weights this run started from (none: from scratch,
+    /// or a start without a provenance: `from_path` says which).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub from: Option<Box<Provenance>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub from_path: Option<String>,
+}
+
+pub const PROVENANCE_FORMAT: &str = "visdyn-train/provenance";
+pub const PROVENANCE_FILE: &str = "provenance.json";
+
+impl Provenance {
+    /// The provenance a checkpoint folder holds (None: it has none, e.g. one
+    /// written before provenance existed).
+    pub fn read(dir: &Path) -> anyhow::Result<Option<Self>> {
+        use anyhow::Context;
+        let p = dir.join(PROVENANCE_FILE);
+        if !p.exists() {
+            return Ok(None);
+        }
+        let v: Self = serde_json::from_slice(&std::fs::read(&p)?)
+            .with_context(|| format!("{}", p.display()))?;
+        anyhow::ensure!(
+            v.format == PROVENANCE_FORMAT && v.version == 1,
+            "{}: not a {PROVENANCE_FORMAT} v1 file",
+            p.display()
+        );
+        Ok(Some(v))
+    }
+
+    /// The training counts of a start (`start`: a checkpoint or agent folder):
+    /// its provenance, or zeros when it has none.
+    pub fn counts(from: &Option<Box<Provenance>>) -> (u64, u64, u64) {
+        from.as_ref().map_or((0, 0, 0), |f| {
+            (f.imitation_iterations, f.ppo_iterations, f.env_steps)
+        })
+    }
+
+    pub fn write(&self, dir: &Path) -> std::io::Result<()> {
+        let mut bytes = serde_json::to_vec_pretty(self).expect("provenance serializes");
+        bytes.push(b'\n');
+        std::fs::write(dir.join(PROVENANCE_FILE), bytes)
+    }
+}

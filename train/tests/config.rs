@@ -77,7 +77,30 @@ fn every_committed_and_shipped_config_parses_with_its_phases_parser() {
                 .unwrap_or_else(|e| panic!("{name}: {e}"));
         } else if *phase == 1 {
             // phase 1: everything, the sim table by the simulator too
-            let cfg = TrainConfig::load(p).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let mut cfg: TrainConfig = load_toml(
+                p,
+                visdyn_train::config::RETIRED_PHASE1,
+                |_: &TrainConfig| Ok(()),
+            )
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+            // a start in a run folder (a fine-tune of a run's imitation-final)
+            // exists once that run is done: a policy of the config's own
+            // variant and sizes stands in for it
+            let _start = match &cfg.model.init_from {
+                Some(d) if d.starts_with("runs") && !d.exists() => {
+                    let tmp = tempfile::tempdir().unwrap();
+                    visdyn_models::Checkpoint::<visdyn_models::Policy>::new(
+                        &cfg.policy_config(),
+                        tch::Device::Cpu,
+                    )
+                    .unwrap()
+                    .save(&tmp.path().join("policy"))
+                    .unwrap();
+                    cfg.model.init_from = Some(tmp.path().to_path_buf());
+                    Some(tmp)
+                }
+                _ => None,
+            };
             check_config(&cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
         } else {
             // phase 2: the values (the paths name run folders that exist once
@@ -393,4 +416,124 @@ fn a_frozen_vit_takes_its_architecture_from_its_checkpoint_and_a_grid_mismatch_i
         err.contains("model.init_from") && err.contains("8x8") && err.contains("4x4"),
         "{err}"
     );
+}
+
+/// `[finetune]` (issue 26): an impossible regulariser, warm-up or schedule
+/// fails before any work, naming the key; so does a fine-tune with nothing
+/// pre-trained to start from.
+#[test]
+fn an_impossible_finetune_names_the_key() {
+    // 320 steps / 32 per batch = 10 iterations: 2 imitation, 8 PPO
+    let ten = base().replace("total_steps = 64", "total_steps = 320");
+    let with = |table: &str| format!("{ten}\n[imitation]\niterations = 2\n\n[finetune]\n{table}");
+    // the good one parses and checks
+    let ok = with(
+        "value_warmup_iterations = 2\nactor_lr_warmup_iterations = 2\nkl_coef = 1.0\n\
+         kl_coef_end = 0.1\nkl_anneal_iterations = 6\ninit_log_std = -1.0\n",
+    );
+    let cfg = TrainConfig::from_toml(&ok, "ok.toml").unwrap();
+    common::python();
+    check_config(&cfg).unwrap();
+    for (table, key, why) in [
+        ("kl_coef = -0.5\n", "finetune.kl_coef", ">= 0"),
+        ("kl_coef = nan\n", "finetune.kl_coef", ">= 0"),
+        ("kl_coef = inf\n", "finetune.kl_coef", ">= 0"),
+        (
+            "kl_coef = 1.0\nkl_coef_end = -1.0\n",
+            "finetune.kl_coef_end",
+            ">= 0",
+        ),
+        ("init_log_std = nan\n", "finetune.init_log_std", "finite"),
+        ("init_log_std = 5.0\n", "finetune.init_log_std", "[-10, 2]"),
+        // 8 PPO iterations: a warm-up of 8 would never train the actor
+        (
+            "value_warmup_iterations = 8\n",
+            "finetune.value_warmup_iterations",
+            "8 PPO",
+        ),
+        (
+            "value_warmup_iterations = 20\n",
+            "finetune.value_warmup_iterations",
+            "shorter",
+        ),
+        (
+            "value_warmup_iterations = 4\nactor_lr_warmup_iterations = 5\n",
+            "finetune.actor_lr_warmup_iterations",
+            "4 PPO iterations after",
+        ),
+        (
+            "kl_coef = 1.0\nkl_coef_end = 0.0\nkl_anneal_iterations = 9\n",
+            "finetune.kl_anneal_iterations",
+            "fit",
+        ),
+        (
+            "kl_coef = 1.0\nkl_anneal_iterations = 4\n",
+            "finetune.kl_anneal_iterations",
+            "kl_coef_end",
+        ),
+        (
+            "value_warmup_iterations = -1\n",
+            "value_warmup_iterations",
+            "",
+        ),
+        ("kl_cof = 1.0\n", "kl_cof", ""),
+    ] {
+        let e = error_of(&with(table));
+        assert!(
+            e.contains(key) && e.contains(why),
+            "{table:?} -> {key} ({why}): {e}"
+        );
+    }
+    // nothing pre-trained: no imitation iterations, no init_from
+    let e = error_of(&format!("{ten}\n[finetune]\nkl_coef = 1.0\n"));
+    assert!(e.contains("`finetune`") && e.contains("init_from"), "{e}");
+}
+
+/// A start (`model.init_from`) whose variant, frame or object rows are not
+/// the run's env's is refused before any work, both named.
+#[test]
+fn an_init_from_policy_of_another_frame_variant_or_rows_is_refused() {
+    use visdyn_models::{Checkpoint, Policy, PolicyConfig, PolicyVariant};
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig::from_toml(&base(), "smoke.toml").unwrap();
+    let mine = cfg.policy_config();
+    let frame_other = if mine.frame == CommandFrame::Heading {
+        CommandFrame::World
+    } else {
+        CommandFrame::Heading
+    };
+    let mut rows = mine.clone();
+    rows.privileged.p_max += 2;
+    for (name, pc, want) in [
+        (
+            "frame",
+            PolicyConfig {
+                frame: frame_other,
+                ..mine.clone()
+            },
+            "frame",
+        ),
+        (
+            "variant",
+            PolicyConfig::for_variant(PolicyVariant::B3NoImage),
+            "b3_no_image policy",
+        ),
+        ("rows", rows, "projectile rows"),
+    ] {
+        let init = tmp.path().join(name);
+        std::fs::create_dir_all(&init).unwrap();
+        Checkpoint::<Policy>::new(&pc, tch::Device::Cpu)
+            .unwrap()
+            .save(&init.join("policy"))
+            .unwrap();
+        let text = base().replace(
+            "[model]\n",
+            &format!("[model]\ninit_from = {:?}\n", init.display()),
+        );
+        let e = error_of(&text);
+        assert!(
+            e.contains("model.init_from") && e.contains(want),
+            "{name}: {e}"
+        );
+    }
 }

@@ -1,0 +1,291 @@
+"""Time to competence for ``make bench-ppo``: wall seconds of training from
+scratch until 90% episode success on the reduced task (one gate, no
+projectiles: ``train/configs/phase1_reduced.toml``'s world), stopped at a stated
+budget.
+
+Every side is judged the same way: every ``EVAL_EVERY_STEPS`` env steps, the
+policy's deterministic action on ``EVAL_EPISODES`` fixed episodes (seeds of the
+``phase1_eval`` block, validation data; the same seeds for every side); the
+time is the training wall clock at the first evaluation with success >= 0.9,
+the evaluations' own time taken out. None when the budget ran out first.
+
+* ours, PPO alone: ``train phase1`` on the reduced config from scratch;
+* ours, imitation then PPO: the same with ``imitation.iterations`` DAgger
+  iterations on the scripted expert first (the expert is the teacher: its
+  labels are training labels, never a flight input);
+* SB3 PPO ``MultiInputPolicy`` on image + the privileged vector (the same
+  inputs as ours) and ``CnnPolicy`` on the image alone, the same env,
+  ``SubprocVecEnv`` with the same number of envs and the same PPO
+  hyperparameters.
+
+Our evaluation flies the policy as the nodes do (the mean action through
+``cmd_vel``'s safety: speed clamp and acceleration limit); SB3's sends its
+deterministic action to the env (which clamps to the speed cap).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+REDUCED = ROOT / "train" / "configs" / "phase1_reduced.toml"
+EVAL_EPISODES = 20
+EVAL_EVERY_ITERATIONS = 10  # x 512 env steps
+EVAL_SEED = 1_000_000  # seeds.toml "phase1_eval"
+IMITATION_ITERATIONS = 20
+
+
+def _reduced() -> dict:
+    return tomllib.loads(REDUCED.read_text())
+
+
+def _toml(d: dict) -> str:
+    out: list[str] = []
+
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    def table(prefix: str, t: dict) -> None:
+        scalars = {k: v for k, v in t.items() if not isinstance(v, dict)}
+        if prefix:
+            out.append(f"[{prefix}]")
+        out.extend(f"{k} = {val(v)}" for k, v in scalars.items())
+        out.append("")
+        for k, v in t.items():
+            if isinstance(v, dict):
+                table(f"{prefix}.{k}" if prefix else k, v)
+
+    table("", d)
+    return "\n".join(out)
+
+
+def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
+    """Our trainer on the reduced task; its eval.csv judged as it is written."""
+    cfg = _reduced()
+    name = "t90_imitation_ppo" if imitation else "t90_ppo"
+    cfg["run"]["name"] = name
+    cfg["run"]["total_steps"] = 10_000_000  # the budget stops it
+    cfg["run"]["update_threads"] = 2
+    cfg["run"]["checkpoint_every"] = 1_000_000
+    cfg["eval"] = {"every": EVAL_EVERY_ITERATIONS, "episodes": EVAL_EPISODES, "seed": EVAL_SEED}
+    if imitation:
+        cfg["imitation"] = {"iterations": IMITATION_ITERATIONS, "beta_start": 1.0}
+    path = runs / f"{name}.toml"
+    path.write_text(_toml(cfg))
+    run_dir = runs / name
+    proc = subprocess.Popen(
+        [str(exe), "phase1", "--config", str(path), "--runs-dir", str(runs)]
+        + ["--name", name, "--no-plot", "--log-every", "0"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    t0 = time.perf_counter()
+    result = {"time_to_90_s": None, "env_steps": None, "evals": []}
+    try:
+        while True:
+            time.sleep(0.5)
+            rows = _rows(run_dir / "eval.csv")
+            metrics = {r["iteration"]: r for r in _rows(run_dir / "metrics.csv")}
+            eval_s = 0.0
+            result["evals"] = []
+            for r in rows:
+                eval_s += float(r["time/eval_s"])
+                m = metrics.get(r["iteration"])
+                if m is None:
+                    continue
+                # the training wall clock at this evaluation, evaluations taken out
+                train_s = float(m["time/wall_s"]) - (eval_s - float(r["time/eval_s"]))
+                succ = float(r["success_rate"])
+                result["evals"].append([int(r["global_step"]), round(train_s, 1), succ])
+                if succ >= 0.9 and result["time_to_90_s"] is None:
+                    result["time_to_90_s"] = round(train_s, 1)
+                    result["env_steps"] = int(r["global_step"])
+            if result["time_to_90_s"] is not None:
+                break
+            if proc.poll() is not None:
+                raise SystemExit(f"train phase1 ({name}) ended:\n{proc.stderr.read()[-4000:]}")
+            if time.perf_counter() - t0 > budget_s + 60:
+                break
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+    if result["time_to_90_s"] is not None and result["time_to_90_s"] > budget_s:
+        result["time_to_90_s"] = None
+    result["budget_s"] = budget_s
+    return result
+
+
+def _rows(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    # a row being written: all its fields or none
+    return [r for r in rows if None not in r.values() and all(v is not None for v in r.values())]
+
+
+SB3_CHILD = r"""
+import json, sys, time, warnings
+import gymnasium as gym
+import numpy as np
+import torch
+cfg = json.loads(sys.argv[1])
+torch.set_num_threads(cfg["threads"])
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import SubprocVecEnv
+
+class ImageOnly(gym.ObservationWrapper):
+    def __init__(self, env):
+        super().__init__(env)
+        self.observation_space = env.observation_space["image"]
+    def observation(self, obs):
+        return obs["image"]
+
+class KeepStats(gym.Wrapper):
+    # SB3's Monitor owns info["episode"]: the simulator's goes to visdyn_episode
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        if "episode" in info:
+            info = dict(info)
+            info["visdyn_episode"] = info.pop("episode")
+        return obs, r, term, trunc, info
+
+def env(image_only):
+    warnings.simplefilter("ignore")
+    from visdyn_bridge.sim.config import SimConfig
+    from visdyn_bridge.sim.env import VisdynEnv
+    e = KeepStats(VisdynEnv(SimConfig.from_dict(cfg["sim"])))
+    return ImageOnly(e) if image_only else e
+
+def make(i):
+    def f():
+        from stable_baselines3.common.monitor import Monitor
+        return Monitor(env(cfg["image_only"]))
+    return f
+
+class Judge(BaseCallback):
+    def __init__(self):
+        super().__init__()
+        self.eval_env = env(cfg["image_only"])
+        self.next_eval = cfg["eval_every"]
+        self.eval_s = 0.0
+        self.t0 = time.perf_counter()
+        self.evals = []
+        self.hit = None
+    def success(self):
+        ok = 0
+        for k in range(cfg["eval_episodes"]):
+            obs, _ = self.eval_env.reset(seed=cfg["eval_seed"] + k)
+            while True:
+                a, _ = self.model.predict(obs, deterministic=True)
+                obs, r, term, trunc, info = self.eval_env.step(a)
+                if term or trunc:
+                    ok += info["visdyn_episode"]["outcome"] == "success"
+                    break
+        return ok / cfg["eval_episodes"]
+    def _on_step(self):
+        if self.num_timesteps < self.next_eval:
+            return True
+        self.next_eval += cfg["eval_every"]
+        t = time.perf_counter()
+        s = self.success()
+        self.eval_s += time.perf_counter() - t
+        train_s = time.perf_counter() - self.t0 - self.eval_s
+        self.evals.append([self.num_timesteps, round(train_s, 1), s])
+        if s >= 0.9:
+            self.hit = (round(train_s, 1), self.num_timesteps)
+            return False
+        return train_s < cfg["budget_s"]
+
+if __name__ == "__main__":
+    venv = SubprocVecEnv([make(i) for i in range(cfg["num_envs"])], start_method="spawn")
+    venv.seed(cfg["seed"])
+    policy = "CnnPolicy" if cfg["image_only"] else "MultiInputPolicy"
+    model = PPO(policy, venv, n_steps=cfg["n_steps"], batch_size=cfg["batch_size"],
+                n_epochs=cfg["epochs"], learning_rate=cfg["lr"], gamma=cfg["gamma"],
+                gae_lambda=cfg["gae_lambda"], clip_range=cfg["clip"], ent_coef=0.0,
+                vf_coef=0.5, max_grad_norm=0.5, device="cpu", seed=cfg["seed"], verbose=0)
+    judge = Judge()
+    model.learn(total_timesteps=10_000_000, callback=judge)
+    venv.close()
+    print(json.dumps({
+        "time_to_90_s": judge.hit[0] if judge.hit else None,
+        "env_steps": judge.hit[1] if judge.hit else None,
+        "evals": judge.evals,
+    }))
+"""
+
+
+def sb3(budget_s: float, image_only: bool, threads: int) -> dict:
+    cfg = _reduced()
+    ppo, env, run = cfg["ppo"], cfg["env"], cfg["run"]
+    batch = env["num_envs"] * ppo["num_steps"]
+    child = {
+        "sim": cfg.get("sim", {}),
+        "num_envs": env["num_envs"],
+        "n_steps": ppo["num_steps"],
+        "batch_size": batch // ppo["num_minibatches"],
+        "epochs": ppo["update_epochs"],
+        "lr": ppo["learning_rate"],
+        "gamma": ppo["gamma"],
+        "gae_lambda": ppo["gae_lambda"],
+        "clip": ppo["clip_coef"],
+        "seed": run["seed"],
+        "threads": threads,
+        "image_only": image_only,
+        "eval_every": EVAL_EVERY_ITERATIONS * batch,
+        "eval_episodes": EVAL_EPISODES,
+        "eval_seed": EVAL_SEED,
+        "budget_s": budget_s,
+    }
+    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
+        f.write(SB3_CHILD)
+        script = f.name
+    try:
+        proc = subprocess.run(
+            [sys.executable, script, json.dumps(child)],
+            capture_output=True,
+            text=True,
+            timeout=budget_s * 3 + 300,
+        )
+    finally:
+        os.unlink(script)
+    if proc.returncode != 0:
+        raise SystemExit(f"SB3 run failed:\n{proc.stderr[-4000:]}")
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out["budget_s"] = budget_s
+    return out
+
+
+def run_all(exe: Path, budget_s: float, sb3_threads: int) -> dict:
+    """Every side once, in turn; the JSON block of the benchmark."""
+    with tempfile.TemporaryDirectory() as d:
+        runs = Path(d)
+        res = {
+            "ours_ppo": ours(exe, runs, budget_s, imitation=False),
+            "ours_imitation_ppo": ours(exe, runs, budget_s, imitation=True),
+        }
+    res["sb3_multi_input"] = sb3(budget_s, image_only=False, threads=sb3_threads)
+    res["sb3_cnn"] = sb3(budget_s, image_only=True, threads=sb3_threads)
+    for k, v in res.items():
+        t = v["time_to_90_s"]
+        print(f"time to 90%: {k} {t if t is not None else f'> {budget_s:.0f}'} s", flush=True)
+    return res

@@ -1,0 +1,234 @@
+//! PPO fine-tuning of an imitation policy (issue 26, `[finetune]`): the value
+//! warm-up trains the critic alone, the actor joins on a ramped learning rate,
+//! the KL to the policy PPO started from follows its schedule, the reference
+//! and `provenance.json` are kept, and a killed fine-tune resumes bit for bit
+//! (with the frozen encoder's tokens cached in the rollout buffer).
+
+mod common;
+
+use std::process::Command;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+use visdyn_train::phase1::{self, RunOptions, IMITATION_FINAL, REFERENCE};
+use visdyn_train::run::{latest_checkpoint, Provenance};
+use visdyn_train::TrainConfig;
+
+/// The smoke config, `iterations` long: 2 DAgger iterations, then PPO with
+/// every part of the fine-tune on, the patch encoder frozen (cached tokens).
+fn finetune_cfg(iterations: u64) -> TrainConfig {
+    let path = common::repo_root().join("train/configs/smoke.toml");
+    let mut cfg = TrainConfig::load(&path).unwrap();
+    cfg.run.total_steps = iterations * cfg.batch_size() as u64;
+    cfg.run.checkpoint_every = 1;
+    cfg.eval.every = 0;
+    cfg.imitation.iterations = 2;
+    cfg.imitation.beta_start = 1.0;
+    cfg.model.freeze = vec!["encoder".into()];
+    let f = &mut cfg.finetune;
+    f.value_warmup_iterations = 2;
+    f.actor_lr_warmup_iterations = 2;
+    f.kl_coef = 1.0;
+    f.kl_coef_end = Some(0.1);
+    f.kl_anneal_iterations = 4;
+    f.init_log_std = Some(-1.0);
+    cfg
+}
+
+fn opts(run_dir: std::path::PathBuf) -> RunOptions {
+    RunOptions {
+        run_dir,
+        resume: false,
+        progress: false,
+        stop: Arc::new(AtomicBool::new(false)),
+        log_every: 0,
+    }
+}
+
+fn column(path: &std::path::Path, name: &str) -> Vec<f64> {
+    common::csv_column(path, name)
+        .iter()
+        .map(|v| {
+            if v.is_empty() {
+                f64::NAN
+            } else {
+                v.parse().unwrap()
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn the_finetune_warms_up_the_critic_then_anneals_its_kl_and_keeps_its_provenance() {
+    common::python();
+    let _serial = common::serial();
+    let cfg = finetune_cfg(10);
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("ft");
+    phase1::train(&cfg, &opts(run.clone())).unwrap();
+
+    // the schedule, PPO iterations j = 1..8 (iterations 3..10)
+    let metrics = run.join("metrics.csv");
+    let lr_frac = column(&metrics, "charts/actor_lr_frac");
+    let kl_coef = column(&metrics, "charts/kl_coef");
+    let kl = column(&metrics, "losses/kl_ref");
+    assert!(
+        lr_frac[..2].iter().all(|x| x.is_nan()),
+        "imitation rows: {lr_frac:?}"
+    );
+    assert_eq!(&lr_frac[2..], &[0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0]);
+    let want_kl = [1.0, 1.0, 1.0, 0.775, 0.55, 0.325, 0.1, 0.1];
+    for (got, want) in kl_coef[2..].iter().zip(want_kl) {
+        assert!((got - want).abs() < 1e-9, "{kl_coef:?}");
+    }
+    // KL(pi || pi_ref): 0 while the actor is frozen, then >= 0 and finite
+    assert!(kl[2..4].iter().all(|&x| x.abs() < 1e-6), "{kl:?}");
+    assert!(kl[4..].iter().all(|&x| x.is_finite() && x >= 0.0), "{kl:?}");
+    assert!(
+        kl[4..].iter().any(|&x| x > 0.0),
+        "the actor never moved: {kl:?}"
+    );
+
+    // the reference: the imitation's policy with finetune.init_log_std set
+    let im = common::read_tensors(
+        &run.join("checkpoints")
+            .join(IMITATION_FINAL)
+            .join("policy.safetensors"),
+    );
+    let reference = common::read_tensors(&run.join(REFERENCE).join("policy.safetensors"));
+    assert_eq!(im.len(), reference.len());
+    for (name, t) in &reference {
+        if name == "log_std" {
+            assert!(t.eq(-1.0).all().int64_value(&[]) == 1, "{t}");
+        } else {
+            assert!(t.equal(&im[name]), "{name} differs from the imitation's");
+        }
+    }
+
+    // the critic-only phase: the actor's parameters had exactly 2 iterations
+    // x 2 epochs x 2 minibatches fewer updates than the critic's
+    let last = latest_checkpoint(&run).unwrap().unwrap();
+    let opt = common::read_tensors(&last.join("optimizer.safetensors"));
+    let steps = |name: &str| opt[&format!("step/policy/{name}")].int64_value(&[0]);
+    let critic = steps("critic.weight");
+    assert_eq!(critic, 10 * 2 * 2);
+    for name in ["actor_mean.weight", "log_std", "norm.weight"] {
+        assert_eq!(steps(name), critic - 2 * 2 * 2, "{name}");
+    }
+    // the frozen encoder trains nowhere
+    assert!(
+        !opt.keys().any(|k| k.contains("encoder/")),
+        "{:?}",
+        opt.keys()
+    );
+
+    // provenance of the imitation's end and of the last checkpoint
+    let p_im = Provenance::read(&run.join("checkpoints").join(IMITATION_FINAL))
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        (
+            p_im.imitation_iterations,
+            p_im.ppo_iterations,
+            p_im.env_steps
+        ),
+        (2, 0, 64)
+    );
+    let p = Provenance::read(&last).unwrap().unwrap();
+    assert_eq!(
+        (p.imitation_iterations, p.ppo_iterations, p.env_steps),
+        (2, 8, 320)
+    );
+    assert_eq!(p.checkpoint, "iter-000010");
+    assert_eq!(p.seed, cfg.run.seed);
+
+    // a fine-tune from that start (model.init_from): PPO only, the start's
+    // training carried in the counts, the start's provenance nested
+    let mut cfg2 = finetune_cfg(4);
+    cfg2.imitation.iterations = 0;
+    cfg2.model.init_from = Some(run.join("checkpoints").join(IMITATION_FINAL));
+    cfg2.finetune.value_warmup_iterations = 1;
+    cfg2.finetune.actor_lr_warmup_iterations = 0;
+    cfg2.finetune.kl_anneal_iterations = 3;
+    let run2 = tmp.path().join("ft2");
+    phase1::train(&cfg2, &opts(run2.clone())).unwrap();
+    let p2 = Provenance::read(&latest_checkpoint(&run2).unwrap().unwrap())
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        (p2.imitation_iterations, p2.ppo_iterations, p2.env_steps),
+        (2, 4, 64 + 4 * 32)
+    );
+    assert_eq!(p2.from.as_deref(), Some(&p_im));
+    // its reference is the start's policy (log std set)
+    let r2 = common::read_tensors(&run2.join(REFERENCE).join("policy.safetensors"));
+    assert!(r2["actor_mean.weight"].equal(&im["actor_mean.weight"]));
+}
+
+#[test]
+#[allow(clippy::zombie_processes)] // every path waits or panics the test
+fn a_killed_finetune_resumes_bit_exact() {
+    let _serial = common::serial();
+    let iterations = 8;
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg_path = tmp.path().join("cfg.toml");
+    std::fs::write(&cfg_path, finetune_cfg(iterations).to_toml()).unwrap();
+    let runs = tmp.path().join("runs");
+    common::python();
+    let run = |name: &str| -> Command {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_train"));
+        c.args(["phase1", "--no-plot", "--config"])
+            .arg(&cfg_path)
+            .arg("--runs-dir")
+            .arg(&runs)
+            .args(["--name", name]);
+        c
+    };
+    let st = run("unbroken").output().unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let mut child = run("broken")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let broken = runs.join("broken");
+    // after the switch: the resumed run finds its reference and its warm-up
+    let killed_at = common::kill_after_checkpoint(&mut child, &broken, 3, Duration::from_secs(90));
+    assert!(killed_at < iterations, "the run finished before the kill");
+    let st = Command::new(env!("CARGO_BIN_EXE_train"))
+        .args(["phase1", "--no-plot", "--resume"])
+        .arg(&broken)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    for f in ["metrics.csv", "episodes.csv"] {
+        let a = common::csv_without_wall_clock(&runs.join("unbroken").join(f));
+        let b = common::csv_without_wall_clock(&broken.join(f));
+        assert!(!a.is_empty(), "{f} empty");
+        assert_eq!(a, b, "{f} differs between the unbroken and the resumed run");
+    }
+    let last = format!("iter-{iterations:06}");
+    common::assert_same_files(
+        &runs.join("unbroken/checkpoints").join(&last),
+        &broken.join("checkpoints").join(&last),
+        &[
+            "policy.safetensors",
+            "encoder.safetensors",
+            "optimizer.safetensors",
+        ],
+    );
+    common::assert_same_files(
+        &runs.join("unbroken").join(REFERENCE),
+        &broken.join(REFERENCE),
+        &["policy.safetensors"],
+    );
+}
