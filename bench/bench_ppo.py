@@ -16,6 +16,18 @@ In the same run, interleaved, ``BENCH_REPS`` (default 3) repetitions of:
   the two medians is the reference; env steps / wall time of ``learn()``
   (start-up excluded).
 
+* ours, fine-tuning: the same on ``train/configs/bench_ppo_finetune.toml``,
+  PPO as the shipped recipe runs it (from a pre-trained policy, the encoder
+  frozen and its tokens cached in the rollout buffer, the KL to the start
+  policy): ``finetune_*`` keys.
+
+Then, once each (``ppo_time_to_90.py``; ``BENCH_T90_BUDGET_S``, default 600,
+0 skips it): wall time of training from scratch to 90% success on the reduced
+task, ours (PPO alone, and imitation then PPO) and SB3 (``MultiInputPolicy``
+on image + privileged vector, ``CnnPolicy`` on the image):
+``time_to_90_s`` (ours, PPO alone), ``sb3_time_to_90_s`` (MultiInput),
+``ratio_time_to_90_vs_sb3`` = SB3 / ours, null where the budget ran out.
+
 Ours runs rollouts with ``run.torch_threads`` (the env workers need the other
 core) and the update with ``run.update_threads`` (the workers are idle then).
 

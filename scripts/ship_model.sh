@@ -11,12 +11,15 @@
 #
 # CHECKPOINT: a folder name under RUN_DIR/checkpoints (default: the latest).
 #
+# Every agent gets provenance.json: the trainer's record of the checkpoint (the
+# run, the checkpoint, imitation and PPO iterations and env steps in its
+# weights, through the runs it started from), with "shipped" added.
 # A phase-1 run gives phase1_{config.toml,metrics.csv,eval.csv} and curves.png;
 # a phase-2 run gives phase2_{config.toml,metrics.csv,eval.csv}, plus its
 # policy's phase-1 files when policy.checkpoint is in a run folder. Optimizer
 # state and trainer state are not shipped (resume from the run folder).
 set -euo pipefail
-[ $# -eq 2 ] || [ $# -eq 3 ] || { sed -n 2,17p "$0"; exit 2; }
+[ $# -eq 2 ] || [ $# -eq 3 ] || { sed -n 2,20p "$0"; exit 2; }
 run=$1 dest=$2
 if [ $# -eq 3 ]; then
   latest="$run/checkpoints/$3"
@@ -24,6 +27,7 @@ else
   latest="$run/checkpoints/$(cat "$run/checkpoints/latest" 2>/dev/null)" || true
 fi
 [ -f "$latest/policy.safetensors" ] || { echo "ship_model: $latest is not a checkpoint with a policy" >&2; exit 2; }
+[ -f "$latest/provenance.json" ] || { echo "ship_model: $latest has no provenance.json (a checkpoint of an older trainer: retrain it)" >&2; exit 2; }
 if [ -f "$latest/dynamics.safetensors" ]; then phase=phase2; else phase=phase1; fi
 mkdir -p "$dest"
 rm -f "$dest"/*.safetensors "$dest"/*.json
@@ -33,6 +37,14 @@ for part in policy encoder dynamics dynamics_encoder; do
   done
 done
 cp "$run/config.toml" "$dest/${phase}_config.toml"
+# where the weights came from (written by the trainer with the checkpoint),
+# plus what was shipped from where
+python3 - "$latest/provenance.json" "$dest/provenance.json" "$latest" <<'PY'
+import json, sys
+p = json.load(open(sys.argv[1]))
+p["shipped"] = {"checkpoint_dir": sys.argv[3]}
+open(sys.argv[2], "w").write(json.dumps(p, indent=2) + "\n")
+PY
 for f in metrics.csv eval.csv; do
   [ -f "$run/$f" ] && cp "$run/$f" "$dest/${phase}_$f"
 done

@@ -53,6 +53,23 @@ def paired_gate_difference(
     return float(diff), float(lo), float(hi)
 
 
+def paired_rate_difference(
+    a: list[Episode], b: list[Episode], hit, samples: int = BOOTSTRAP_SAMPLES
+) -> tuple[float, float, float]:
+    """The share of episodes with ``hit(episode)`` of ``a`` minus that of ``b`` on
+    the seeds both flew (e.g. the hit rate), with its 95% paired bootstrap
+    interval (resampling seeds, pairs kept)."""
+    by_seed = {e.seed: e for e in b}
+    pairs = [(e, by_seed[e.seed]) for e in a if e.seed in by_seed]
+    if not pairs:
+        raise EvaluationError("the two rows share no seeds")
+    d = np.array([float(hit(x)) - float(hit(y)) for x, y in pairs])
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    idx = rng.integers(0, len(pairs), size=(samples, len(pairs)))
+    lo, hi = np.percentile(d[idx].mean(1), [2.5, 97.5])
+    return float(d.mean()), float(lo), float(hi)
+
+
 def read_rows(folder: Path) -> dict[str, list[Episode]]:
     """``{name: episodes}`` for every ``*.jsonl`` in ``folder`` (sorted by name)."""
     files = sorted(folder.glob("*.jsonl"), key=lambda f: f.stem)
@@ -75,9 +92,13 @@ def write_summary(folder: Path, reference: str | None) -> list[Summary]:
     summaries = []
     lines = [
         "| row | ablation | gate success [95% CI] | episode success | hit rate | crash rate"
-        + (f" | gates vs {reference} [95% CI, paired]" if reference else "")
+        + (
+            f" | gates vs {reference} [95% CI, paired] | hit rate vs {reference} [95% CI, paired]"
+            if reference
+            else ""
+        )
         + " |",
-        "|---|---|---|---|---|---|" + ("---|" if reference else ""),
+        "|---|---|---|---|---|---|" + ("---|---|" if reference else ""),
     ]
     with open(folder / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -98,6 +119,9 @@ def write_summary(folder: Path, reference: str | None) -> list[Summary]:
                 "gate_difference_vs_reference",
                 "difference_ci_low",
                 "difference_ci_high",
+                "hit_rate_difference_vs_reference",
+                "hit_difference_ci_low",
+                "hit_difference_ci_high",
             ]
         )
         for name, eps in rows.items():
@@ -106,6 +130,11 @@ def write_summary(folder: Path, reference: str | None) -> list[Summary]:
             summaries.append(s)
             d = (
                 paired_gate_difference(eps, rows[reference])
+                if reference and name != reference
+                else None
+            )
+            dh = (
+                paired_rate_difference(eps, rows[reference], lambda e: e.hits > 0)
                 if reference and name != reference
                 else None
             )
@@ -125,6 +154,7 @@ def write_summary(folder: Path, reference: str | None) -> list[Summary]:
                     f"{s.hit_rate:.4f}",
                     f"{s.crash_rate:.4f}",
                     *([f"{v:.4f}" for v in d] if d else ["", "", ""]),
+                    *([f"{v:.4f}" for v in dh] if dh else ["", "", ""]),
                 ]
             )
             cell = (
@@ -132,7 +162,12 @@ def write_summary(folder: Path, reference: str | None) -> list[Summary]:
             )
             extra = ""
             if reference:
-                extra = f" | {d[0]:+.0%} [{d[1]:+.0%}, {d[2]:+.0%}]" if d else " | (reference)"
+                extra = (
+                    f" | {d[0]:+.0%} [{d[1]:+.0%}, {d[2]:+.0%}]"
+                    f" | {dh[0]:+.0%} [{dh[1]:+.0%}, {dh[2]:+.0%}]"
+                    if d and dh
+                    else " | (reference) | (reference)"
+                )
             lines.append(
                 f"| {name} | {ablation_of(eps)} | {cell} | {s.episode_success_rate:.0%}"
                 f" | {s.hit_rate:.0%} | {s.crash_rate:.0%}{extra} |"
