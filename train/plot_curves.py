@@ -79,11 +79,18 @@ def main() -> int:
     step = m["global_step"]
     nan = [float("nan")] * len(step)
     fig, ax = plt.subplots(2, 3, figsize=(13, 7))
+    # a fine-tune (no imitation iterations, a KL to its start): that KL where
+    # the imitation loss would be
+    im_loss = m.get("losses/imitation_loss", nan)
+    kl = m.get("losses/kl_ref", nan)
+    finetune = all(x != x for x in im_loss) and any(x == x for x in kl)
     panels = [
         ("charts/episodic_return", "episodic return"),
-        ("charts/success_rate", "success rate"),
+        ("charts/success_rate", "success rate (eval: also hit and crash rates)"),
         (None, "projectile hits per episode"),
-        ("losses/imitation_loss", "imitation: squared error to the expert (m/s)^2"),
+        ("losses/kl_ref", "KL(pi || start policy)")
+        if finetune
+        else ("losses/imitation_loss", "imitation: squared error to the expert (m/s)^2"),
         ("losses/value_loss", "value loss"),
         ("losses/entropy", "policy entropy"),
     ]
@@ -107,6 +114,9 @@ def main() -> int:
         ax[0, 0].plot(e["global_step"], e["return_mean"], "o-", ms=3, label="eval (mean action)")
         ax[0, 1].plot(e["global_step"], e["success_rate"], "o-", ms=3, label="eval (mean action)")
         ax[0, 1].set_ylim(-0.05, 1.05)
+        for key, style in (("hit_rate", "s--"), ("crash_rate", "x:")):
+            if key in e:
+                ax[0, 1].plot(e["global_step"], e[key], style, ms=3, label=f"eval {key}")
         if "hits_mean" in e:
             ax[0, 2].plot(e["global_step"], e["hits_mean"], "o-", ms=3, label="eval (mean action)")
     # the imitation (DAgger) -> PPO switch
@@ -116,6 +126,13 @@ def main() -> int:
         for a in ax.flat:
             a.axvline(max(im), color="grey", ls="--", lw=0.8)
         ax[0, 1].text(max(im), 0.02, " PPO from here", fontsize=7, color="grey")
+    # the fine-tune's value warm-up: the actor joins where its lr first rises
+    frac = m.get("charts/actor_lr_frac", [])
+    joined = [x for x, f in zip(step, frac, strict=False) if f == f and f > 0]
+    if finetune and joined:
+        for a in ax.flat:
+            a.axvline(min(joined), color="grey", ls=":", lw=0.8)
+        ax[0, 1].text(min(joined), 0.02, " actor trains", fontsize=7, color="grey")
     for a in (ax[0, 0], ax[0, 1], ax[0, 2]):
         if a.get_legend_handles_labels()[0]:
             a.legend(fontsize=7)

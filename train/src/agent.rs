@@ -156,6 +156,28 @@ impl Agent {
         self.forward_with_token_noise(hist, privileged, mask, prev_action, 0.0, None)
     }
 
+    /// A forward pass on predicted object tokens `(batch, rows, d)` and their
+    /// presence `(batch, rows)` (a dynamics module's estimate) instead of the
+    /// privileged rows.
+    pub fn forward_predicted(
+        &self,
+        hist: Option<&Tensor>,
+        tokens: &Tensor,
+        presence: &Tensor,
+        prev_action: &Tensor,
+    ) -> PolicyOutput {
+        let img = hist.map(|h| self.image_tokens(h));
+        let input = PolicyInput {
+            prev_action,
+            image_tokens: img.as_ref(),
+            objects: Some(ObjectTokens::Predicted {
+                tokens,
+                mask: presence,
+            }),
+        };
+        self.policy.model.forward_unchecked(&input)
+    }
+
     /// [`Self::forward`] with `imitation.token_noise`: the privileged MLP's object
     /// tokens get [`noisy_object_tokens_with`] before the policy reads them (the
     /// MLP still learns through them). The standard-normal draws come from

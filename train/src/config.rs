@@ -291,6 +291,13 @@ pub struct FinetuneConfig {
     pub kl_anneal_iterations: u64,
     #[serde(default)]
     pub init_log_std: Option<f64>,
+    /// The A-RMA step: an agent folder with a dynamics module (`dynamics.*`,
+    /// `dynamics_encoder.*`, a phase-2 checkpoint or a shipped vision agent)
+    /// whose estimate replaces the privileged MLP's tokens in the rollouts
+    /// and the update (`train/src/in_loop.rs`); the module is frozen, the
+    /// start is `model.init_from` with `model.freeze` holding `privileged`.
+    #[serde(default)]
+    pub dynamics: Option<PathBuf>,
 }
 
 /// What [`FinetuneConfig`] says for PPO iteration `j` (1-based).
@@ -1029,6 +1036,33 @@ impl TrainConfig {
                 "finetune.kl_anneal_iterations",
                 "anneals towards finetune.kl_coef_end, which is not set",
             ));
+        }
+        if let Some(d) = &f.dynamics {
+            let why = if !d.join("dynamics.safetensors").exists() {
+                Some(format!("{} holds no dynamics.safetensors", d.display()))
+            } else if !self.policy_config().uses_objects() {
+                Some(format!(
+                    "the {} policy takes no object tokens to estimate",
+                    self.model.variant.name()
+                ))
+            } else if self.model.init_from.is_none() || self.imitation.iterations > 0 {
+                Some(
+                    "fine-tunes the policy its module was trained for: needs model.init_from \
+                     and no imitation iterations"
+                        .into(),
+                )
+            } else if !self.model.freeze.iter().any(|p| p == "privileged") {
+                Some(
+                    "the module predicts the privileged MLP's tokens: model.freeze must hold \
+                     \"privileged\""
+                        .into(),
+                )
+            } else {
+                None
+            };
+            if let Some(why) = why {
+                return Err(err("finetune.dynamics", why));
+            }
         }
         let has_start = self.imitation.iterations > 0 || self.model.init_from.is_some();
         if (f.uses_reference() || f.value_warmup_iterations > 0 || f.init_log_std.is_some())

@@ -25,6 +25,7 @@ pub mod env_pool;
 pub mod evaluate;
 pub mod frames;
 pub mod imitation;
+pub mod in_loop;
 pub mod phase1;
 pub mod phase2;
 pub mod ppo;

@@ -13,6 +13,7 @@ use crate::agent::{Agent, Encoder, FrameHistory, NoiseProcess};
 use crate::config::FinetunePhase;
 use crate::config::TrainConfig;
 use crate::env_pool::{check_sim_config, default_python, EnvPool, EpisodeStats, Obs, PoolSpec};
+use crate::in_loop::{InLoop, MODULE_FILES};
 use crate::ppo::{
     explained_variance, gae, gaussian_entropy, gaussian_kl, gaussian_log_prob,
     optimizer_step_scaled, ppo_loss, Adam, LossCoefs,
@@ -224,12 +225,20 @@ pub fn evaluate(
     first_seed: u64,
     episodes: u64,
 ) -> anyhow::Result<EvalResult> {
-    let models = Models::from_agent(
-        agent,
-        ObjectSource::Privileged,
-        speed_cap(cfg),
-        pool.num_envs(),
-    )?;
+    // a fine-tune with the module in the loop flies on it, as the vision
+    // agent it makes does
+    let (source, dynamics) = match &cfg.finetune.dynamics {
+        Some(d) => (
+            ObjectSource::Predicted,
+            Some(
+                visdyn_nodes::learned::LearnedDynamics::load(d, None)
+                    .map_err(|e| anyhow::anyhow!("finetune.dynamics {}: {e}", d.display()))?,
+            ),
+        ),
+        None => (ObjectSource::Privileged, None),
+    };
+    let mut models = Models::from_agent(agent, source, speed_cap(cfg), pool.num_envs())?;
+    models.dynamics = dynamics;
     let budget = Budget::Episodes {
         first_seed,
         count: episodes,
@@ -266,6 +275,9 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         &cfg.to_toml(),
         &["metrics.csv", "episodes.csv", "eval.csv"],
     )?;
+    if let (Some(d), Some(init)) = (&cfg.finetune.dynamics, &cfg.model.init_from) {
+        crate::in_loop::check_token_space(init, d)?;
+    }
     let agent = Agent::new(cfg, Device::Cpu)?;
     if let (Some(init), None) = (&cfg.model.init_from, &resume_from) {
         load_weights(&agent, init)
@@ -661,6 +673,8 @@ struct Envs {
     pool: EnvPool,
     history: FrameHistory,
     obs: Obs,
+    /// `finetune.dynamics`: the module whose estimate the policy flies on.
+    in_loop: Option<InLoop>,
 }
 
 impl Envs {
@@ -677,6 +691,15 @@ impl Envs {
             ..pool_spec(cfg, cfg.env.num_envs)
         })?;
         let mut history = FrameHistory::new(agent.frames);
+        let mut in_loop = match &cfg.finetune.dynamics {
+            Some(d) => Some(InLoop::load(
+                d,
+                cfg.env.num_envs,
+                cfg.p_max(),
+                agent.policy.model.config().d_model,
+            )?),
+            None => None,
+        };
         let obs = match state {
             None => {
                 let o = pool.reset(cfg.run.seed)?;
@@ -685,6 +708,9 @@ impl Envs {
             }
             Some(s) => {
                 let seen = pool.restore(&s.env_cursors)?;
+                if let Some(m) = in_loop.as_mut() {
+                    m.restore(&seen)?;
+                }
                 let o = pool.observations();
                 history.reset_all(agent.frame_rep(&o.image).as_ref());
                 for (i, rows) in seen.iter().enumerate() {
@@ -699,7 +725,12 @@ impl Envs {
                 o
             }
         };
-        Ok(Self { pool, history, obs })
+        Ok(Self {
+            pool,
+            history,
+            obs,
+            in_loop,
+        })
     }
 
     /// PPO from here on: the expert's labels cost its time, so a pool without
@@ -759,6 +790,9 @@ pub struct Batch {
     hist: Option<Tensor>,
     privileged: Tensor,
     mask: Tensor,
+    /// `finetune.dynamics`: the module's tokens `(b, rows, d)` and presence
+    /// `(b, rows)` the policy flew on (instead of its MLP on `privileged`).
+    predicted: Option<(Tensor, Tensor)>,
     prev: Tensor,
     actions: Tensor,
     logp: Tensor,
@@ -808,7 +842,14 @@ fn collect(
     let mut finished: Vec<EpisodeStats> = Vec::new();
     // the student's token noise, restarted every iteration (resumes repeat)
     let mut token_noise = NoiseProcess::new(cfg.imitation.token_noise_corr);
-    let Envs { pool, history, obs } = envs;
+    let mut b_pred = Vec::new();
+    let mut b_pres = Vec::new();
+    let Envs {
+        pool,
+        history,
+        obs,
+        in_loop,
+    } = envs;
     for _step in 0..num_steps {
         *global_step += num_envs as u64;
         if let Some(h) = &history.hist {
@@ -817,20 +858,32 @@ fn collect(
         b_priv.push(obs.privileged.shallow_clone());
         b_mask.push(obs.mask.shallow_clone());
         b_prev.push(obs.prev_action.shallow_clone());
+        let estimate = match in_loop.as_mut() {
+            Some(m) => Some(m.estimate(obs, true)?),
+            None => None,
+        };
         let (action, logp, value, policy_mean) = tch::no_grad(|| {
             // DAgger's student flies on noisy object tokens (imitation.token_noise)
-            let out = agent.forward_with_token_noise(
-                history.hist.as_ref(),
-                &obs.privileged,
-                &obs.mask,
-                &obs.prev_action,
-                if imitating {
-                    cfg.imitation.token_noise
-                } else {
-                    0.0
-                },
-                Some(&mut token_noise),
-            );
+            let out = match &estimate {
+                Some(e) => agent.forward_predicted(
+                    history.hist.as_ref(),
+                    &e.tokens,
+                    &e.presence,
+                    &obs.prev_action,
+                ),
+                None => agent.forward_with_token_noise(
+                    history.hist.as_ref(),
+                    &obs.privileged,
+                    &obs.mask,
+                    &obs.prev_action,
+                    if imitating {
+                        cfg.imitation.token_noise
+                    } else {
+                        0.0
+                    },
+                    Some(&mut token_noise),
+                ),
+            };
             let std = out.log_std.exp();
             let action = &out.mean + &std * out.mean.randn_like();
             let logp = gaussian_log_prob(&action, &out.mean, &out.log_std);
@@ -856,6 +909,10 @@ fn collect(
             b_dodge.push(pool.expert_dodging()?);
             b_mean.push(policy_mean);
         }
+        if let Some(e) = estimate {
+            b_pred.push(e.tokens);
+            b_pres.push(e.presence);
+        }
         b_act.push(action);
         b_logp.push(logp);
         let out = pool.step(&sent)?;
@@ -875,11 +932,26 @@ fn collect(
                 .as_ref()
                 .expect("final obs when an episode ends");
             let fhist = history.peek_push(agent.frame_rep(&fo.image).as_ref());
-            let v = tch::no_grad(|| {
-                agent
-                    .forward(fhist.as_ref(), &fo.privileged, &fo.mask, &fo.prev_action)
-                    .value
-            });
+            let v = match in_loop.as_mut() {
+                Some(m) => {
+                    let e = m.estimate(fo, false)?;
+                    tch::no_grad(|| {
+                        agent
+                            .forward_predicted(
+                                fhist.as_ref(),
+                                &e.tokens,
+                                &e.presence,
+                                &fo.prev_action,
+                            )
+                            .value
+                    })
+                }
+                None => tch::no_grad(|| {
+                    agent
+                        .forward(fhist.as_ref(), &fo.privileged, &fo.mask, &fo.prev_action)
+                        .value
+                }),
+            };
             let v = to_vec_f32(&v);
             for i in 0..num_envs {
                 if out.truncated[i] {
@@ -888,6 +960,9 @@ fn collect(
             }
         }
         final_values.extend(fv);
+        if let Some(m) = in_loop.as_mut() {
+            m.restart(&step_ends);
+        }
         for e in &out.episodes {
             episodes_csv.row(&[
                 global_step.to_string(),
@@ -906,16 +981,31 @@ fn collect(
         *obs = out.obs;
         history.push(agent.frame_rep(&obs.image).as_ref(), &step_ends);
     }
-    let last_values = tch::no_grad(|| {
-        agent
-            .forward(
-                history.hist.as_ref(),
-                &obs.privileged,
-                &obs.mask,
-                &obs.prev_action,
-            )
-            .value
-    });
+    let last_values = match in_loop.as_mut() {
+        Some(m) => {
+            let e = m.estimate(obs, false)?;
+            tch::no_grad(|| {
+                agent
+                    .forward_predicted(
+                        history.hist.as_ref(),
+                        &e.tokens,
+                        &e.presence,
+                        &obs.prev_action,
+                    )
+                    .value
+            })
+        }
+        None => tch::no_grad(|| {
+            agent
+                .forward(
+                    history.hist.as_ref(),
+                    &obs.privileged,
+                    &obs.mask,
+                    &obs.prev_action,
+                )
+                .value
+        }),
+    };
     let (advantages, returns) = gae(
         &rewards,
         &values,
@@ -939,6 +1029,7 @@ fn collect(
         hist: (!b_hist.is_empty()).then(|| flat(&b_hist)),
         privileged: flat(&b_priv),
         mask: flat(&b_mask),
+        predicted: (!b_pred.is_empty()).then(|| (flat(&b_pred), flat(&b_pres))),
         prev: flat(&b_prev),
         actions: flat(&b_act),
         logp: flat(&b_logp),
@@ -950,6 +1041,30 @@ fn collect(
         returns,
         finished,
     })
+}
+
+impl Batch {
+    /// `agent` on the samples `idx` of the batch, on the object tokens the
+    /// rollout flew on (the privileged rows through its MLP, or the module's
+    /// estimate).
+    fn forward(&self, agent: &Agent, idx: &Tensor) -> visdyn_models::PolicyOutput {
+        let hist = self.hist.as_ref().map(|h| h.index_select(0, idx));
+        let prev = self.prev.index_select(0, idx);
+        match &self.predicted {
+            Some((tokens, presence)) => agent.forward_predicted(
+                hist.as_ref(),
+                &tokens.index_select(0, idx),
+                &presence.index_select(0, idx),
+                &prev,
+            ),
+            None => agent.forward(
+                hist.as_ref(),
+                &self.privileged.index_select(0, idx),
+                &self.mask.index_select(0, idx),
+                &prev,
+            ),
+        }
+    }
 }
 
 /// What an update reports for `metrics.csv`.
@@ -1085,13 +1200,7 @@ fn ppo_update(
         let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, Device::Cpu));
         for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
             let idx = perm.narrow(0, start_i as i64, minibatch_size as i64);
-            let hist_mb = b.hist.as_ref().map(|h| h.index_select(0, &idx));
-            let out = agent.forward(
-                hist_mb.as_ref(),
-                &b.privileged.index_select(0, &idx),
-                &b.mask.index_select(0, &idx),
-                &b.prev.index_select(0, &idx),
-            );
+            let out = b.forward(agent, &idx);
             let new_logp =
                 gaussian_log_prob(&b.actions.index_select(0, &idx), &out.mean, &out.log_std);
             let entropy = gaussian_entropy(&out.log_std);
@@ -1193,12 +1302,8 @@ fn reference_outputs(cfg: &TrainConfig, r: &Agent, b: &Batch) -> (Tensor, Tensor
     tch::no_grad(|| {
         for start in (0..n).step_by(chunk as usize) {
             let len = chunk.min(n - start);
-            let out = r.forward(
-                b.hist.as_ref().map(|h| h.narrow(0, start, len)).as_ref(),
-                &b.privileged.narrow(0, start, len),
-                &b.mask.narrow(0, start, len),
-                &b.prev.narrow(0, start, len),
-            );
+            let idx = Tensor::arange_start(start, start + len, (Kind::Int64, Device::Cpu));
+            let out = b.forward(r, &idx);
             means.push(out.mean);
             stds.push(out.log_std);
         }
@@ -1316,6 +1421,15 @@ pub fn save_checkpoint(
         Encoder::None => {}
     }
     adam.write_moments(named, &tmp.join("optimizer.safetensors"))?;
+    if let Some(d) = &cfg.finetune.dynamics {
+        // the module it flew on: the checkpoint is a complete vision-only agent
+        for f in MODULE_FILES {
+            if d.join(f).exists() {
+                std::fs::copy(d.join(f), tmp.join(f))
+                    .with_context(|| format!("copying {}", d.join(f).display()))?;
+            }
+        }
+    }
     std::fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state)?)?;
     std::fs::write(tmp.join("config.toml"), cfg.to_toml())?;
     provenance(cfg, run_dir, state)?.write(&tmp)?;

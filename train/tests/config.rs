@@ -472,6 +472,11 @@ fn an_impossible_finetune_names_the_key() {
             "kl_coef_end",
         ),
         (
+            "dynamics = \"/nonexistent/agent\"\n",
+            "finetune.dynamics",
+            "no dynamics.safetensors",
+        ),
+        (
             "value_warmup_iterations = -1\n",
             "value_warmup_iterations",
             "",

@@ -232,3 +232,154 @@ fn a_killed_finetune_resumes_bit_exact() {
         &["policy.safetensors"],
     );
 }
+
+/// A start policy and a dynamics module for it (random weights: the plumbing,
+/// not the skill): `start/` (policy, encoder) and `module/` (the same policy,
+/// `dynamics.*`, `dynamics_encoder.*`: an agent folder as phase 2 writes it).
+fn start_and_module(
+    cfg: &TrainConfig,
+    dir: &std::path::Path,
+) -> (std::path::PathBuf, std::path::PathBuf) {
+    use visdyn_models::{Checkpoint, Dynamics, DynamicsConfig};
+    use visdyn_train::agent::{Agent, Encoder};
+    let agent = Agent::new(cfg, tch::Device::Cpu).unwrap();
+    let pc = agent.policy.model.config().clone();
+    let (start, module) = (dir.join("start"), dir.join("module"));
+    for d in [&start, &module] {
+        std::fs::create_dir_all(d).unwrap();
+        agent.policy.save(&d.join("policy")).unwrap();
+        if let Encoder::Patch(e) = &agent.encoder {
+            e.save(&d.join("encoder")).unwrap();
+            if d == &module {
+                e.save(&d.join("dynamics_encoder")).unwrap();
+            }
+        }
+    }
+    let dc = DynamicsConfig {
+        history_frames: 2,
+        image_dim: pc.image_dim,
+        p_max: pc.privileged.p_max,
+        token_dim: pc.d_model,
+        image_grid: pc.image_grid,
+        ..DynamicsConfig::default()
+    };
+    Checkpoint::<Dynamics>::new(&dc, tch::Device::Cpu)
+        .unwrap()
+        .save(&module.join("dynamics"))
+        .unwrap();
+    (start, module)
+}
+
+/// The A-RMA step (`finetune.dynamics`): the fine-tune flies on the module's
+/// estimate, its checkpoints are complete vision-only agents, the frozen MLP
+/// stays as it was, and a killed run resumes bit for bit (the module's
+/// windows rebuilt from the replayed observations).
+#[test]
+#[allow(clippy::zombie_processes)] // every path waits or panics the test
+fn a_finetune_with_the_module_in_the_loop_flies_on_it_and_resumes_bit_exact() {
+    let _serial = common::serial();
+    common::python();
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = finetune_cfg(6);
+    cfg.imitation.iterations = 0;
+    cfg.eval.every = 3;
+    cfg.eval.episodes = 2;
+    let (start, module) = start_and_module(&cfg, tmp.path());
+    cfg.model.init_from = Some(start.clone());
+    cfg.model.freeze = vec!["encoder".into(), "privileged".into()];
+    let f = &mut cfg.finetune;
+    f.value_warmup_iterations = 1;
+    f.actor_lr_warmup_iterations = 1;
+    f.kl_anneal_iterations = 3;
+    f.dynamics = Some(module.clone());
+
+    // the MLP must stay the module's: without "privileged" frozen, refused
+    let mut loose = cfg.clone();
+    loose.model.freeze = vec!["encoder".into()];
+    let e = phase1::check_config(&loose).unwrap_err().to_string();
+    assert!(
+        e.contains("finetune.dynamics") && e.contains("privileged"),
+        "{e}"
+    );
+
+    let cfg_path = tmp.path().join("cfg.toml");
+    std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
+    let runs = tmp.path().join("runs");
+    let run = |name: &str| -> Command {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_train"));
+        c.args(["phase1", "--no-plot", "--config"])
+            .arg(&cfg_path)
+            .arg("--runs-dir")
+            .arg(&runs)
+            .args(["--name", name]);
+        c
+    };
+    let st = run("unbroken").output().unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let unbroken = runs.join("unbroken");
+    let last = latest_checkpoint(&unbroken).unwrap().unwrap();
+    for f in visdyn_train::in_loop::MODULE_FILES {
+        assert!(last.join(f).exists(), "{f} not in the checkpoint");
+    }
+    assert_eq!(
+        common::csv_column(&unbroken.join("eval.csv"), "episodes").len(),
+        2,
+        "evaluations at iterations 3 and 6"
+    );
+    let a = common::read_tensors(&start.join("policy.safetensors"));
+    let b = common::read_tensors(&last.join("policy.safetensors"));
+    for (name, t) in &a {
+        if name.starts_with("privileged.") {
+            assert!(t.equal(&b[name]), "{name} trained");
+        }
+    }
+    assert!(
+        !a["actor_mean.weight"].equal(&b["actor_mean.weight"]),
+        "the actor never moved"
+    );
+
+    let mut child = run("broken")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let broken = runs.join("broken");
+    let killed_at = common::kill_after_checkpoint(&mut child, &broken, 2, Duration::from_secs(90));
+    assert!(killed_at < 6, "the run finished before the kill");
+    let st = Command::new(env!("CARGO_BIN_EXE_train"))
+        .args(["phase1", "--no-plot", "--resume"])
+        .arg(&broken)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    for f in ["metrics.csv", "episodes.csv", "eval.csv"] {
+        assert_eq!(
+            common::csv_without_wall_clock(&unbroken.join(f)),
+            common::csv_without_wall_clock(&broken.join(f)),
+            "{f} differs between the unbroken and the resumed run"
+        );
+    }
+    common::assert_same_files(
+        &last,
+        &broken.join("checkpoints").join("iter-000006"),
+        &["policy.safetensors", "optimizer.safetensors"],
+    );
+
+    // a module trained for another privileged MLP is refused at the start
+    tch::manual_seed(99);
+    let (_, other) = start_and_module(&cfg, &tmp.path().join("other"));
+    let mut wrong = cfg.clone();
+    wrong.finetune.dynamics = Some(other);
+    let e = phase1::train(&wrong, &opts(tmp.path().join("wrong")))
+        .expect_err("refused")
+        .to_string();
+    assert!(e.contains("another privileged MLP"), "{e}");
+}
