@@ -7,8 +7,9 @@
 #   scripts/validate.sh round10 runs/phase2_vision_tolerant1c/checkpoints/iter-000010
 # Writes OUT_DIR/<condition>/<condition>-NAME.jsonl (kept when there: delete
 # to refly) and, per condition, summary.md / summary.csv with the paired gate
-# difference to the row `<condition>-shipped` when it is there
-# (python -m visdyn_bridge.ablation).
+# and hit-rate differences to the row `<condition>-shipped` when it is there
+# (`<condition>-$VALIDATE_REFERENCE` when that is set, e.g. a fine-tune's
+# start; python -m visdyn_bridge.ablation).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -34,6 +35,7 @@ for condition in nominal wind lighting scenery; do
     mv "$file.tmp" "$file"
   fi
   ref=()
-  [[ -s "$dir/$condition-shipped.jsonl" ]] && ref=(--reference "$condition-shipped")
+  ref_name=${VALIDATE_REFERENCE:-shipped}
+  [[ -s "$dir/$condition-$ref_name.jsonl" ]] && ref=(--reference "$condition-$ref_name")
   python -m visdyn_bridge.ablation "$dir" "${ref[@]}"
 done

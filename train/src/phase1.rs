@@ -317,6 +317,17 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         stopped_early: false,
     };
 
+    // a run from a pre-trained start (model.init_from): the start itself
+    // evaluated first, on the same seeds, so the curves begin where PPO does
+    if iteration0 == 0 && cfg.model.init_from.is_some() && cfg.eval.every > 0 {
+        let t0 = Instant::now();
+        let k = (cfg.eval.episodes as usize).min(cfg.env.num_envs).max(1);
+        let pool = eval_pool.insert(EnvPool::new(pool_spec(cfg, k))?);
+        let res = evaluate(cfg, &agent, pool, cfg.eval.seed, cfg.eval.episodes)?;
+        let line = logs.eval_row(0, 0, &res, t0.elapsed().as_secs_f64())?;
+        say(&bar, format!("eval of the start: {line}"));
+    }
+
     for iteration in (iteration0 + 1)..=num_iterations {
         let it_start = Instant::now();
         let schedule = Schedule::of(cfg, iteration);

@@ -326,9 +326,9 @@ fn a_finetune_with_the_module_in_the_loop_flies_on_it_and_resumes_bit_exact() {
         assert!(last.join(f).exists(), "{f} not in the checkpoint");
     }
     assert_eq!(
-        common::csv_column(&unbroken.join("eval.csv"), "episodes").len(),
-        2,
-        "evaluations at iterations 3 and 6"
+        common::csv_column(&unbroken.join("eval.csv"), "iteration"),
+        ["0", "3", "6"],
+        "evaluations of the start and at iterations 3 and 6"
     );
     let a = common::read_tensors(&start.join("policy.safetensors"));
     let b = common::read_tensors(&last.join("policy.safetensors"));
