@@ -120,65 +120,11 @@ def raw(exe: Path, steps: int) -> float:
     return float(last_json(proc.stdout)["steps_per_s"])
 
 
-SB3_CHILD = r"""
-import json, sys, time, warnings
-import gymnasium as gym
-import torch
-cfg = json.loads(sys.argv[1])
-torch.set_num_threads(cfg["threads"])
-from stable_baselines3 import PPO
-from stable_baselines3.common.vec_env import SubprocVecEnv
-
-class ImageOnly(gym.ObservationWrapper):
-    def __init__(self, env):
-        super().__init__(env)
-        self.observation_space = env.observation_space["image"]
-    def observation(self, obs):
-        return obs["image"]
-    def step(self, action):
-        obs, r, term, trunc, info = super().step(action)
-        if "episode" in info:  # SB3's Monitor owns info["episode"]
-            info = dict(info)
-            info["visdyn_episode"] = info.pop("episode")
-        return obs, r, term, trunc, info
-
-def make(i):
-    def f():
-        warnings.simplefilter("ignore")
-        from visdyn_bridge.sim.config import SimConfig
-        from visdyn_bridge.sim.env import VisdynEnv
-        from stable_baselines3.common.monitor import Monitor
-        return Monitor(ImageOnly(VisdynEnv(SimConfig.from_dict(cfg["sim"]))))
-    return f
-
-if __name__ == "__main__":
-    venv = SubprocVecEnv([make(i) for i in range(cfg["num_envs"])], start_method="spawn")
-    venv.seed(cfg["seed"])
-    model = PPO("CnnPolicy", venv, n_steps=cfg["n_steps"], batch_size=cfg["batch_size"],
-                n_epochs=cfg["epochs"], learning_rate=cfg["lr"], gamma=cfg["gamma"],
-                gae_lambda=cfg["gae_lambda"], clip_range=cfg["clip"], ent_coef=0.0,
-                vf_coef=0.5, max_grad_norm=0.5, device="cpu", seed=cfg["seed"], verbose=0)
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=cfg["total_steps"])
-    wall = time.perf_counter() - t0
-    venv.close()
-    print(json.dumps({"steps_per_s": model.num_timesteps / wall, "steps": model.num_timesteps}))
-"""
-
-
 def sb3(cfg: dict) -> float:
-    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
-        f.write(SB3_CHILD)
-        script = f.name
-    try:
-        proc = subprocess.run(
-            [sys.executable, script, json.dumps(cfg)], capture_output=True, text=True
-        )
-    finally:
-        os.unlink(script)
-    if proc.returncode != 0:
-        raise SystemExit(f"SB3 run failed:\n{proc.stderr[-4000:]}")
-    return float(last_json(proc.stdout)["steps_per_s"])
+    """SB3 PPO CnnPolicy on the image, ``ppo_time_to_90``'s child in its
+    throughput mode (the same env wrappers)."""
+    child = {**cfg, "mode": "throughput", "image_only": True}
+    return float(ppo_time_to_90.run_sb3_child(child, 3600)["steps_per_s"])
 
 
 def time_to_90_keys(t90: dict | None, budget: float) -> dict:

@@ -223,6 +223,14 @@ if __name__ == "__main__":
                 n_epochs=cfg["epochs"], learning_rate=cfg["lr"], gamma=cfg["gamma"],
                 gae_lambda=cfg["gae_lambda"], clip_range=cfg["clip"], ent_coef=0.0,
                 vf_coef=0.5, max_grad_norm=0.5, device="cpu", seed=cfg["seed"], verbose=0)
+    if cfg.get("mode") == "throughput":
+        # bench_ppo's reference: env steps / wall of learn(), start-up excluded
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=cfg["total_steps"])
+        wall = time.perf_counter() - t0
+        venv.close()
+        print(json.dumps({"steps_per_s": model.num_timesteps / wall}))
+        sys.exit(0)
     judge = Judge()
     model.learn(total_timesteps=10_000_000, callback=judge)
     venv.close()
@@ -232,6 +240,25 @@ if __name__ == "__main__":
         "evals": judge.evals,
     }))
 """
+
+
+def run_sb3_child(child: dict, timeout_s: float) -> dict:
+    """The SB3 side in its own process (``SB3_CHILD``); its JSON line."""
+    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
+        f.write(SB3_CHILD)
+        script = f.name
+    try:
+        proc = subprocess.run(
+            [sys.executable, script, json.dumps(child)],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+        )
+    finally:
+        os.unlink(script)
+    if proc.returncode != 0:
+        raise SystemExit(f"SB3 run failed:\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def sb3(budget_s: float, image_only: bool, threads: int) -> dict:
@@ -256,21 +283,7 @@ def sb3(budget_s: float, image_only: bool, threads: int) -> dict:
         "eval_seed": EVAL_SEED,
         "budget_s": budget_s,
     }
-    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
-        f.write(SB3_CHILD)
-        script = f.name
-    try:
-        proc = subprocess.run(
-            [sys.executable, script, json.dumps(child)],
-            capture_output=True,
-            text=True,
-            timeout=budget_s * 3 + 300,
-        )
-    finally:
-        os.unlink(script)
-    if proc.returncode != 0:
-        raise SystemExit(f"SB3 run failed:\n{proc.stderr[-4000:]}")
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = run_sb3_child(child, budget_s * 3 + 300)
     out["budget_s"] = budget_s
     return out
 

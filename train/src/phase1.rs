@@ -21,7 +21,7 @@ use crate::ppo::{
 use crate::rollout::{Ablation, Budget, Models};
 use crate::run::{
     checkpoint_tmp, ensure_finite, fmt_f, open_run, progress_bar, publish_checkpoint, say,
-    CheckpointState, Csv, Provenance, PROVENANCE_FORMAT, STATE_FORMAT, STATE_VERSION,
+    CheckpointState, Csv, Provenance, STATE_FORMAT, STATE_VERSION,
 };
 use visdyn_nodes::learned::ObjectSource;
 
@@ -1455,30 +1455,18 @@ pub fn provenance(
     run_dir: &Path,
     state: &CheckpointState,
 ) -> anyhow::Result<Provenance> {
-    let from = match &cfg.model.init_from {
-        Some(d) => Provenance::read(d)?.map(Box::new),
-        None => None,
-    };
-    let (im0, ppo0, steps0) = Provenance::counts(&from);
+    let mut p = Provenance::starting_from(
+        "phase1",
+        run_dir,
+        state.iteration,
+        cfg.run.seed,
+        cfg.model.init_from.as_deref(),
+    )?;
     let im = state.iteration.min(cfg.imitation.iterations);
-    Ok(Provenance {
-        format: PROVENANCE_FORMAT.into(),
-        version: 1,
-        phase: "phase1".into(),
-        run: run_dir.display().to_string(),
-        checkpoint: format!("iter-{:06}", state.iteration),
-        seed: cfg.run.seed,
-        imitation_iterations: im0 + im,
-        ppo_iterations: ppo0 + state.iteration - im,
-        env_steps: steps0 + state.global_step,
-        phase2_rounds: None,
-        from,
-        from_path: cfg
-            .model
-            .init_from
-            .as_ref()
-            .map(|d| d.display().to_string()),
-    })
+    p.imitation_iterations += im;
+    p.ppo_iterations += state.iteration - im;
+    p.env_steps += state.global_step;
+    Ok(p)
 }
 
 /// Loads a checkpoint's weights into the agent (names and shapes checked).

@@ -53,7 +53,7 @@ use crate::ppo::{optimizer_step, Adam};
 use crate::rollout::{Ablation, Budget, Models, StepView};
 use crate::run::{
     checkpoint_tmp, ensure_finite, fmt_f, latest_checkpoint, open_run, progress_bar,
-    publish_checkpoint, Csv, Provenance, PROVENANCE_FORMAT,
+    publish_checkpoint, Csv, Provenance,
 };
 
 /// The phase-1 checkpoint folder `policy.checkpoint` names (a run folder: its latest).
@@ -1053,23 +1053,10 @@ fn save_checkpoint(
     // where the agent's parts came from: its frozen policy's training, then
     // these rounds
     let ck1 = policy_checkpoint(&cfg.policy.checkpoint)?;
-    let from = Provenance::read(&ck1)?.map(Box::new);
-    let (im, ppo, steps) = Provenance::counts(&from);
-    Provenance {
-        format: PROVENANCE_FORMAT.into(),
-        version: 1,
-        phase: "phase2".into(),
-        run: run_dir.display().to_string(),
-        checkpoint: format!("iter-{:06}", state.round),
-        seed: cfg.run.seed,
-        imitation_iterations: im,
-        ppo_iterations: ppo,
-        env_steps: steps,
-        phase2_rounds: Some(state.round),
-        from,
-        from_path: Some(ck1.display().to_string()),
-    }
-    .write(&tmp)?;
+    let mut p =
+        Provenance::starting_from("phase2", run_dir, state.round, cfg.run.seed, Some(&ck1))?;
+    p.phase2_rounds = Some(state.round);
+    p.write(&tmp)?;
     publish_checkpoint(&tmp, &final_dir, KEEP_CHECKPOINTS)?;
     Ok(())
 }

@@ -324,11 +324,36 @@ impl Provenance {
         Ok(Some(v))
     }
 
-    /// The training counts of a start (`start`: a checkpoint or agent folder):
-    /// its provenance, or zeros when it has none.
-    pub fn counts(from: &Option<Box<Provenance>>) -> (u64, u64, u64) {
-        from.as_ref().map_or((0, 0, 0), |f| {
+    /// The provenance of checkpoint `iteration` of `run_dir` before this run's
+    /// own training is added: the counts of `start` (the folder its weights
+    /// began from, nested as `from`; zeros when none or it has no provenance).
+    pub fn starting_from(
+        phase: &str,
+        run_dir: &Path,
+        iteration: u64,
+        seed: u64,
+        start: Option<&Path>,
+    ) -> anyhow::Result<Self> {
+        let from = match start {
+            Some(d) => Self::read(d)?.map(Box::new),
+            None => None,
+        };
+        let (im, ppo, steps) = from.as_ref().map_or((0, 0, 0), |f| {
             (f.imitation_iterations, f.ppo_iterations, f.env_steps)
+        });
+        Ok(Self {
+            format: PROVENANCE_FORMAT.into(),
+            version: 1,
+            phase: phase.into(),
+            run: run_dir.display().to_string(),
+            checkpoint: format!("iter-{iteration:06}"),
+            seed,
+            imitation_iterations: im,
+            ppo_iterations: ppo,
+            env_steps: steps,
+            phase2_rounds: None,
+            from,
+            from_path: start.map(|d| d.display().to_string()),
         })
     }
 

@@ -6,7 +6,6 @@
 
 mod common;
 
-use std::process::Command;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
@@ -167,7 +166,6 @@ fn the_finetune_warms_up_the_critic_then_anneals_its_kl_and_keeps_its_provenance
 }
 
 #[test]
-#[allow(clippy::zombie_processes)] // every path waits or panics the test
 fn a_killed_finetune_resumes_bit_exact() {
     let _serial = common::serial();
     let iterations = 8;
@@ -175,51 +173,17 @@ fn a_killed_finetune_resumes_bit_exact() {
     let cfg_path = tmp.path().join("cfg.toml");
     std::fs::write(&cfg_path, finetune_cfg(iterations).to_toml()).unwrap();
     let runs = tmp.path().join("runs");
-    common::python();
-    let run = |name: &str| -> Command {
-        let mut c = Command::new(env!("CARGO_BIN_EXE_train"));
-        c.args(["phase1", "--no-plot", "--config"])
-            .arg(&cfg_path)
-            .arg("--runs-dir")
-            .arg(&runs)
-            .args(["--name", name]);
-        c
-    };
-    let st = run("unbroken").output().unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let mut child = run("broken")
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let broken = runs.join("broken");
+    common::run_ok(&mut common::phase1_command(&cfg_path, &runs, "unbroken"));
     // after the switch: the resumed run finds its reference and its warm-up
-    let killed_at = common::kill_after_checkpoint(&mut child, &broken, 3, Duration::from_secs(90));
+    let (broken, killed_at) =
+        common::start_and_kill(&cfg_path, &runs, "broken", 3, Duration::from_secs(90));
     assert!(killed_at < iterations, "the run finished before the kill");
-    let st = Command::new(env!("CARGO_BIN_EXE_train"))
-        .args(["phase1", "--no-plot", "--resume"])
-        .arg(&broken)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    for f in ["metrics.csv", "episodes.csv"] {
-        let a = common::csv_without_wall_clock(&runs.join("unbroken").join(f));
-        let b = common::csv_without_wall_clock(&broken.join(f));
-        assert!(!a.is_empty(), "{f} empty");
-        assert_eq!(a, b, "{f} differs between the unbroken and the resumed run");
-    }
-    let last = format!("iter-{iterations:06}");
-    common::assert_same_files(
-        &runs.join("unbroken/checkpoints").join(&last),
-        &broken.join("checkpoints").join(&last),
+    common::resume_to_end(&broken);
+    common::assert_same_runs(
+        &runs.join("unbroken"),
+        &broken,
+        &["metrics.csv", "episodes.csv"],
+        &format!("iter-{iterations:06}"),
         &[
             "policy.safetensors",
             "encoder.safetensors",
@@ -275,7 +239,6 @@ fn start_and_module(
 /// stays as it was, and a killed run resumes bit for bit (the module's
 /// windows rebuilt from the replayed observations).
 #[test]
-#[allow(clippy::zombie_processes)] // every path waits or panics the test
 fn a_finetune_with_the_module_in_the_loop_flies_on_it_and_resumes_bit_exact() {
     let _serial = common::serial();
     common::python();
@@ -305,21 +268,7 @@ fn a_finetune_with_the_module_in_the_loop_flies_on_it_and_resumes_bit_exact() {
     let cfg_path = tmp.path().join("cfg.toml");
     std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
     let runs = tmp.path().join("runs");
-    let run = |name: &str| -> Command {
-        let mut c = Command::new(env!("CARGO_BIN_EXE_train"));
-        c.args(["phase1", "--no-plot", "--config"])
-            .arg(&cfg_path)
-            .arg("--runs-dir")
-            .arg(&runs)
-            .args(["--name", name]);
-        c
-    };
-    let st = run("unbroken").output().unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    common::run_ok(&mut common::phase1_command(&cfg_path, &runs, "unbroken"));
     let unbroken = runs.join("unbroken");
     let last = latest_checkpoint(&unbroken).unwrap().unwrap();
     for f in visdyn_train::in_loop::MODULE_FILES {
@@ -342,34 +291,15 @@ fn a_finetune_with_the_module_in_the_loop_flies_on_it_and_resumes_bit_exact() {
         "the actor never moved"
     );
 
-    let mut child = run("broken")
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let broken = runs.join("broken");
-    let killed_at = common::kill_after_checkpoint(&mut child, &broken, 2, Duration::from_secs(90));
+    let (broken, killed_at) =
+        common::start_and_kill(&cfg_path, &runs, "broken", 2, Duration::from_secs(90));
     assert!(killed_at < 6, "the run finished before the kill");
-    let st = Command::new(env!("CARGO_BIN_EXE_train"))
-        .args(["phase1", "--no-plot", "--resume"])
-        .arg(&broken)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    for f in ["metrics.csv", "episodes.csv", "eval.csv"] {
-        assert_eq!(
-            common::csv_without_wall_clock(&unbroken.join(f)),
-            common::csv_without_wall_clock(&broken.join(f)),
-            "{f} differs between the unbroken and the resumed run"
-        );
-    }
-    common::assert_same_files(
-        &last,
-        &broken.join("checkpoints").join("iter-000006"),
+    common::resume_to_end(&broken);
+    common::assert_same_runs(
+        &unbroken,
+        &broken,
+        &["metrics.csv", "episodes.csv", "eval.csv"],
+        "iter-000006",
         &["policy.safetensors", "optimizer.safetensors"],
     );
 

@@ -115,6 +115,17 @@ fn phase2_trains_reports_held_out_nmse_writes_an_agent_and_resumes_exactly() {
     }
     let dynamics = visdyn_nodes::learned::LearnedDynamics::load(&ck, None).unwrap();
     assert_eq!(dynamics.history_frames(), 4);
+    // where its weights came from: this run's rounds on a policy without a
+    // provenance (a folder written by hand here)
+    let p = visdyn_train::run::Provenance::read(&ck).unwrap().unwrap();
+    assert_eq!((p.phase.as_str(), p.phase2_rounds), ("phase2", Some(2)));
+    assert_eq!(p.checkpoint, "iter-000002");
+    assert!(
+        p.from.is_none()
+            && p.from_path
+                .as_deref()
+                .is_some_and(|f| f.ends_with("phase1"))
+    );
     visdyn_nodes::learned::LearnedPolicy::load(
         &ck,
         visdyn_nodes::learned::ObjectSource::Predicted,

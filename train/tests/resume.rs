@@ -28,7 +28,6 @@ fn train_bin() -> Command {
 }
 
 #[test]
-#[allow(clippy::zombie_processes)] // every path waits or panics the test
 fn resume_after_kill_9_is_bit_exact() {
     let iterations = 8;
     let tmp = tempfile::tempdir().unwrap();
@@ -43,56 +42,21 @@ fn resume_after_kill_9_is_bit_exact() {
     cfg.imitation.token_noise_corr = 0.9; // correlated over the rollout's steps
     std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
     let runs = tmp.path().join("runs");
-    let run = |name: &str| -> Command {
-        let mut c = train_bin();
-        c.args(["phase1", "--no-plot", "--config"])
-            .arg(&cfg_path)
-            .arg("--runs-dir")
-            .arg(&runs)
-            .args(["--name", name]);
-        c
-    };
-    let st = run("unbroken").output().unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-
-    let mut child = run("broken")
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let broken = runs.join("broken");
-    let killed_at = common::kill_after_checkpoint(&mut child, &broken, 2, Duration::from_secs(60));
+    common::run_ok(&mut common::phase1_command(&cfg_path, &runs, "unbroken"));
+    let (broken, killed_at) =
+        common::start_and_kill(&cfg_path, &runs, "broken", 2, Duration::from_secs(60));
     let after_kill = latest_checkpoint(&broken).unwrap().unwrap();
     if killed_at < 4 {
         assert!(broken.join("imitation_data.bin").exists());
     }
     assert!(killed_at < iterations, "the run finished before the kill");
     eprintln!("killed after checkpoint {}", after_kill.display());
-    let st = train_bin()
-        .args(["phase1", "--no-plot", "--resume"])
-        .arg(&broken)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-
-    for f in ["metrics.csv", "episodes.csv", "eval.csv"] {
-        let a = common::csv_without_wall_clock(&runs.join("unbroken").join(f));
-        let b = common::csv_without_wall_clock(&broken.join(f));
-        assert!(!a.is_empty(), "{f} empty");
-        assert_eq!(a, b, "{f} differs between the unbroken and the resumed run");
-    }
-    let last = format!("iter-{iterations:06}");
-    common::assert_same_files(
-        &runs.join("unbroken/checkpoints").join(&last),
-        &broken.join("checkpoints").join(&last),
+    common::resume_to_end(&broken);
+    common::assert_same_runs(
+        &runs.join("unbroken"),
+        &broken,
+        &["metrics.csv", "episodes.csv", "eval.csv"],
+        &format!("iter-{iterations:06}"),
         &[
             "policy.safetensors",
             "encoder.safetensors",

@@ -184,3 +184,86 @@ pub fn kill_after_checkpoint(
         std::thread::sleep(Duration::from_millis(5));
     }
 }
+
+/// `train phase1 --no-plot --config CFG --runs-dir RUNS --name NAME`, the
+/// workers' Python set.
+pub fn phase1_command(
+    cfg: &std::path::Path,
+    runs: &std::path::Path,
+    name: &str,
+) -> std::process::Command {
+    python();
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_train"));
+    c.args(["phase1", "--no-plot", "--config"])
+        .arg(cfg)
+        .arg("--runs-dir")
+        .arg(runs)
+        .args(["--name", name]);
+    c
+}
+
+/// Runs `cmd` to its end; panics with its stderr when it fails.
+pub fn run_ok(cmd: &mut std::process::Command) {
+    let st = cmd.output().unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+}
+
+/// `train phase1 --no-plot --resume RUN` to its end.
+pub fn resume_to_end(run: &std::path::Path) {
+    python();
+    run_ok(
+        std::process::Command::new(env!("CARGO_BIN_EXE_train"))
+            .args(["phase1", "--no-plot", "--resume"])
+            .arg(run),
+    );
+}
+
+/// Two runs ended alike: the CSVs `csvs` row for row (wall-clock columns
+/// out) and `files` of checkpoint `checkpoint` byte for byte.
+pub fn assert_same_runs(
+    a: &std::path::Path,
+    b: &std::path::Path,
+    csvs: &[&str],
+    checkpoint: &str,
+    files: &[&str],
+) {
+    for f in csvs {
+        let x = csv_without_wall_clock(&a.join(f));
+        assert!(!x.is_empty(), "{f} empty");
+        assert_eq!(
+            x,
+            csv_without_wall_clock(&b.join(f)),
+            "{f} differs between the runs"
+        );
+    }
+    assert_same_files(
+        &a.join("checkpoints").join(checkpoint),
+        &b.join("checkpoints").join(checkpoint),
+        files,
+    );
+}
+
+/// Starts run `name` of `cfg` and SIGKILLs it once its latest checkpoint
+/// reaches `at_least` ([`kill_after_checkpoint`]); its folder and the
+/// iteration it was killed after.
+#[allow(clippy::zombie_processes)] // kill_after_checkpoint waits or panics
+pub fn start_and_kill(
+    cfg: &std::path::Path,
+    runs: &std::path::Path,
+    name: &str,
+    at_least: u64,
+    within: Duration,
+) -> (PathBuf, u64) {
+    let mut child = phase1_command(cfg, runs, name)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let dir = runs.join(name);
+    let killed_at = kill_after_checkpoint(&mut child, &dir, at_least, within);
+    (dir, killed_at)
+}
