@@ -156,19 +156,7 @@ def main() -> int:
     tc = tomllib.loads(CONFIG.read_text())
     ppo, env, run = tc["ppo"], tc["env"], tc["run"]
     batch = env["num_envs"] * ppo["num_steps"]
-    sb3_cfg = {
-        "sim": tc.get("sim", {}),
-        "num_envs": env["num_envs"],
-        "n_steps": ppo["num_steps"],
-        "batch_size": batch // ppo["num_minibatches"],
-        "epochs": ppo["update_epochs"],
-        "lr": ppo["learning_rate"],
-        "gamma": ppo["gamma"],
-        "gae_lambda": ppo["gae_lambda"],
-        "clip": ppo["clip_coef"],
-        "seed": run["seed"],
-        "total_steps": run["total_steps"],
-    }
+    sb3_cfg = ppo_time_to_90.sb3_settings(tc)
     sb3_threads = sorted({1, os.cpu_count() or 1})
     load_start = os.getloadavg()
     per = {"ours": [], "raw": [], "ours_rollout": [], "ours_update_s": []}

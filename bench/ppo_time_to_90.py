@@ -261,11 +261,12 @@ def run_sb3_child(child: dict, timeout_s: float) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def sb3(budget_s: float, image_only: bool, threads: int) -> dict:
-    cfg = _reduced()
+def sb3_settings(cfg: dict) -> dict:
+    """SB3's PPO settings from one of our configs (the same world, envs and
+    hyperparameters)."""
     ppo, env, run = cfg["ppo"], cfg["env"], cfg["run"]
     batch = env["num_envs"] * ppo["num_steps"]
-    child = {
+    return {
         "sim": cfg.get("sim", {}),
         "num_envs": env["num_envs"],
         "n_steps": ppo["num_steps"],
@@ -276,6 +277,15 @@ def sb3(budget_s: float, image_only: bool, threads: int) -> dict:
         "gae_lambda": ppo["gae_lambda"],
         "clip": ppo["clip_coef"],
         "seed": run["seed"],
+        "total_steps": run["total_steps"],
+    }
+
+
+def sb3(budget_s: float, image_only: bool, threads: int) -> dict:
+    cfg = _reduced()
+    batch = cfg["env"]["num_envs"] * cfg["ppo"]["num_steps"]
+    child = {
+        **sb3_settings(cfg),
         "threads": threads,
         "image_only": image_only,
         "eval_every": EVAL_EVERY_ITERATIONS * batch,
