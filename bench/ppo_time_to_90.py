@@ -36,6 +36,8 @@ import time
 import tomllib
 from pathlib import Path
 
+import toml
+
 ROOT = Path(__file__).resolve().parents[1]
 REDUCED = ROOT / "train" / "configs" / "phase1_reduced.toml"
 EVAL_EPISODES = 20
@@ -46,32 +48,6 @@ IMITATION_ITERATIONS = 20
 
 def _reduced() -> dict:
     return tomllib.loads(REDUCED.read_text())
-
-
-def _toml(d: dict) -> str:
-    out: list[str] = []
-
-    def val(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        return repr(v)
-
-    def table(prefix: str, t: dict) -> None:
-        scalars = {k: v for k, v in t.items() if not isinstance(v, dict)}
-        if prefix:
-            out.append(f"[{prefix}]")
-        out.extend(f"{k} = {val(v)}" for k, v in scalars.items())
-        out.append("")
-        for k, v in t.items():
-            if isinstance(v, dict):
-                table(f"{prefix}.{k}" if prefix else k, v)
-
-    table("", d)
-    return "\n".join(out)
 
 
 def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
@@ -86,7 +62,7 @@ def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
     if imitation:
         cfg["imitation"] = {"iterations": IMITATION_ITERATIONS, "beta_start": 1.0}
     path = runs / f"{name}.toml"
-    path.write_text(_toml(cfg))
+    path.write_text(toml.dumps(cfg))
     run_dir = runs / name
     proc = subprocess.Popen(
         [str(exe), "phase1", "--config", str(path), "--runs-dir", str(runs)]
@@ -137,8 +113,8 @@ def _rows(path: Path) -> list[dict]:
         return []
     with path.open() as f:
         rows = list(csv.DictReader(f))
-    # a row being written: all its fields or none
-    return [r for r in rows if None not in r.values() and all(v is not None for v in r.values())]
+    # a row being written has fewer fields than the header: left out
+    return [r for r in rows if None not in r.values()]
 
 
 SB3_CHILD = r"""

@@ -336,12 +336,10 @@ impl FinetuneConfig {
             1.0
         };
         let end = self.kl_coef_end.unwrap_or(self.kl_coef);
-        let kl_coef = if critic_only || self.kl_anneal_iterations == 0 {
-            if critic_only {
-                self.kl_coef
-            } else {
-                end
-            }
+        let kl_coef = if critic_only {
+            self.kl_coef
+        } else if self.kl_anneal_iterations == 0 {
+            end
         } else {
             let f = ((after - 1) as f64 / self.kl_anneal_iterations as f64).min(1.0);
             self.kl_coef + (end - self.kl_coef) * f

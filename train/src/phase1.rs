@@ -320,11 +320,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
     // a run from a pre-trained start (model.init_from): the start itself
     // evaluated first, on the same seeds, so the curves begin where PPO does
     if iteration0 == 0 && cfg.model.init_from.is_some() && cfg.eval.every > 0 {
-        let t0 = Instant::now();
-        let k = (cfg.eval.episodes as usize).min(cfg.env.num_envs).max(1);
-        let pool = eval_pool.insert(EnvPool::new(pool_spec(cfg, k))?);
-        let res = evaluate(cfg, &agent, pool, cfg.eval.seed, cfg.eval.episodes)?;
-        let line = logs.eval_row(0, 0, &res, t0.elapsed().as_secs_f64())?;
+        let (_, line) = eval_row(cfg, &agent, &mut eval_pool, &mut logs, 0, 0)?;
         say(&bar, format!("eval of the start: {line}"));
     }
 
@@ -426,15 +422,15 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         let last_iter = iteration == num_iterations;
         let switch_iter = k_im > 0 && iteration == k_im; // the last imitation iteration
         if cfg.eval.every > 0 && (iteration % cfg.eval.every == 0 || last_iter || switch_iter) {
-            let t0 = Instant::now();
-            if eval_pool.is_none() {
-                let k = (cfg.eval.episodes as usize).min(cfg.env.num_envs).max(1);
-                eval_pool = Some(EnvPool::new(pool_spec(cfg, k))?);
-            }
-            let pool = eval_pool.as_mut().expect("made above");
-            let res = evaluate(cfg, &agent, pool, cfg.eval.seed, cfg.eval.episodes)?;
-            summary.last_eval_success = Some(res.success_rate());
-            let line = logs.eval_row(iteration, global_step, &res, t0.elapsed().as_secs_f64())?;
+            let (success, line) = eval_row(
+                cfg,
+                &agent,
+                &mut eval_pool,
+                &mut logs,
+                iteration,
+                global_step,
+            )?;
+            summary.last_eval_success = Some(success);
             say(&bar, format!("eval iter {iteration}: {line}"));
         }
 
@@ -490,6 +486,29 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         p.close();
     }
     Ok(summary)
+}
+
+/// The in-run evaluation (`eval.*` seeds, on `pool`, made at the first one)
+/// and its `eval.csv` row; its success rate and log line.
+fn eval_row(
+    cfg: &TrainConfig,
+    agent: &Agent,
+    pool: &mut Option<EnvPool>,
+    logs: &mut Logs,
+    iteration: u64,
+    global_step: u64,
+) -> anyhow::Result<(f64, String)> {
+    let t0 = Instant::now();
+    let pool = match pool {
+        Some(p) => p,
+        None => {
+            let k = (cfg.eval.episodes as usize).min(cfg.env.num_envs).max(1);
+            pool.insert(EnvPool::new(pool_spec(cfg, k))?)
+        }
+    };
+    let res = evaluate(cfg, agent, pool, cfg.eval.seed, cfg.eval.episodes)?;
+    let line = logs.eval_row(iteration, global_step, &res, t0.elapsed().as_secs_f64())?;
+    Ok((res.success_rate(), line))
 }
 
 /// A resumed run: its checkpoint's weights and Adam moments into `agent` and
@@ -943,27 +962,7 @@ fn collect(
                 .as_ref()
                 .expect("final obs when an episode ends");
             let fhist = history.peek_push(agent.frame_rep(&fo.image).as_ref());
-            let v = match in_loop.as_mut() {
-                Some(m) => {
-                    let e = m.estimate(fo, false)?;
-                    tch::no_grad(|| {
-                        agent
-                            .forward_predicted(
-                                fhist.as_ref(),
-                                &e.tokens,
-                                &e.presence,
-                                &fo.prev_action,
-                            )
-                            .value
-                    })
-                }
-                None => tch::no_grad(|| {
-                    agent
-                        .forward(fhist.as_ref(), &fo.privileged, &fo.mask, &fo.prev_action)
-                        .value
-                }),
-            };
-            let v = to_vec_f32(&v);
+            let v = to_vec_f32(&value_of(agent, in_loop.as_mut(), fhist.as_ref(), fo)?);
             for i in 0..num_envs {
                 if out.truncated[i] {
                     fv[i] = v[i];
@@ -992,31 +991,7 @@ fn collect(
         *obs = out.obs;
         history.push(agent.frame_rep(&obs.image).as_ref(), &step_ends);
     }
-    let last_values = match in_loop.as_mut() {
-        Some(m) => {
-            let e = m.estimate(obs, false)?;
-            tch::no_grad(|| {
-                agent
-                    .forward_predicted(
-                        history.hist.as_ref(),
-                        &e.tokens,
-                        &e.presence,
-                        &obs.prev_action,
-                    )
-                    .value
-            })
-        }
-        None => tch::no_grad(|| {
-            agent
-                .forward(
-                    history.hist.as_ref(),
-                    &obs.privileged,
-                    &obs.mask,
-                    &obs.prev_action,
-                )
-                .value
-        }),
-    };
+    let last_values = value_of(agent, in_loop.as_mut(), history.hist.as_ref(), obs)?;
     let (advantages, returns) = gae(
         &rewards,
         &values,
@@ -1052,6 +1027,28 @@ fn collect(
         returns,
         finished,
     })
+}
+
+/// V(obs) with the frame history `hist`, on the object tokens the rollout
+/// flies on: the module's estimate (looked at, not kept in its windows) or
+/// the privileged rows.
+fn value_of(
+    agent: &Agent,
+    in_loop: Option<&mut InLoop>,
+    hist: Option<&Tensor>,
+    obs: &Obs,
+) -> anyhow::Result<Tensor> {
+    let estimate = match in_loop {
+        Some(m) => Some(m.estimate(obs, false)?),
+        None => None,
+    };
+    Ok(tch::no_grad(|| {
+        match &estimate {
+            Some(e) => agent.forward_predicted(hist, &e.tokens, &e.presence, &obs.prev_action),
+            None => agent.forward(hist, &obs.privileged, &obs.mask, &obs.prev_action),
+        }
+        .value
+    }))
 }
 
 impl Batch {
