@@ -2,11 +2,16 @@
 
 In the same run, interleaved, ``BENCH_REPS`` (default 3) repetitions of:
 
-* ours: the Rust trainer (``train phase1``, release build) on
+* ours, from scratch: the Rust trainer (``train phase1``, release build) on
   ``train/configs/bench_ppo.toml``: the image task (nominal world, 5 gates,
-  projectiles, 64x64 camera), the full method, 2 envs, n_steps 256,
-  4 minibatches of 128, 4 epochs; env steps / wall time of the training loop
-  (rollouts + updates + the final checkpoint; worker start-up excluded);
+  projectiles, 64x64 camera), the full method with 16 image tokens (16-pixel
+  patches), the patch encoder trained, 2 envs, n_steps 256, 4 minibatches of
+  128, 4 epochs; env steps / wall time of the training loop (rollouts +
+  updates + the final checkpoint; worker start-up excluded): ``scratch_*``;
+* ours, as the shipped recipe's PPO phase runs (the headline
+  ``steps_per_s``): the same on ``bench/ppo_finetune.toml``, from the
+  from-scratch side's last checkpoint, the encoder frozen and its tokens
+  cached in the rollout buffer, the KL to the start policy;
 * raw: the same EnvPool with uniform random actions and no learning
   (``train env-rate``), the ceiling the trainer can reach;
 * SB3: stable-baselines3 PPO, ``CnnPolicy``, the same env wrapped to
@@ -14,19 +19,17 @@ In the same run, interleaved, ``BENCH_REPS`` (default 3) repetitions of:
   envs, the same n_steps / batch size / epochs / learning rate; run with 1
   torch thread and with one per core (torch's default), and the faster of
   the two medians is the reference; env steps / wall time of ``learn()``
-  (start-up excluded).
-
-* ours, fine-tuning: the same on ``train/configs/bench_ppo_finetune.toml``,
-  PPO as the shipped recipe runs it (from a pre-trained policy, the encoder
-  frozen and its tokens cached in the rollout buffer, the KL to the start
-  policy): ``finetune_*`` keys.
+  (start-up excluded). SB3 trains its CNN: the headline compares a frozen
+  encoder's PPO to it, ``scratch_ratio_vs_sb3`` a trained one.
 
 Then, once each (``ppo_time_to_90.py``; ``BENCH_T90_BUDGET_S``, default 600,
 0 skips it): wall time of training from scratch to 90% success on the reduced
-task, ours (PPO alone, and imitation then PPO) and SB3 (``MultiInputPolicy``
-on image + privileged vector, ``CnnPolicy`` on the image):
-``time_to_90_s`` (ours, PPO alone), ``sb3_time_to_90_s`` (MultiInput),
-``ratio_time_to_90_vs_sb3`` = SB3 / ours, null where the budget ran out.
+task, ours (imitation then PPO, the shipped recipe: ``time_to_90_s``; PPO
+alone: ``time_to_90_ppo_s``) and SB3 (``MultiInputPolicy`` on image +
+privileged vector, ``CnnPolicy`` on the image; ``sb3_time_to_90_s`` is the
+faster of the two, named in ``sb3_time_to_90_policy``);
+``ratio_time_to_90_vs_sb3`` = SB3 / ours, null where the budget ran out
+(``..._at_least`` then bounds it).
 
 Ours runs rollouts with ``run.torch_threads`` (the env workers need the other
 core) and the update with ``run.update_threads`` (the workers are idle then).
@@ -49,12 +52,14 @@ import time
 import tomllib
 from pathlib import Path
 
+import toml
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 import ppo_time_to_90  # noqa: E402
 
 CONFIG = ROOT / "train" / "configs" / "bench_ppo.toml"
-FINETUNE_CONFIG = ROOT / "train" / "configs" / "bench_ppo_finetune.toml"
+FINETUNE_TEMPLATE = ROOT / "bench" / "ppo_finetune.toml"
 RESULT = ROOT / "bench" / "results" / "ppo.json"
 
 
@@ -89,8 +94,18 @@ def last_json(text: str) -> dict:
     raise ValueError(f"no JSON line in:\n{text[-2000:]}")
 
 
+def finetune_config(runs: Path, start: Path) -> Path:
+    """``bench/ppo_finetune.toml`` with ``model.init_from`` = ``start``."""
+    cfg = tomllib.loads(FINETUNE_TEMPLATE.read_text())
+    cfg["model"]["init_from"] = str(start)
+    path = runs / "bench_ppo_finetune.toml"
+    path.write_text(toml.dumps(cfg))
+    return path
+
+
 def ours(exe: Path, runs: Path, rep: int, config: Path = CONFIG) -> tuple[float, float, float]:
-    """(env steps/s of the training loop, env steps/s during rollouts, update s/iteration)."""
+    """(env steps/s of the training loop, env steps/s during rollouts, update s/iteration);
+    the run is ``runs/<config stem>_rep<rep>``."""
     name = f"{config.stem}_rep{rep}"
     proc = subprocess.run(
         [str(exe), "phase1", "--config", str(config), "--runs-dir", str(runs)]
@@ -127,25 +142,46 @@ def sb3(cfg: dict) -> float:
     return float(ppo_time_to_90.run_sb3_child(child, 3600)["steps_per_s"])
 
 
+def _ratio(sb3_t: float | None, ours_t: float | None, budget: float) -> dict:
+    """SB3 / ours, null where either ran out of budget; when only SB3 did, the
+    lower bound budget / ours (``at_least``)."""
+    out = {"ratio": round(sb3_t / ours_t, 3) if ours_t and sb3_t else None}
+    if ours_t and sb3_t is None:
+        out["at_least"] = round(budget / ours_t, 3)
+    return out
+
+
 def time_to_90_keys(t90: dict | None, budget: float) -> dict:
-    """The time-to-competence keys: ours = PPO alone from scratch, SB3 = its
-    MultiInputPolicy on the same inputs; ratio = SB3 / ours (> 1: ours faster),
-    null where either side ran out of budget (then ``..._at_least`` bounds it)."""
+    """The time-to-competence keys. Ours = imitation then PPO (the shipped
+    recipe; the scripted expert is its teacher) and, apart, PPO alone; SB3 =
+    the faster of its two policies (MultiInput on our inputs, Cnn on the
+    image; the one that got there, or the earlier); ratio = SB3 / ours
+    (> 1: ours faster)."""
     if t90 is None:
         return {"time_to_90_s": None, "sb3_time_to_90_s": None, "ratio_time_to_90_vs_sb3": None}
-    ours_t = t90["ours_ppo"]["time_to_90_s"]
-    sb3_t = t90["sb3_multi_input"]["time_to_90_s"]
+    ours_t = t90["ours_imitation_ppo"]["time_to_90_s"]
+    ppo_t = t90["ours_ppo"]["time_to_90_s"]
+    sb3_sides = {"MultiInputPolicy": t90["sb3_multi_input"], "CnnPolicy": t90["sb3_cnn"]}
+    reached = {k: v["time_to_90_s"] for k, v in sb3_sides.items() if v["time_to_90_s"]}
+    sb3_policy = min(reached, key=reached.get) if reached else None
+    sb3_t = reached.get(sb3_policy)
+    main, alone = _ratio(sb3_t, ours_t, budget), _ratio(sb3_t, ppo_t, budget)
     out = {
         "time_to_90_s": ours_t,
-        "time_to_90_imitation_ppo_s": t90["ours_imitation_ppo"]["time_to_90_s"],
+        "time_to_90_ppo_s": ppo_t,
         "sb3_time_to_90_s": sb3_t,
-        "sb3_cnn_time_to_90_s": t90["sb3_cnn"]["time_to_90_s"],
-        "ratio_time_to_90_vs_sb3": round(sb3_t / ours_t, 3) if ours_t and sb3_t else None,
+        "sb3_time_to_90_policy": sb3_policy,
+        "sb3_multi_input_time_to_90_s": sb3_sides["MultiInputPolicy"]["time_to_90_s"],
+        "sb3_cnn_time_to_90_s": sb3_sides["CnnPolicy"]["time_to_90_s"],
+        "ratio_time_to_90_vs_sb3": main["ratio"],
+        "ratio_time_to_90_ppo_vs_sb3": alone["ratio"],
         "time_to_90_budget_s": budget,
         "time_to_90_detail": t90,
     }
-    if ours_t and sb3_t is None:
-        out["ratio_time_to_90_vs_sb3_at_least"] = round(budget / ours_t, 3)
+    if "at_least" in main:
+        out["ratio_time_to_90_vs_sb3_at_least"] = main["at_least"]
+    if "at_least" in alone:
+        out["ratio_time_to_90_ppo_vs_sb3_at_least"] = alone["at_least"]
     return out
 
 
@@ -159,26 +195,28 @@ def main() -> int:
     sb3_cfg = ppo_time_to_90.sb3_settings(tc)
     sb3_threads = sorted({1, os.cpu_count() or 1})
     load_start = os.getloadavg()
-    per = {"ours": [], "raw": [], "ours_rollout": [], "ours_update_s": []}
-    per.update({"finetune": [], "finetune_rollout": [], "finetune_update_s": []})
+    per = {"scratch": [], "raw": [], "scratch_rollout": [], "scratch_update_s": []}
+    per.update({"ours": [], "ours_rollout": [], "ours_update_s": []})
     per.update({f"sb3_threads{t}": [] for t in sb3_threads})
     with tempfile.TemporaryDirectory() as runs:
         for r in range(reps):
             per["raw"].append(raw(exe, run["total_steps"] // env["num_envs"]))
             total, rollout, update = ours(exe, Path(runs), r)
+            per["scratch"].append(total)
+            per["scratch_rollout"].append(rollout)
+            per["scratch_update_s"].append(update)
+            ckpts = Path(runs) / f"{CONFIG.stem}_rep{r}" / "checkpoints"
+            start = ckpts / (ckpts / "latest").read_text().strip()
+            total, rollout, update = ours(exe, Path(runs), r, finetune_config(Path(runs), start))
             per["ours"].append(total)
             per["ours_rollout"].append(rollout)
             per["ours_update_s"].append(update)
-            total, rollout, update = ours(exe, Path(runs), r, FINETUNE_CONFIG)
-            per["finetune"].append(total)
-            per["finetune_rollout"].append(rollout)
-            per["finetune_update_s"].append(update)
             for t in sb3_threads:
                 per[f"sb3_threads{t}"].append(sb3({**sb3_cfg, "threads": t}))
             sb3_line = ", ".join(f"{t} thr {per[f'sb3_threads{t}'][-1]:.1f}" for t in sb3_threads)
             print(
-                f"rep {r + 1}/{reps}: ours {per['ours'][-1]:.1f} steps/s (fine-tune "
-                f"{per['finetune'][-1]:.1f}), raw env "
+                f"rep {r + 1}/{reps}: ours {per['ours'][-1]:.1f} steps/s (from scratch "
+                f"{per['scratch'][-1]:.1f}), raw env "
                 f"{per['raw'][-1]:.1f} steps/s, SB3 {sb3_line} steps/s "
                 f"(load {os.getloadavg()[0]:.2f})",
                 flush=True,
@@ -201,13 +239,12 @@ def main() -> int:
         # batch-2 policy inference) and seconds per PPO update (4 epochs x 4 x 128)
         "rollout_steps_per_s": round(med["ours_rollout"], 2),
         "update_s_per_iteration": round(med["ours_update_s"], 3),
-        # the shipped recipe's PPO (bench_ppo_finetune.toml: frozen encoder,
-        # cached tokens, KL to the start policy)
-        "finetune_steps_per_s": round(med["finetune"], 2),
-        "finetune_ratio_vs_sb3": round(med["finetune"] / med["sb3"], 3),
-        "finetune_overhead_vs_raw_env": round(1.0 - med["finetune"] / med["raw"], 4),
-        "finetune_rollout_steps_per_s": round(med["finetune_rollout"], 2),
-        "finetune_update_s_per_iteration": round(med["finetune_update_s"], 3),
+        # PPO from scratch, the patch encoder trained (bench_ppo.toml)
+        "scratch_steps_per_s": round(med["scratch"], 2),
+        "scratch_ratio_vs_sb3": round(med["scratch"] / med["sb3"], 3),
+        "scratch_overhead_vs_raw_env": round(1.0 - med["scratch"] / med["raw"], 4),
+        "scratch_rollout_steps_per_s": round(med["scratch_rollout"], 2),
+        "scratch_update_s_per_iteration": round(med["scratch_update_s"], 3),
         **time_to_90_keys(t90, budget),
         "env_steps_per_iteration": batch,
         "reps": reps,
@@ -216,7 +253,9 @@ def main() -> int:
         "load_1m_end": round(load_end[0], 2),
         "cpus": os.cpu_count(),
         "config": {
-            "file": str(CONFIG.relative_to(ROOT)),
+            "file": str(FINETUNE_TEMPLATE.relative_to(ROOT)),
+            "scratch_file": str(CONFIG.relative_to(ROOT)),
+            "image_tokens": (64 // tc["model"]["patch_encoder"]["patch_size"]) ** 2,
             "variant": tc["model"]["variant"],
             "image": "64x64",
             "num_envs": env["num_envs"],

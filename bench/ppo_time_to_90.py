@@ -9,7 +9,8 @@ policy's deterministic action on ``EVAL_EPISODES`` fixed episodes (seeds of the
 time is the training wall clock at the first evaluation with success >= 0.9,
 the evaluations' own time taken out. None when the budget ran out first.
 
-* ours, PPO alone: ``train phase1`` on the reduced config from scratch;
+* ours, PPO alone: ``train phase1`` on the reduced config from scratch, with
+  ``bench_ppo.toml``'s model (16 image tokens);
 * ours, imitation then PPO: the same with ``imitation.iterations`` DAgger
   iterations on the scripted expert first (the expert is the teacher: its
   labels are training labels, never a flight input);
@@ -40,8 +41,9 @@ import toml
 
 ROOT = Path(__file__).resolve().parents[1]
 REDUCED = ROOT / "train" / "configs" / "phase1_reduced.toml"
+BENCH = ROOT / "train" / "configs" / "bench_ppo.toml"
 EVAL_EPISODES = 20
-EVAL_EVERY_ITERATIONS = 10  # x 512 env steps
+EVAL_EVERY_ITERATIONS = 4  # x 512 env steps
 EVAL_SEED = 1_000_000  # seeds.toml "phase1_eval"
 IMITATION_ITERATIONS = 20
 
@@ -59,6 +61,8 @@ def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
     cfg["run"]["update_threads"] = 2
     cfg["run"]["checkpoint_every"] = 1_000_000
     cfg["eval"] = {"every": EVAL_EVERY_ITERATIONS, "episodes": EVAL_EPISODES, "seed": EVAL_SEED}
+    # the model of the benchmark's image task (bench_ppo.toml: 16 image tokens)
+    cfg["model"] = tomllib.loads(BENCH.read_text())["model"]
     if imitation:
         cfg["imitation"] = {"iterations": IMITATION_ITERATIONS, "beta_start": 1.0}
     path = runs / f"{name}.toml"
@@ -96,7 +100,8 @@ def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
                 break
             if proc.poll() is not None:
                 raise SystemExit(f"train phase1 ({name}) ended:\n{proc.stderr.read()[-4000:]}")
-            if time.perf_counter() - t0 > budget_s + 60:
+            # the budget is training time: the evaluations' own time is added
+            if time.perf_counter() - t0 > budget_s + eval_s + 60:
                 break
     finally:
         if proc.poll() is None:

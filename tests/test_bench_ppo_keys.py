@@ -1,0 +1,52 @@
+"""bench-ppo's time-to-competence keys (bench/bench_ppo.py time_to_90_keys):
+which side is the headline, the faster SB3 policy as the reference, and the
+budget bound where only SB3 ran out."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import bench_ppo  # noqa: E402
+
+
+def side(t):
+    return {"time_to_90_s": t, "env_steps": None, "evals": [], "budget_s": 600.0}
+
+
+def keys(ours_im, ours_ppo, multi, cnn):
+    t90 = {
+        "ours_imitation_ppo": side(ours_im),
+        "ours_ppo": side(ours_ppo),
+        "sb3_multi_input": side(multi),
+        "sb3_cnn": side(cnn),
+    }
+    return bench_ppo.time_to_90_keys(t90, 600.0)
+
+
+def test_the_headline_is_the_recipe_and_the_reference_the_faster_sb3_policy():
+    k = keys(10.0, 50.0, 120.0, 80.0)
+    assert k["time_to_90_s"] == 10.0
+    assert k["time_to_90_ppo_s"] == 50.0
+    assert k["sb3_time_to_90_s"] == 80.0
+    assert k["sb3_time_to_90_policy"] == "CnnPolicy"
+    assert k["ratio_time_to_90_vs_sb3"] == 8.0
+    assert k["ratio_time_to_90_ppo_vs_sb3"] == 1.6
+    assert "ratio_time_to_90_vs_sb3_at_least" not in k
+
+
+def test_a_side_out_of_budget_gives_null_and_sb3_out_of_budget_a_bound():
+    k = keys(20.0, None, None, None)
+    assert k["sb3_time_to_90_s"] is None and k["sb3_time_to_90_policy"] is None
+    assert k["ratio_time_to_90_vs_sb3"] is None
+    assert k["ratio_time_to_90_vs_sb3_at_least"] == 30.0
+    assert k["ratio_time_to_90_ppo_vs_sb3"] is None
+    assert "ratio_time_to_90_ppo_vs_sb3_at_least" not in k
+    k = keys(None, None, 40.0, None)
+    assert k["sb3_time_to_90_policy"] == "MultiInputPolicy"
+    assert k["ratio_time_to_90_vs_sb3"] is None
+    assert "ratio_time_to_90_vs_sb3_at_least" not in k
+
+
+def test_no_time_to_90_run_gives_nulls():
+    k = bench_ppo.time_to_90_keys(None, 0.0)
+    assert k == {"time_to_90_s": None, "sb3_time_to_90_s": None, "ratio_time_to_90_vs_sb3": None}
