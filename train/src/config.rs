@@ -104,6 +104,13 @@ pub struct EnvConfig {
     /// Multiply rewards by this before PPO (the logged returns are unscaled).
     #[serde(default = "one_f")]
     pub reward_scale: f64,
+    /// Fly the training envs' targets through `cmd_vel_node`'s safety layer
+    /// (speed clamp, acceleration limit), as the nodes and every evaluation
+    /// do, with the policy's own previous target as its `prev_action`
+    /// ([`crate::cmd_vel_loop`]). Default: off (the target goes to the
+    /// simulator raw, clamped to the speed cap).
+    #[serde(default)]
+    pub cmd_vel_safety: bool,
 }
 
 /// PPO hyperparameters (CleanRL ppo_continuous_action.py names and meanings).
@@ -1036,7 +1043,13 @@ impl TrainConfig {
             ));
         }
         if let Some(d) = &f.dynamics {
-            let why = if !d.join("dynamics.safetensors").exists() {
+            let why = if self.env.cmd_vel_safety {
+                Some(
+                    "cannot run with env.cmd_vel_safety yet (the module's windows are \
+                     rebuilt on --resume from the limited commands, not the targets)"
+                        .into(),
+                )
+            } else if !d.join("dynamics.safetensors").exists() {
                 Some(format!("{} holds no dynamics.safetensors", d.display()))
             } else if !self.policy_config().uses_objects() {
                 Some(format!(

@@ -7,6 +7,7 @@
 //! - [`ppo`]: GAE, the PPO loss, the Gaussian, Adam with exportable state, gradient
 //!   clipping (pure functions, parity-tested against PyTorch);
 //! - [`agent`]: encoder + policy, frame representation and history;
+//! - [`cmd_vel_loop`]: training through `cmd_vel_node`'s safety layer (`env.cmd_vel_safety`);
 //! - [`run`]: run folders, CSVs, atomic checkpoints;
 //! - [`phase1`]: the phase-1 PPO loop with exact resume;
 //! - [`phase2`]: the dynamics module from bags + on-policy rounds, exact resume;
@@ -20,6 +21,7 @@
 //! - [`probe`]: linear probes of what an encoder's tokens say about the scene.
 
 pub mod agent;
+pub mod cmd_vel_loop;
 pub mod config;
 pub mod env_pool;
 pub mod evaluate;

@@ -10,6 +10,7 @@ use anyhow::Context;
 use tch::{Device, Kind, Tensor};
 
 use crate::agent::{Agent, Encoder, FrameHistory, NoiseProcess};
+use crate::cmd_vel_loop::CmdVelLoop;
 use crate::config::FinetunePhase;
 use crate::config::TrainConfig;
 use crate::env_pool::{check_sim_config, default_python, EnvPool, EpisodeStats, Obs, PoolSpec};
@@ -451,6 +452,11 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                 csv_bytes,
                 env_cursors: envs.pool.cursors().to_vec(),
                 wall_s: wall,
+                prev_targets: envs
+                    .cmd_vel
+                    .as_ref()
+                    .map(|c| c.prev_targets().to_vec())
+                    .unwrap_or_default(),
             };
             save_checkpoint(cfg, run_dir, &agent, &named, &adam, &state)?;
             if switch_iter {
@@ -705,6 +711,8 @@ struct Envs {
     obs: Obs,
     /// `finetune.dynamics`: the module whose estimate the policy flies on.
     in_loop: Option<InLoop>,
+    /// `env.cmd_vel_safety`: the safety layers the targets fly through.
+    cmd_vel: Option<CmdVelLoop>,
 }
 
 impl Envs {
@@ -730,7 +738,12 @@ impl Envs {
             )?),
             None => None,
         };
-        let obs = match state {
+        let mut cmd_vel = if cfg.env.cmd_vel_safety {
+            Some(CmdVelLoop::new(cfg.env.num_envs)?)
+        } else {
+            None
+        };
+        let mut obs = match state {
             None => {
                 let o = pool.reset(cfg.run.seed)?;
                 history.reset_all(agent.frame_rep(&o.image).as_ref());
@@ -740,6 +753,9 @@ impl Envs {
                 let seen = pool.restore(&s.env_cursors)?;
                 if let Some(m) = in_loop.as_mut() {
                     m.restore(&seen)?;
+                }
+                if let Some(c) = cmd_vel.as_mut() {
+                    c.restore(&s.env_cursors, &s.prev_targets)?;
                 }
                 let o = pool.observations();
                 history.reset_all(agent.frame_rep(&o.image).as_ref());
@@ -755,11 +771,15 @@ impl Envs {
                 o
             }
         };
+        if let Some(c) = &cmd_vel {
+            obs.prev_action = c.prev_actions();
+        }
         Ok(Self {
             pool,
             history,
             obs,
             in_loop,
+            cmd_vel,
         })
     }
 
@@ -879,6 +899,7 @@ fn collect(
         history,
         obs,
         in_loop,
+        cmd_vel,
     } = envs;
     for _step in 0..num_steps {
         *global_step += num_envs as u64;
@@ -945,7 +966,10 @@ fn collect(
         }
         b_act.push(action);
         b_logp.push(logp);
-        let out = pool.step(&sent)?;
+        let mut out = match cmd_vel.as_mut() {
+            Some(c) => pool.step(&c.filter(&sent)?)?,
+            None => pool.step(&sent)?,
+        };
         let scale = cfg.env.reward_scale as f32;
         rewards.extend(out.reward.iter().map(|&r| r as f32 * scale));
         let step_ends: Vec<bool> = (0..num_envs)
@@ -953,6 +977,14 @@ fn collect(
             .collect();
         ends.extend(&step_ends);
         token_noise.restart(&step_ends);
+        if let Some(c) = cmd_vel.as_mut() {
+            // the policy's own last target is its prev_action (policy_node's)
+            if let Some(fo) = out.final_obs.as_mut() {
+                fo.prev_action = c.prev_actions();
+            }
+            c.restart(&step_ends);
+            out.obs.prev_action = c.prev_actions();
+        }
         truncs.extend(&out.truncated);
         // a truncated episode is bootstrapped from the value of its final observation
         let mut fv = vec![0.0f32; num_envs];

@@ -919,6 +919,7 @@ pub fn train(cfg: &PretrainConfig, opts: &PretrainOptions) -> anyhow::Result<Pre
                 csv_bytes,
                 env_cursors: Vec::new(),
                 wall_s: wall_before + t0.elapsed().as_secs_f64(),
+                prev_targets: Vec::new(),
             };
             run::write_atomic(
                 &tmp.join("state.json"),

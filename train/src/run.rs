@@ -130,6 +130,10 @@ pub struct CheckpointState {
     pub env_cursors: Vec<crate::env_pool::EnvCursor>,
     /// Wall-clock seconds of training so far (informational, not part of the result).
     pub wall_s: f64,
+    /// `env.cmd_vel_safety`: each training env's last velocity target (the
+    /// policy's `prev_action` input); empty otherwise.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub prev_targets: Vec<[f32; 3]>,
 }
 
 pub const STATE_FORMAT: &str = "visdyn-train/checkpoint";

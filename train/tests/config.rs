@@ -489,6 +489,15 @@ fn an_impossible_finetune_names_the_key() {
             "{table:?} -> {key} ({why}): {e}"
         );
     }
+    // the module in the loop and training through cmd_vel, not together yet
+    let e = error_of(
+        &with("dynamics = \"/nonexistent/agent\"\n")
+            .replace("[env]\n", "[env]\ncmd_vel_safety = true\n"),
+    );
+    assert!(
+        e.contains("finetune.dynamics") && e.contains("env.cmd_vel_safety"),
+        "{e}"
+    );
     // nothing pre-trained: no imitation iterations, no init_from
     let e = error_of(&format!("{ten}\n[finetune]\nkl_coef = 1.0\n"));
     assert!(e.contains("`finetune`") && e.contains("init_from"), "{e}");

@@ -182,6 +182,16 @@ impl CmdVelSafety {
         self.last_tick_secs = None;
     }
 
+    /// Goes on from a command already being flown, as after a restart that
+    /// kept the vehicle moving (a resumed training run replays its episodes
+    /// up to the last command it sent): no target, the next tick limits the
+    /// change from `last_command` over one period.
+    pub fn resume_from(&mut self, last_command: [f64; 3]) {
+        self.target = None;
+        self.last_command = last_command;
+        self.last_tick_secs = None;
+    }
+
     /// A new episode that started at `start_secs` (its RESET's stamp): starts
     /// over, unless the new episode's first target (stamped exactly then) came
     /// before its RESET and was commanded already (the topics are not ordered
@@ -305,6 +315,31 @@ mod tests {
             ..Default::default()
         })
         .unwrap()
+    }
+
+    #[test]
+    fn resuming_from_a_command_limits_the_next_change_from_it() {
+        let cfg = CmdVelConfig::default(); // 15 m/s^2 at 30 Hz: 0.5 m/s per tick
+        let mut flown = CmdVelSafety::new(cfg.clone()).unwrap();
+        let mut resumed = CmdVelSafety::new(cfg).unwrap();
+        let mut last = [0.0; 3];
+        for k in 0..6 {
+            let t = k as f64 / 30.0;
+            flown.on_target(&target([2.0, -1.0, 0.5], t), t).unwrap();
+            last = lin(&flown.tick(t).0);
+        }
+        resumed.resume_from(last);
+        let t = 6.0 / 30.0;
+        for s in [&mut flown, &mut resumed] {
+            s.on_target(&target([-2.0, 0.0, 0.0], t), t).unwrap();
+        }
+        let (a, b) = (lin(&flown.tick(t).0), lin(&resumed.tick(t).0));
+        assert_eq!(a, b);
+        let step: f64 = (0..3).map(|i| (a[i] - last[i]).powi(2)).sum::<f64>().sqrt();
+        assert!((step - 0.5).abs() < 1e-9, "one period's change, got {step}");
+        // and a resumed layer with no target hovers, as a fresh one does
+        resumed.resume_from(last);
+        assert_eq!(resumed.tick(1.0).1, CmdVelState::HoverNoTarget);
     }
 
     #[test]
