@@ -23,6 +23,7 @@ help:
 	@echo "make encoder-data  record the encoder's frame datasets once (runs/encoder/frames_*)"
 	@echo "make encoder   pretrain the ViT encoder (DINO + iBOT; train/configs/encoder_dino.toml) [ARGS=--resume runs/encoder_dino]"
 	@echo "make probes    linear probes of the encoders per preset (results/encoder/probes.json)"
+	@echo "make observability  what the camera sees of projectiles, per camera variant (results/anticipation/observability.json)"
 	@echo "make bags      re-record the small test/demo bags in bags/ (lockstep graph + recorder_node)"
 	@echo "make bench-demo  wall time of 'make demo' (set-up warm) vs a 180 s budget, x3 (bench/results/demo.json)"
 	@echo "make bench-bags  recorder drops at 224x224/30 Hz, writer and reader MB/s vs rosbags, player jitter (bench/results/bags.json)"
@@ -90,6 +91,12 @@ train-phase1: setup
 
 bench-ppo: setup
 	@$(ENV) python bench/bench_ppo.py
+
+# Issue 27, item 1: projectile pixels against distance, and what a hit shows
+# before its impact, per camera resolution / field of view and history length.
+.PHONY: observability
+observability: setup
+	@$(ENV) python bench/observability.py $(ARGS)
 
 # The vision encoder in DINOv2's place (docs/training.md, "The frozen encoder").
 .PHONY: encoder-data encoder probes
