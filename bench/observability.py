@@ -158,19 +158,34 @@ def summarize(episodes: list[dict], variants: list[tuple[int, float]]) -> dict:
                     by_bin.setdefault(b, []).append(counts)
     pixels_vs_distance = {}
     for b, rows in by_bin.items():
-        pixels_vs_distance[b] = {
-            "samples": len(rows),
-            **{
-                n: {
-                    "median_px": statistics.median(r[k] for r in rows),
-                    "visible_share": sum(r[k] > 0 for r in rows) / len(rows),
-                }
-                for k, n in enumerate(names)
-            },
-        }
+        cells = {}
+        for k, n in enumerate(names):
+            on = [r[k] for r in rows if r[k] > 0]
+            cells[n] = {
+                # the size where it is in the image, and how often it is
+                "median_px_when_visible": statistics.median(on) if on else 0,
+                "visible_share": len(on) / len(rows),
+            }
+        pixels_vs_distance[b] = {"samples": len(rows), **cells}
     lookback = round(LOOKBACK_S / DT_S)
     per_variant = {}
     n_hits = sum(len(ep["hits"]) for ep in episodes)
+    # how long before its impact each hit was thrown (its track's length):
+    # before that nothing could see it
+    flights = [
+        h["impact_step"] - min(s for s, _, _ in ep["tracks"][h["projectile"]])
+        for ep in episodes
+        for h in ep["hits"]
+        if ep["tracks"].get(h["projectile"])
+    ]
+    in_flight = (
+        {
+            f"lead_{lead:g}s": sum(f * DT_S >= lead for f in flights) / len(flights)
+            for lead in LEADS_S
+        }
+        if flights
+        else {}
+    )
     for k, n in enumerate(names):
         visible_any, visible_s, window = 0, [], {}
         for ep in episodes:
@@ -200,7 +215,12 @@ def summarize(episodes: list[dict], variants: list[tuple[int, float]]) -> dict:
                 key: sum(f >= 2 for f in v) / len(v) for key, v in sorted(window.items())
             },
         }
-    return {"pixels_vs_distance": pixels_vs_distance, "hits": per_variant}
+    return {
+        "pixels_vs_distance": pixels_vs_distance,
+        "hit_flight_time_median_s": statistics.median(flights) * DT_S if flights else None,
+        "hits_in_flight_at_lead_share": in_flight,
+        "hits": per_variant,
+    }
 
 
 def main() -> int:

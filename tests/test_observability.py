@@ -47,7 +47,10 @@ def test_a_projectile_never_seen_counts_as_invisible_and_pixels_are_binned():
     b = out["pixels_vs_distance"]["1-1.5"]
     assert b["samples"] == 10  # 5 distances x 2 episodes
     assert b["128px_60deg"]["visible_share"] == 0.5
-    assert b["64px_60deg"]["median_px"] == 0.5
+    assert b["64px_60deg"]["median_px_when_visible"] == 1
+    # both thrown 30 steps (1 s) before their impact
+    assert out["hit_flight_time_median_s"] == pytest.approx(1.0)
+    assert out["hits_in_flight_at_lead_share"] == {"lead_0.25s": 1.0, "lead_0.5s": 1.0}
 
 
 def test_a_malformed_variant_is_refused():
