@@ -8,7 +8,6 @@ mod common;
 
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
-use std::time::Duration;
 
 use visdyn_train::phase1::{self, RunOptions};
 use visdyn_train::run::{latest_checkpoint, CheckpointState};
@@ -104,21 +103,9 @@ fn the_simulator_flies_the_limited_command_and_the_policy_sees_its_target() {
 #[test]
 fn a_killed_run_through_cmd_vel_resumes_bit_exact() {
     let _serial = common::serial();
-    let iterations = 6;
-    let tmp = tempfile::tempdir().unwrap();
-    let cfg_path = tmp.path().join("cfg.toml");
-    std::fs::write(&cfg_path, cfg(iterations, true).to_toml()).unwrap();
-    let runs = tmp.path().join("runs");
-    common::run_ok(&mut common::phase1_command(&cfg_path, &runs, "unbroken"));
-    let (broken, killed_at) =
-        common::start_and_kill(&cfg_path, &runs, "broken", 1, Duration::from_secs(90));
-    assert!(killed_at < iterations, "the run finished before the kill");
-    common::resume_to_end(&broken);
-    common::assert_same_runs(
-        &runs.join("unbroken"),
-        &broken,
-        &["metrics.csv", "episodes.csv"],
-        &format!("iter-{iterations:06}"),
+    common::assert_resumes_bit_exact(
+        &cfg(6, true),
+        1,
         &[
             "policy.safetensors",
             "encoder.safetensors",

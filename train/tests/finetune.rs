@@ -168,31 +168,20 @@ fn the_finetune_warms_up_the_critic_then_anneals_its_kl_and_keeps_its_provenance
 #[test]
 fn a_killed_finetune_resumes_bit_exact() {
     let _serial = common::serial();
-    let iterations = 8;
-    let tmp = tempfile::tempdir().unwrap();
-    let cfg_path = tmp.path().join("cfg.toml");
-    std::fs::write(&cfg_path, finetune_cfg(iterations).to_toml()).unwrap();
-    let runs = tmp.path().join("runs");
-    common::run_ok(&mut common::phase1_command(&cfg_path, &runs, "unbroken"));
-    // after the switch: the resumed run finds its reference and its warm-up
-    let (broken, killed_at) =
-        common::start_and_kill(&cfg_path, &runs, "broken", 3, Duration::from_secs(90));
-    assert!(killed_at < iterations, "the run finished before the kill");
-    common::resume_to_end(&broken);
-    common::assert_same_runs(
-        &runs.join("unbroken"),
-        &broken,
-        &["metrics.csv", "episodes.csv"],
-        &format!("iter-{iterations:06}"),
+    // killed after the switch: the resumed run finds its reference and its warm-up
+    let tmp = common::assert_resumes_bit_exact(
+        &finetune_cfg(8),
+        3,
         &[
             "policy.safetensors",
             "encoder.safetensors",
             "optimizer.safetensors",
         ],
     );
+    let runs = tmp.path().join("runs");
     common::assert_same_files(
         &runs.join("unbroken").join(REFERENCE),
-        &broken.join(REFERENCE),
+        &runs.join("broken").join(REFERENCE),
         &["policy.safetensors"],
     );
 }

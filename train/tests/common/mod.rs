@@ -267,3 +267,38 @@ pub fn start_and_kill(
     let killed_at = kill_after_checkpoint(&mut child, &dir, at_least, within);
     (dir, killed_at)
 }
+
+/// Runs `cfg` to its end (`runs/unbroken`) and again killed with SIGKILL once
+/// its checkpoint `kill_at_least` is written, then resumed (`runs/broken`);
+/// asserts both ended alike: `metrics.csv` and `episodes.csv` row for row,
+/// `files` of the last checkpoint byte for byte. The temp folder holding
+/// `runs/` is returned for further checks.
+pub fn assert_resumes_bit_exact(
+    cfg: &visdyn_train::TrainConfig,
+    kill_at_least: u64,
+    files: &[&str],
+) -> tempfile::TempDir {
+    let iterations = cfg.run.total_steps / cfg.batch_size() as u64;
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg_path = tmp.path().join("cfg.toml");
+    std::fs::write(&cfg_path, cfg.to_toml()).unwrap();
+    let runs = tmp.path().join("runs");
+    run_ok(&mut phase1_command(&cfg_path, &runs, "unbroken"));
+    let (broken, killed_at) = start_and_kill(
+        &cfg_path,
+        &runs,
+        "broken",
+        kill_at_least,
+        Duration::from_secs(90),
+    );
+    assert!(killed_at < iterations, "the run finished before the kill");
+    resume_to_end(&broken);
+    assert_same_runs(
+        &runs.join("unbroken"),
+        &broken,
+        &["metrics.csv", "episodes.csv"],
+        &format!("iter-{iterations:06}"),
+        files,
+    );
+    tmp
+}
