@@ -19,12 +19,7 @@ const MAX_STEP: f32 = 15.0 / 30.0;
 /// The smoke config, `iterations` long: 2 DAgger iterations (the expert flies
 /// some steps), then PPO.
 fn cfg(iterations: u64, through_cmd_vel: bool) -> TrainConfig {
-    let path = common::repo_root().join("train/configs/smoke.toml");
-    let mut cfg = TrainConfig::load(&path).unwrap();
-    cfg.run.total_steps = iterations * cfg.batch_size() as u64;
-    cfg.run.checkpoint_every = 1;
-    cfg.eval.every = 0;
-    cfg.imitation.iterations = 2;
+    let mut cfg = common::smoke_with_imitation(iterations);
     cfg.imitation.beta_start = 0.5;
     cfg.env.cmd_vel_safety = through_cmd_vel;
     cfg

@@ -17,12 +17,7 @@ use visdyn_train::TrainConfig;
 /// The smoke config, `iterations` long: 2 DAgger iterations, then PPO with
 /// every part of the fine-tune on, the patch encoder frozen (cached tokens).
 fn finetune_cfg(iterations: u64) -> TrainConfig {
-    let path = common::repo_root().join("train/configs/smoke.toml");
-    let mut cfg = TrainConfig::load(&path).unwrap();
-    cfg.run.total_steps = iterations * cfg.batch_size() as u64;
-    cfg.run.checkpoint_every = 1;
-    cfg.eval.every = 0;
-    cfg.imitation.iterations = 2;
+    let mut cfg = common::smoke_with_imitation(iterations);
     cfg.imitation.beta_start = 1.0;
     cfg.model.freeze = vec!["encoder".into()];
     let f = &mut cfg.finetune;

@@ -302,3 +302,15 @@ pub fn assert_resumes_bit_exact(
     );
     tmp
 }
+
+/// `train/configs/smoke.toml`, `iterations` long, a checkpoint every
+/// iteration, no evaluation, the first 2 iterations DAgger.
+pub fn smoke_with_imitation(iterations: u64) -> visdyn_train::TrainConfig {
+    let path = repo_root().join("train/configs/smoke.toml");
+    let mut cfg = visdyn_train::TrainConfig::load(&path).unwrap();
+    cfg.run.total_steps = iterations * cfg.batch_size() as u64;
+    cfg.run.checkpoint_every = 1;
+    cfg.eval.every = 0;
+    cfg.imitation.iterations = 2;
+    cfg
+}
