@@ -228,6 +228,7 @@ def main() -> int:
     budget = float(os.environ.get("BENCH_T90_BUDGET_S", "600"))
     t90 = ppo_time_to_90.run_all(exe, budget, best_t) if budget > 0 else None
     load_end = os.getloadavg()
+    enc = tc["model"]["patch_encoder"]
     result = {
         "steps_per_s": round(med["ours"], 2),
         "raw_env_steps_per_s": round(med["raw"], 2),
@@ -255,9 +256,10 @@ def main() -> int:
         "config": {
             "file": str(FINETUNE_TEMPLATE.relative_to(ROOT)),
             "scratch_file": str(CONFIG.relative_to(ROOT)),
-            "image_tokens": (64 // tc["model"]["patch_encoder"]["patch_size"]) ** 2,
+            "image_tokens": (enc["image_height"] // enc["patch_size"])
+            * (enc["image_width"] // enc["patch_size"]),
             "variant": tc["model"]["variant"],
-            "image": "64x64",
+            "image": f"{enc['image_width']}x{enc['image_height']}",
             "num_envs": env["num_envs"],
             "n_steps": ppo["num_steps"],
             "minibatch": batch // ppo["num_minibatches"],

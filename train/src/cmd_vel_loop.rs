@@ -13,13 +13,11 @@
 //! it sent), so every tick starts from that command ([`CmdVelSafety::resume_from`])
 //! and a resumed run ticks exactly as the uninterrupted one. The previous
 //! targets are kept in the checkpoint ([`crate::run::CheckpointState::prev_targets`]).
-use tch::{Device, Kind, Tensor};
+use tch::Tensor;
 use visdyn_nodes::cmd_vel::{CmdVelConfig, CmdVelSafety};
 
 use crate::env_pool::EnvCursor;
-
-/// The control period the simulator steps at (the nodes' 30 Hz).
-const DT_SECS: f64 = 1.0 / 30.0;
+use crate::rollout::DT_SECS;
 
 /// One safety layer per training env, with the default limits (those of
 /// `visdyn.params.yaml`, as the evaluation uses).
@@ -113,10 +111,7 @@ impl CmdVelLoop {
     /// The policy's `prev_action` input, `(num_envs, 3)`.
     pub fn prev_actions(&self) -> Tensor {
         let flat: Vec<f32> = self.prev_targets.iter().flatten().copied().collect();
-        Tensor::from_slice(&flat)
-            .reshape([self.prev_targets.len() as i64, 3])
-            .to_kind(Kind::Float)
-            .to_device(Device::Cpu)
+        Tensor::from_slice(&flat).reshape([self.prev_targets.len() as i64, 3])
     }
 
     /// For the checkpoint.

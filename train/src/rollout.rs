@@ -33,8 +33,8 @@ use crate::agent::{Agent, Encoder};
 use crate::env_pool::{EnvPool, EpisodeStats};
 use crate::evaluate::twist;
 
-/// Control steps per second (the simulator's 30 Hz frames).
-const DT_SECS: f64 = 1.0 / 30.0;
+/// The control period, s (the simulator's 30 Hz steps).
+pub(crate) const DT_SECS: f64 = 1.0 / 30.0;
 
 /// The models of a flight: one policy per env (each keeps its episode's frame
 /// history) and the dynamics module where the agent flies on its estimate.
