@@ -119,3 +119,58 @@ impl CmdVelLoop {
         &self.prev_targets
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cursor(actions: Vec<[f32; 3]>) -> EnvCursor {
+        EnvCursor {
+            first_seed: 0,
+            episode_index: 0,
+            episode_seed: 0,
+            actions,
+        }
+    }
+
+    #[test]
+    fn a_restored_loop_ticks_as_the_uninterrupted_one() {
+        let targets = [[3.0, 0.0, 0.0], [-3.0, 1.0, 0.5]];
+        let mut flown = CmdVelLoop::new(2).unwrap();
+        let mut sent = vec![Vec::new(), Vec::new()];
+        for _ in 0..5 {
+            for (i, c) in flown.filter(&targets).unwrap().into_iter().enumerate() {
+                sent[i].push(c);
+            }
+        }
+        // the limit acted: 0.5 m/s per tick from rest
+        assert!((sent[0][0][0] - 0.5).abs() < 1e-6, "{:?}", sent[0][0]);
+        let cursors: Vec<_> = sent.into_iter().map(cursor).collect();
+        let mut resumed = CmdVelLoop::new(2).unwrap();
+        resumed.restore(&cursors, flown.prev_targets()).unwrap();
+        assert!(resumed.prev_actions().equal(&flown.prev_actions()));
+        let next = [[0.0, 2.0, 0.0], [1.0, 1.0, 1.0]];
+        assert_eq!(resumed.filter(&next).unwrap(), flown.filter(&next).unwrap());
+        // an ended episode starts at rest, with no previous target
+        flown.restart(&[true, false]);
+        assert_eq!(flown.prev_targets()[0], [0.0; 3]);
+        assert_eq!(flown.prev_targets()[1], next[1]);
+    }
+
+    #[test]
+    fn wrong_counts_and_non_finite_targets_are_refused() {
+        let mut l = CmdVelLoop::new(2).unwrap();
+        let e = l.filter(&[[0.0; 3]]).unwrap_err().to_string();
+        assert!(e.contains("1 targets for 2 envs"), "{e}");
+        let e = l
+            .restore(&[cursor(vec![])], &[[0.0; 3]])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("1 env cursors") && e.contains("2 envs"), "{e}");
+        let e = l
+            .filter(&[[0.0; 3], [f32::NAN, 0.0, 0.0]])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("env 1") && e.contains("non-finite"), "{e}");
+    }
+}
