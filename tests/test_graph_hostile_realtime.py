@@ -23,6 +23,19 @@ AGENT = ROOT / "models" / "shipped" / "vision"
 MAX_LOG_LINES_PER_S = 10
 
 
+def wait_matched(writers: dict, nodes: dict, timeout_s: float = 90.0) -> None:
+    """Waits until each writer has at least its count of matched subscribers."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if all(dds.RosNode.matched_count(w) >= n for w, n in writers.values()):
+            return
+        for name, p in nodes.items():
+            assert p.proc.poll() is None, f"{name} died while starting:\n{p.log_text()[-2000:]}"
+        time.sleep(0.05)
+    got = {k: dds.RosNode.matched_count(w) for k, (w, _) in writers.items()}
+    raise AssertionError(f"the nodes never all subscribed within {timeout_s} s: {got}")
+
+
 def test_the_vision_graph_in_real_time_survives_every_attack_at_once(rust_bin, domain_id, tmp_path):
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
     nodes = {
@@ -57,7 +70,10 @@ def test_the_vision_graph_in_real_time_survives_every_attack_at_once(rust_bin, d
     ]
     sent = 0
     try:
-        time.sleep(2.0)  # the models load
+        # Attack only once every node listens: each subscribes after loading
+        # its model, which under a loaded machine can take many seconds.
+        # Images are read by the policy and the dynamics node, episodes by all.
+        wait_matched({"camera image": (junk[2][0], 2), "episode": (junk[5][0], 3)}, nodes)
         bridge = subprocess.Popen(
             bridge_cmd("fake_world:=true", "mode:=realtime", "episodes:=2", "time_limit_s:=4.0",
                        "command_frame:=heading", f"scoreboard_path:={board}"),

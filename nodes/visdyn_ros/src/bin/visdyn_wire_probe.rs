@@ -15,12 +15,25 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, Result};
 use clap::Parser;
-use ros2_client::{NodeEvent, NodeName, NodeOptions};
+use ros2_client::{
+    entities_info::ParticipantEntitiesInfo,
+    qos::{Durability, History, WhenFull},
+    MessageTypeName, NodeEvent, NodeName, NodeOptions, QosProfile,
+};
 use serde_json::json;
 use visdyn_msgs::{builtin_interfaces::Time, geometry_msgs, sensor_msgs, std_msgs, topics};
 use visdyn_ros::{
     create_publisher, create_subscription, domain_id_from_env, make_context, NetworkScope,
 };
+
+/// QoS of our `ros_discovery_info` reader: reliable and transient local like
+/// the writers (so announcements made before we joined arrive), and deep
+/// enough that one participant's entry does not displace another's before
+/// it is read (the topic has no key).
+const DISCOVERY_QOS: QosProfile = QosProfile::subscription_default()
+    .reliability_reliable(WhenFull::DEFAULT)
+    .durability(Durability::TransientLocal)
+    .history(History::KeepLast { depth: 64 });
 
 /// Side length of the test image, pixels.
 const IMAGE_SIZE: u32 = 224;
@@ -142,6 +155,20 @@ fn main() -> Result<()> {
     let spinner = node.spinner().context("node spinner")?;
     std::thread::spawn(move || smol::block_on(spinner.spin()));
     let status = node.status_receiver().context("node status events")?;
+    // The status channel is bounded (8 events) and drops what does not fit,
+    // so a peer's one latched announcement can be lost in a burst of
+    // matching events. A reader of our own on `ros_discovery_info` keeps
+    // every participant's latest entry until it is taken.
+    let discovery_topic = context
+        .create_topic(
+            "ros_discovery_info".to_string(),
+            MessageTypeName::new("rmw_dds_common", "ParticipantEntitiesInfo"),
+            &DISCOVERY_QOS,
+        )
+        .context("creating the ros_discovery_info topic")?;
+    let discovery_sub = node
+        .create_subscription::<ParticipantEntitiesInfo>(&discovery_topic, Some(DISCOVERY_QOS))
+        .context("subscribing to ros_discovery_info")?;
 
     let ns = args.namespace.trim_end_matches('/');
     let image_pub = create_publisher::<sensor_msgs::Image>(
@@ -185,15 +212,22 @@ fn main() -> Result<()> {
             }
             next_pub += Duration::from_millis(100);
         }
+        let mut announced: Vec<ParticipantEntitiesInfo> = Vec::new();
         while let Ok(event) = status.try_recv() {
             if let NodeEvent::ParticipantEntities(info) = event {
-                for n in info.nodes() {
-                    if nodes_seen.insert(n.fully_qualified_name()) {
-                        println!(
-                            "{}",
-                            json!({"event": "node", "name": n.fully_qualified_name()})
-                        );
-                    }
+                announced.push(info);
+            }
+        }
+        while let Ok(Some((info, _))) = discovery_sub.take() {
+            announced.push(info);
+        }
+        for info in &announced {
+            for n in info.nodes() {
+                if nodes_seen.insert(n.fully_qualified_name()) {
+                    println!(
+                        "{}",
+                        json!({"event": "node", "name": n.fully_qualified_name()})
+                    );
                 }
             }
         }
