@@ -41,6 +41,16 @@ def default_of(path: str, pattern: str) -> int:
             20,
         ),
         ("bench/expert_eval.py", r'"--seed0", type=int, default=(\d+)', "examples", 100),
+        # train anticipation: 4 presets x 40 training / 25 scoring episodes
+        ("train/src/bin/train.rs", r"default_value_t = (3_200_000)", "anticipation_train", 160),
+        (
+            "train/src/bin/train.rs",
+            r"Scoring flights per condition, from --eval-seed \(seeds.toml `validation`\).\n"
+            r"\s+#\[arg\(long, default_value_t = 25\)\]\n\s+eval_episodes: u64,\n"
+            r"\s+#\[arg\(long, default_value_t = (\d+)\)\]",
+            "validation",
+            100,
+        ),
     ],
 )
 def test_each_default_takes_its_seeds_from_its_block(path, pattern, block, count):

@@ -176,7 +176,7 @@ SPEC_TEXT = (ROOT / "train" / "shm_layout.toml").read_text()
             'name = "expert_dodging"\noffset = 256',
             r"record.expert_dodging: bytes 256..260 pass the end \(256\)",
         ),
-        ('"errors",             #', "#", r"header.offsets: u64 with count = 10"),
+        ('"errors",             #', "#", r"header.offsets: u64 with count = 11"),
         ('type = "f64"', 'type = "f16"', r"type 'f16' is not one of"),
     ],
 )

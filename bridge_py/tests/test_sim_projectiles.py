@@ -187,3 +187,41 @@ def test_the_privileged_rows_hold_the_spheres_nearest_first_relative_to_the_dron
         assert np.all(rows[2] == 0.0)
     finally:
         w.close()
+
+
+def test_the_track_row_lists_the_observations_projectiles_by_id_in_row_order():
+    """World.track_row (anticipation labels) names the projectile behind each
+    privileged row: same order, its id and world position, whether the camera
+    sees it; the drone's position and the rows' frame yaw first."""
+    from visdyn_bridge.sim.world import TRACK_HEAD, TRACK_WIDTH
+
+    cfg = with_overrides(
+        SimConfig(),
+        {"control.command_frame": "heading", "projectiles.launch_rate_hz": 3.0},
+    )
+    with World(cfg) as w:
+        obs = w.reset(seed=11)
+        seen = 0
+        for _ in range(150):
+            res = w.step((1.0, 0.0, 0.0))
+            obs = res.observation
+            row = w.track_row()
+            assert len(row) == TRACK_HEAD + TRACK_WIDTH * w.p_max
+            assert row[:3] == pytest.approx(w.pos) and row[3] == pytest.approx(w.yaw)
+            by_id = {pr.projectile_id: pr for pr in w.projectiles.active}
+            for j in range(w.p_max):
+                e = row[TRACK_HEAD + TRACK_WIDTH * j : TRACK_HEAD + TRACK_WIDTH * (j + 1)]
+                present = obs.privileged_mask[j] > 0.5
+                assert (e[0] >= 0) == present
+                if not present:
+                    continue
+                pr = by_id[int(e[0])]
+                assert e[1:4] == pytest.approx(pr.pos)
+                rel = np.array(pr.pos) - np.array(w.pos)
+                dist = obs.privileged[9 * j + 6]
+                assert float(np.linalg.norm(rel)) == pytest.approx(dist, abs=1e-4)
+                assert e[4] == float(w.camera.in_view(w.pos, w.rot, pr.pos))
+                seen += 1
+            if res.terminated or res.truncated:
+                break
+        assert seen > 0, "no projectile was in flight: the check checked nothing"

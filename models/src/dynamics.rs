@@ -46,6 +46,9 @@ pub struct DynamicsOutput {
     pub presence_logits: Tensor,
     /// `(batch, p_max + 1)` float: 1 where a slot is predicted present (gate always 1).
     pub mask: Tensor,
+    /// `(batch, p_max + 1, d_model)`: the decoder's query outputs the heads read
+    /// (what [`crate::anticipation::Anticipation`] predicts the future from).
+    pub queries: Tensor,
 }
 
 #[derive(Debug)]
@@ -194,6 +197,7 @@ impl Dynamics {
         let x = x.apply(&self.decoder_norm); // (b, p_max + 1, d)
         let p = self.config.p_max;
         let tokens = x.apply(&self.token_head);
+        let queries = x.shallow_clone();
         let presence_logits = x.narrow(1, 0, p).apply(&self.presence_head).select(2, 0); // (b, p)
         let mask = Tensor::cat(
             &[
@@ -206,6 +210,7 @@ impl Dynamics {
             tokens,
             presence_logits,
             mask,
+            queries,
         }
     }
 

@@ -10,6 +10,7 @@
 //! checks. Gradients are on unless the caller wraps the call in `tch::no_grad`
 //! (DINOv2 always runs without).
 
+pub mod anticipation;
 pub(crate) mod check;
 pub mod checkpoint;
 pub mod config;
@@ -22,6 +23,7 @@ pub mod patch_encoder;
 pub mod policy;
 pub mod privileged;
 
+pub use anticipation::{Anticipation, AnticipationConfig};
 pub use checkpoint::{Checkpoint, Model};
 pub use config::{
     CommandFrame, Dinov2Config, DynamicsConfig, Ordering, PatchEncoderConfig, PolicyConfig,

@@ -125,6 +125,7 @@ fn the_matched_loss_ignores_the_order_of_target_slots_and_the_canonical_does_not
         tokens: reorder(&targets, order),
         presence_logits: (reorder(&mask, order).narrow(1, 0, 3) - 0.5) * 200.0,
         mask: reorder(&mask, order),
+        queries: Tensor::zeros([2, 4, 8], (Kind::Float, Device::Cpu)),
     };
     let c = DynamicsConfig {
         ordering: Ordering::Matched,

@@ -160,6 +160,16 @@ struct Layout {
     total: usize,
 }
 
+/// `World.track_row`: the drone's world position and the rows' frame yaw ...
+pub const TRACK_HEAD: usize = 4;
+/// ... then per projectile row: id (-1 none), world x, y, z, in camera view.
+pub const TRACK_WIDTH: usize = 5;
+
+/// Length of one track row for a mask of `mlen` (= P_max + 1) rows.
+pub fn track_len(mlen: usize) -> usize {
+    TRACK_HEAD + TRACK_WIDTH * (mlen - 1)
+}
+
 fn align(x: usize) -> usize {
     x.div_ceil(shm_layout::ALIGN) * shm_layout::ALIGN
 }
@@ -178,6 +188,7 @@ impl Layout {
         row[block::FINAL_PRIVILEGED] = plen * 4;
         row[block::FINAL_MASK] = mlen * 4;
         row[block::FINAL_PREV_ACTION] = 3 * 4;
+        row[block::TRACK] = track_len(mlen) * 4;
         row[block::ERRORS] = ERROR_BYTES;
         let mut offsets = [0usize; BLOCKS.len()];
         let mut off = HEADER_BYTES;
@@ -834,6 +845,20 @@ impl EnvPool {
             mask: self.block(msk, n, self.mlen * 4, Kind::Float, &[ni, self.mlen as i64]),
             prev_action: self.block(pa, n, 12, Kind::Float, &[ni, 3]),
         }
+    }
+
+    /// Env i's track row of its current observation (`World.track_row`:
+    /// where the drone and each projectile row's projectile are, with ids):
+    /// labels for anticipation, never a pilot's input.
+    pub fn track_row(&self, i: usize) -> Vec<f32> {
+        let len = track_len(self.mlen);
+        let bytes = self
+            .shm
+            .bytes(self.layout.at(block::TRACK) + i * len * 4, len * 4);
+        bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
     }
 
     /// Env i's current observation as a batch of one.

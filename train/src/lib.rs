@@ -21,6 +21,7 @@
 //! - [`probe`]: linear probes of what an encoder's tokens say about the scene.
 
 pub mod agent;
+pub mod anticipation;
 pub mod cmd_vel_loop;
 pub mod config;
 pub mod env_pool;

@@ -246,6 +246,11 @@ pub struct StepView<'a> {
     pub mask: &'a [f32],
     /// The dynamics module's estimate (tokens, presence) where the agent has one.
     pub estimate: Option<&'a (Vec<f32>, Vec<f32>)>,
+    /// Its decoder's query outputs, `(P_max + 1) * d_model` (anticipation heads' input).
+    pub queries: Option<&'a [f32]>,
+    /// `World.track_row` of this frame (ids and world positions: labels for
+    /// anticipation; never reaches a pilot).
+    pub track: &'a [f32],
     /// The previous velocity target: the action the dynamics window pairs with
     /// this frame, and the policy's previous action (zero at an episode's start).
     pub prev_target: [f32; 3],
@@ -339,6 +344,7 @@ pub fn fly(
             let rows = Vec::<f32>::try_from(&obs.privileged.get(i as i64).contiguous())?;
             let true_mask = Vec::<f32>::try_from(&obs.mask.get(i as i64).contiguous())?;
             let mut mask = true_mask.clone();
+            let mut queries = None;
             let mut estimate = match &dynamics {
                 Some(d) => {
                     let tokens = d.encode(&image, h, w).map_err(anyhow::Error::msg)?;
@@ -346,7 +352,11 @@ pub fn fly(
                     if st.window.len() > history {
                         drop(st.window.remove(0));
                     }
-                    Some(d.estimate_window(&st.window).map_err(anyhow::Error::msg)?)
+                    let e = d
+                        .estimate_window_full(&st.window)
+                        .map_err(anyhow::Error::msg)?;
+                    queries = Some(e.queries);
+                    Some((e.tokens, e.presence))
                 }
                 None => None,
             };
@@ -401,6 +411,8 @@ pub fn fly(
                 rows: &rows,
                 mask: &true_mask,
                 estimate: estimate.as_ref(),
+                queries: queries.as_deref(),
+                track: &pool.track_row(i),
                 prev_target: st.prev_target,
                 target,
             })?;

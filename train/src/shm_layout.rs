@@ -4,7 +4,7 @@
 /// The file's first bytes.
 pub const MAGIC: &[u8; 8] = b"VDSHM\0\0\x01";
 /// Layout version (the header's `version`).
-pub const VERSION: u32 = 4;
+pub const VERSION: u32 = 5;
 /// The header's size, bytes.
 pub const HEADER_BYTES: usize = 4096;
 /// One env's control record, bytes.
@@ -28,7 +28,7 @@ pub const STATUS_READY: u32 = 1;
 pub const STATUS_ERROR: u32 = 2;
 
 /// The blocks after the header, in file order (the header's `offsets`).
-pub const BLOCKS: [&str; 11] = [
+pub const BLOCKS: [&str; 12] = [
     "records",
     "actions",
     "image",
@@ -39,6 +39,7 @@ pub const BLOCKS: [&str; 11] = [
     "final_privileged",
     "final_mask",
     "final_prev_action",
+    "track",
     "errors",
 ];
 
@@ -54,7 +55,8 @@ pub mod block {
     pub const FINAL_PRIVILEGED: usize = 7;
     pub const FINAL_MASK: usize = 8;
     pub const FINAL_PREV_ACTION: usize = 9;
-    pub const ERRORS: usize = 10;
+    pub const TRACK: usize = 10;
+    pub const ERRORS: usize = 11;
 }
 
 /// Byte offsets of the fields of the header (from the file's start).
@@ -77,10 +79,10 @@ pub mod hdr {
     pub const ACTION_DIM: usize = 32;
     /// u32: `record_bytes`
     pub const RECORD_SIZE: usize = 36;
-    /// u64[11]: byte offset of each block, in the order of `blocks`
+    /// u64[12]: byte offset of each block, in the order of `blocks`
     pub const OFFSETS: usize = 40;
     /// u64: size of the file, bytes
-    pub const TOTAL_SIZE: usize = 128;
+    pub const TOTAL_SIZE: usize = 160;
 }
 
 /// Byte offsets of the fields of an env's control record (from the record's start).

@@ -5,7 +5,7 @@ edit (``gen_shm_layout.py --check`` in ``make test``).
 """
 
 MAGIC = b"VDSHM\x00\x00\x01"
-VERSION = 4
+VERSION = 5
 HEADER_BYTES = 4096
 RECORD_BYTES = 256
 ERROR_BYTES = 4096
@@ -30,6 +30,7 @@ BLOCKS = (
     "final_privileged",
     "final_mask",
     "final_prev_action",
+    "track",
     "errors",
 )
 
@@ -53,10 +54,10 @@ HDR_MASK_LEN = 28
 HDR_ACTION_DIM = 32
 #: u32: `record_bytes`
 HDR_RECORD_SIZE = 36
-#: u64[11]: byte offset of each block, in the order of `blocks`
+#: u64[12]: byte offset of each block, in the order of `blocks`
 HDR_OFFSETS = 40
 #: u64: size of the file, bytes
-HDR_TOTAL_SIZE = 128
+HDR_TOTAL_SIZE = 160
 
 #: name: (offset, struct format) of each field of the header (from the file's start).
 HEADER_FIELDS = {
@@ -69,8 +70,8 @@ HEADER_FIELDS = {
     "mask_len": (28, "<I"),
     "action_dim": (32, "<I"),
     "record_size": (36, "<I"),
-    "offsets": (40, "<11Q"),
-    "total_size": (128, "<Q"),
+    "offsets": (40, "<12Q"),
+    "total_size": (160, "<Q"),
 }
 
 # Byte offsets of the fields of an env's control record (from its start).

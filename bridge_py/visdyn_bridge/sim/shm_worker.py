@@ -197,7 +197,7 @@ class Worker:
     ):
         from .env import VisdynEnv
         from .expert import Expert
-        from .world import OUTCOMES
+        from .world import OUTCOMES, TRACK_HEAD, TRACK_WIDTH
 
         self.outcomes = OUTCOMES
         self.buf = buf
@@ -228,6 +228,8 @@ class Worker:
             "privileged_mask": arr("final_mask", np.float32, (hdr["mask_len"],)),
             "prev_action": arr("final_prev_action", np.float32, (3,)),
         }
+        track_len = TRACK_HEAD + TRACK_WIDTH * (hdr["mask_len"] - 1)
+        self.track = arr("track", np.float32, (track_len,))
         self.rec = hdr["records"] + index * RECORD_BYTES
         self.err = hdr["errors"] + index * ERROR_BYTES
         base = ctypes.addressof(ctypes.c_char.from_buffer(buf))
@@ -270,6 +272,7 @@ class Worker:
         obs, _info = self.env.reset(seed=seed, options={"condition": cond} if cond else None)
         for k, v in obs.items():
             self.obs[k][...] = v
+        self.track[...] = self.env.world.track_row()
         self._put("episode_seed", seed)
         self._put("episode_index", self.episode_index)
         self._label()
@@ -325,6 +328,7 @@ class Worker:
         else:
             for k, v in obs.items():
                 self.obs[k][...] = v
+            self.track[...] = self.env.world.track_row()
             self._label()
 
     def serve(self, parent_pid: int) -> None:

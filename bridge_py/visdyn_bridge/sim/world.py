@@ -45,6 +45,10 @@ from .quadrotor import CF2X, URDF_PATH, body_wrench
 #: 0-2 relative position (world axes, m), 3-5 relative velocity (m/s),
 #: 6 distance (m), 7-8 gate normal (cos, sin of gate yaw; 0 for projectiles).
 TOKEN_WIDTH = 9
+#: ``World.track_row``: drone x, y, z (world, m) and the rows' frame yaw (rad),
+#: then per projectile row: id (-1 none), world x, y, z (m), in camera view.
+TRACK_HEAD = 4
+TRACK_WIDTH = 5
 PROJECTILE_RGBA = (0.9, 0.08, 0.08, 1.0)
 
 OUTCOMES = ("success", "crash", "hit", "out_of_bounds", "timeout")
@@ -567,6 +571,24 @@ class World:
         plan = plan_launch(cfg, rng, self.pos, self.vel, self.yaw)
         self.projectiles.launch(plan, self.time_s)
         self.stats.projectiles_launched += 1
+
+    def track_row(self) -> list[float]:
+        """Where things are now, for labelling the future (anticipation):
+        never an input of a pilot. ``TRACK_HEAD`` values (the drone's world
+        position, and the yaw its privileged rows are rotated by: the yaw in
+        the heading frame, 0 in the world frame), then per projectile row of
+        the observation (nearest first, ``p_max`` rows) ``TRACK_WIDTH``
+        values: its id (-1: no projectile), world position, and 1.0 when it
+        is inside the camera's view (``OnboardCamera.in_view``), else 0.0."""
+        px, py, pz = self.pos
+        heading = self.config.control.command_frame == "heading"
+        out = [px, py, pz, self.yaw if heading else 0.0]
+        rows = self._projectiles_by_distance()[: self.p_max]
+        for pr in rows:
+            seen = self.config.camera.enabled and self.camera.in_view(self.pos, self.rot, pr.pos)
+            out += [float(pr.projectile_id), *pr.pos, 1.0 if seen else 0.0]
+        out += [-1.0, 0.0, 0.0, 0.0, 0.0] * (self.p_max - len(rows))
+        return out
 
     def _projectiles_by_distance(self) -> list[Projectile]:
         pos = self.pos

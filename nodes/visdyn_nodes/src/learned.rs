@@ -570,6 +570,17 @@ impl Policy for LearnedPolicy {
     }
 }
 
+/// One estimate of [`LearnedDynamics::estimate_window_full`].
+#[derive(Debug, Clone)]
+pub struct WindowEstimate {
+    /// `(P_max + 1) * token_dim`: projectile slots, then the gate.
+    pub tokens: Vec<f32>,
+    /// `P_max + 1` presence probabilities (the gate's is 1).
+    pub presence: Vec<f32>,
+    /// `(P_max + 1) * d_model`: the decoder's query outputs.
+    pub queries: Vec<f32>,
+}
+
 /// The dynamics module of a checkpoint folder (`dynamics.*` + `dynamics_encoder.*`).
 pub struct LearnedDynamics {
     dynamics: Checkpoint<Dynamics>,
@@ -635,6 +646,16 @@ impl LearnedDynamics {
         &self,
         frames: &[(Tensor, [f32; 3])],
     ) -> Result<(Vec<f32>, Vec<f32>), String> {
+        let e = self.estimate_window_full(frames)?;
+        Ok((e.tokens, e.presence))
+    }
+
+    /// [`Self::estimate_window`] with the decoder's query outputs (what
+    /// anticipation heads read).
+    pub fn estimate_window_full(
+        &self,
+        frames: &[(Tensor, [f32; 3])],
+    ) -> Result<WindowEstimate, String> {
         let n = self.history_frames();
         let used = &frames[frames.len().saturating_sub(n)..];
         if used.is_empty() {
@@ -667,10 +688,11 @@ impl LearnedDynamics {
         );
         let to_vec =
             |t: &Tensor| Vec::<f32>::try_from(&t.to_kind(Kind::Float).contiguous().view([-1]));
-        Ok((
-            to_vec(&out.tokens).map_err(|e| e.to_string())?,
-            to_vec(&presence).map_err(|e| e.to_string())?,
-        ))
+        Ok(WindowEstimate {
+            tokens: to_vec(&out.tokens).map_err(|e| e.to_string())?,
+            presence: to_vec(&presence).map_err(|e| e.to_string())?,
+            queries: to_vec(&out.queries).map_err(|e| e.to_string())?,
+        })
     }
 
     /// One frame's image tokens (for [`Self::estimate_window`]).

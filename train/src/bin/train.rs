@@ -140,6 +140,58 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Anticipation heads on an agent's dynamics module (where each projectile
+    /// and the gate will be at the horizons; train/src/anticipation.rs):
+    /// trained on the agent's own flights, scored per preset on held-out ones
+    /// against ballistic extrapolation; --out gets anticipation.{json,safetensors}
+    /// and summary.json.
+    Anticipation {
+        #[arg(long)]
+        agent: PathBuf,
+        /// vision or b3.
+        #[arg(long, default_value = "vision")]
+        variant: String,
+        /// Horizons, s, comma separated.
+        #[arg(long, default_value = "0.25,0.5,1.0", value_delimiter = ',')]
+        horizons: Vec<f64>,
+        #[arg(long, default_value_t = 128)]
+        hidden: i64,
+        /// Training flights per condition, from --train-seed (seeds.toml
+        /// `anticipation_train`).
+        #[arg(long, default_value_t = 40)]
+        train_episodes: u64,
+        #[arg(long, default_value_t = 3_200_000)]
+        train_seed: u64,
+        /// Scoring flights per condition, from --eval-seed (seeds.toml `validation`).
+        #[arg(long, default_value_t = 25)]
+        eval_episodes: u64,
+        #[arg(long, default_value_t = 5000)]
+        eval_seed: u64,
+        #[arg(
+            long,
+            default_value = "nominal,wind,lighting,scenery",
+            value_delimiter = ','
+        )]
+        conditions: Vec<String>,
+        #[arg(long, default_value_t = 40)]
+        epochs: usize,
+        #[arg(long, default_value_t = 256)]
+        batch: i64,
+        #[arg(long, default_value_t = 1e-3)]
+        learning_rate: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: i64,
+        #[arg(long, default_value_t = 2)]
+        num_envs: usize,
+        /// SimConfig overrides as JSON (default: the full task).
+        #[arg(long, default_value = "{}")]
+        sim: String,
+        #[arg(long)]
+        dinov2_weights: Option<PathBuf>,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Self-supervised pretraining of the vision encoder (DINO + iBOT on the
     /// simulator's frames; train/src/pretrain.rs): <run>/encoder.{json,safetensors}.
     Encoder {
@@ -515,6 +567,57 @@ fn main() -> anyhow::Result<()> {
                 &out,
             )?;
             println!("{}", serde_json::to_string(&summary)?);
+            Ok(())
+        }
+        Cmd::Anticipation {
+            agent,
+            variant,
+            horizons,
+            hidden,
+            train_episodes,
+            train_seed,
+            eval_episodes,
+            eval_seed,
+            conditions,
+            epochs,
+            batch,
+            learning_rate,
+            seed,
+            num_envs,
+            sim,
+            dinov2_weights,
+            out,
+        } => {
+            let sim = parse_sim(&sim)?;
+            tch::set_num_threads(1);
+            let summary = visdyn_train::anticipation::run(
+                &visdyn_train::anticipation::AnticipationSpec {
+                    agent,
+                    variant,
+                    horizons_s: horizons,
+                    hidden,
+                    train_seed,
+                    train_episodes,
+                    eval_seed,
+                    eval_episodes,
+                    conditions,
+                    epochs,
+                    batch,
+                    learning_rate,
+                    seed,
+                    num_envs,
+                    sim,
+                    dinov2_weights,
+                },
+                &out,
+            )?;
+            let line = serde_json::json!({
+                "horizons_s": summary.horizons_s,
+                "module_error_m": summary.module_error_m,
+                "extrapolation_error_m": summary.extrapolation_error_m,
+                "truth_extrapolation_error_m": summary.truth_extrapolation_error_m,
+            });
+            println!("{line}");
             Ok(())
         }
         Cmd::Phase2 {
