@@ -98,6 +98,12 @@ bench-ppo: setup
 observability: setup
 	@$(ENV) python bench/observability.py $(ARGS)
 
+# Issue 27, items 2 and 4: anticipation heads on the shipped vision agent's
+# module, scored against ballistic extrapolation (results/anticipation/).
+.PHONY: bench-anticipation
+bench-anticipation: setup
+	@$(ENV) python bench/bench_anticipation.py $(ARGS)
+
 # The vision encoder in DINOv2's place (docs/training.md, "The frozen encoder").
 .PHONY: encoder-data encoder probes
 encoder-data: setup
