@@ -403,8 +403,12 @@ pub fn fit(
     Ok((head, curve))
 }
 
+/// Fewer scored pairs than this at a horizon give no median (`null`): a
+/// handful of throws is no score.
+pub const MIN_SAMPLES: usize = 20;
+
 fn median(v: &mut [f64]) -> Option<f64> {
-    if v.is_empty() {
+    if v.len() < MIN_SAMPLES {
         return None;
     }
     v.sort_by(|a, b| a.total_cmp(b));
@@ -420,7 +424,8 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
-/// Medians per horizon of one kind of object.
+/// Medians per horizon of one kind of object (`None`: fewer than
+/// [`MIN_SAMPLES`] pairs).
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Errors {
     pub module_error_m: Vec<Option<f64>>,
