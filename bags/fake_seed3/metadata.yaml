@@ -4,10 +4,10 @@ rosbag2_bagfile_information:
   relative_file_paths:
   - fake_seed3_0.mcap
   duration:
-    nanoseconds: 859203250
+    nanoseconds: 1059698194
   starting_time:
-    nanoseconds_since_epoch: 1797884339648223251
-  message_count: 2129
+    nanoseconds_since_epoch: 1798093717256407560
+  message_count: 2136
   topics_with_message_count:
   - topic_metadata:
       name: /camera/image_raw
@@ -162,7 +162,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: ''
-    message_count: 189
+    message_count: 196
   - topic_metadata:
       name: /visdyn/velocity_target
       type: geometry_msgs/msg/TwistStamped
@@ -234,9 +234,9 @@ rosbag2_bagfile_information:
   files:
   - path: fake_seed3_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797884339648223251
+      nanoseconds_since_epoch: 1798093717256407560
     duration:
-      nanoseconds: 859203250
-    message_count: 2129
+      nanoseconds: 1059698194
+    message_count: 2136
   custom_data: null
   ros_distro: jazzy

@@ -4,10 +4,10 @@ rosbag2_bagfile_information:
   relative_file_paths:
   - pybullet_seed3_0.mcap
   duration:
-    nanoseconds: 586827149
+    nanoseconds: 685011207
   starting_time:
-    nanoseconds_since_epoch: 1797884344962098189
-  message_count: 797
+    nanoseconds_since_epoch: 1798093722827704298
+  message_count: 813
   topics_with_message_count:
   - topic_metadata:
       name: /camera/image_raw
@@ -162,7 +162,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: ''
-    message_count: 69
+    message_count: 85
   - topic_metadata:
       name: /visdyn/velocity_target
       type: geometry_msgs/msg/TwistStamped
@@ -234,9 +234,9 @@ rosbag2_bagfile_information:
   files:
   - path: pybullet_seed3_0.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797884344962098189
+      nanoseconds_since_epoch: 1798093722827704298
     duration:
-      nanoseconds: 586827149
-    message_count: 797
+      nanoseconds: 685011207
+    message_count: 813
   custom_data: null
   ros_distro: jazzy

@@ -986,6 +986,16 @@ pub mod visdyn_msgs {
         /// privileged-truth pass-through used in graph tests.
         /// `.msg`: `string model_id`
         pub model_id: String,
+        /// Anticipation (issue 27), from the module's anticipation heads; both arrays
+        /// are empty when it has none. The horizons of the predictions, s, increasing.
+        /// `.msg`: `float32[] horizons_s`
+        pub horizons_s: Vec<f32>,
+        /// Per token row: its object's position relative to the drone now (x, y, z),
+        /// then at each horizon (the object at t + h minus the drone at t + h), all in
+        /// the frame of the privileged rows at this frame's time (the heading frame for
+        /// the shipped agents), m: token_count * (1 + len(horizons_s)) * 3 values.
+        /// `.msg`: `float32[] predicted_positions`
+        pub predicted_positions: Vec<f32>,
     }
 
     impl Default for DynamicsEstimate {
@@ -999,14 +1009,16 @@ pub mod visdyn_msgs {
                 token_presence: Vec::new(),
                 inference_ms: 0.0,
                 model_id: String::new(),
+                horizons_s: Vec::new(),
+                predicted_positions: Vec::new(),
             }
         }
     }
 
     impl crate::RosMessage for DynamicsEstimate {
         const TYPE_NAME: &'static str = "visdyn_msgs/msg/DynamicsEstimate";
-        const MSG_TEXT: &'static str = "# The dynamics module's estimate of the privileged embedding, made from the\n# last window_length (observation, action) pairs. At inference it replaces\n# the MLP-encoded privileged tokens in the policy.\n\nstd_msgs/Header header\n\n# Number of (observation, action) pairs the estimate was made from.\nuint32 window_length\n\n# Tokens: token_count rows of token_dim values, row-major, i.e.\n# tokens has token_count * token_dim entries. Rows 0..P_max-1 are the\n# projectile tokens, row P_max the target-gate token.\nuint32 token_count\nuint32 token_dim\nfloat32[] tokens\n\n# Per token, the predicted probability that the slot is occupied (1 for the\n# gate token), token_count entries.\nfloat32[] token_presence\n\n# Time the model took for this estimate, ms.\nfloat32 inference_ms\n\n# Which model made it: a checkpoint id, or \"passthrough\" for the\n# privileged-truth pass-through used in graph tests.\nstring model_id\n";
-        const SCHEMA: &'static str = "# The dynamics module's estimate of the privileged embedding, made from the\n# last window_length (observation, action) pairs. At inference it replaces\n# the MLP-encoded privileged tokens in the policy.\n\nstd_msgs/Header header\n\n# Number of (observation, action) pairs the estimate was made from.\nuint32 window_length\n\n# Tokens: token_count rows of token_dim values, row-major, i.e.\n# tokens has token_count * token_dim entries. Rows 0..P_max-1 are the\n# projectile tokens, row P_max the target-gate token.\nuint32 token_count\nuint32 token_dim\nfloat32[] tokens\n\n# Per token, the predicted probability that the slot is occupied (1 for the\n# gate token), token_count entries.\nfloat32[] token_presence\n\n# Time the model took for this estimate, ms.\nfloat32 inference_ms\n\n# Which model made it: a checkpoint id, or \"passthrough\" for the\n# privileged-truth pass-through used in graph tests.\nstring model_id\n================================================================================\nMSG: std_msgs/msg/Header\n# Standard metadata for higher-level stamped data types.\n\n# Two-integer timestamp that is expressed as seconds and nanoseconds.\nbuiltin_interfaces/Time stamp\n\n# Transform frame with which this data is associated.\nstring frame_id\n================================================================================\nMSG: builtin_interfaces/msg/Time\n# Time indicates a specific point in time, relative to a clock's 0 point.\n\n# The seconds component, valid over all int32 values.\nint32 sec\n\n# The nanoseconds component, valid in the range [0, 1e9), to be added to the seconds component.\nuint32 nanosec\n";
+        const MSG_TEXT: &'static str = "# The dynamics module's estimate of the privileged embedding, made from the\n# last window_length (observation, action) pairs. At inference it replaces\n# the MLP-encoded privileged tokens in the policy.\n\nstd_msgs/Header header\n\n# Number of (observation, action) pairs the estimate was made from.\nuint32 window_length\n\n# Tokens: token_count rows of token_dim values, row-major, i.e.\n# tokens has token_count * token_dim entries. Rows 0..P_max-1 are the\n# projectile tokens, row P_max the target-gate token.\nuint32 token_count\nuint32 token_dim\nfloat32[] tokens\n\n# Per token, the predicted probability that the slot is occupied (1 for the\n# gate token), token_count entries.\nfloat32[] token_presence\n\n# Time the model took for this estimate, ms.\nfloat32 inference_ms\n\n# Which model made it: a checkpoint id, or \"passthrough\" for the\n# privileged-truth pass-through used in graph tests.\nstring model_id\n\n# Anticipation (issue 27), from the module's anticipation heads; both arrays\n# are empty when it has none. The horizons of the predictions, s, increasing.\nfloat32[] horizons_s\n\n# Per token row: its object's position relative to the drone now (x, y, z),\n# then at each horizon (the object at t + h minus the drone at t + h), all in\n# the frame of the privileged rows at this frame's time (the heading frame for\n# the shipped agents), m: token_count * (1 + len(horizons_s)) * 3 values.\nfloat32[] predicted_positions\n";
+        const SCHEMA: &'static str = "# The dynamics module's estimate of the privileged embedding, made from the\n# last window_length (observation, action) pairs. At inference it replaces\n# the MLP-encoded privileged tokens in the policy.\n\nstd_msgs/Header header\n\n# Number of (observation, action) pairs the estimate was made from.\nuint32 window_length\n\n# Tokens: token_count rows of token_dim values, row-major, i.e.\n# tokens has token_count * token_dim entries. Rows 0..P_max-1 are the\n# projectile tokens, row P_max the target-gate token.\nuint32 token_count\nuint32 token_dim\nfloat32[] tokens\n\n# Per token, the predicted probability that the slot is occupied (1 for the\n# gate token), token_count entries.\nfloat32[] token_presence\n\n# Time the model took for this estimate, ms.\nfloat32 inference_ms\n\n# Which model made it: a checkpoint id, or \"passthrough\" for the\n# privileged-truth pass-through used in graph tests.\nstring model_id\n\n# Anticipation (issue 27), from the module's anticipation heads; both arrays\n# are empty when it has none. The horizons of the predictions, s, increasing.\nfloat32[] horizons_s\n\n# Per token row: its object's position relative to the drone now (x, y, z),\n# then at each horizon (the object at t + h minus the drone at t + h), all in\n# the frame of the privileged rows at this frame's time (the heading frame for\n# the shipped agents), m: token_count * (1 + len(horizons_s)) * 3 values.\nfloat32[] predicted_positions\n================================================================================\nMSG: std_msgs/msg/Header\n# Standard metadata for higher-level stamped data types.\n\n# Two-integer timestamp that is expressed as seconds and nanoseconds.\nbuiltin_interfaces/Time stamp\n\n# Transform frame with which this data is associated.\nstring frame_id\n================================================================================\nMSG: builtin_interfaces/msg/Time\n# Time indicates a specific point in time, relative to a clock's 0 point.\n\n# The seconds component, valid over all int32 values.\nint32 sec\n\n# The nanoseconds component, valid in the range [0, 1e9), to be added to the seconds component.\nuint32 nanosec\n";
         const FIELDS: &'static [crate::FieldInfo] = &[
             crate::FieldInfo {
                 name: "header",
@@ -1039,6 +1051,14 @@ pub mod visdyn_msgs {
             crate::FieldInfo {
                 name: "model_id",
                 ros_type: "string",
+            },
+            crate::FieldInfo {
+                name: "horizons_s",
+                ros_type: "float32[]",
+            },
+            crate::FieldInfo {
+                name: "predicted_positions",
+                ros_type: "float32[]",
             },
         ];
 

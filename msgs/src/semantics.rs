@@ -133,5 +133,37 @@ pub(crate) fn check_dynamics_estimate(
             ),
         ));
     }
+    let want = u64::from(est.token_count) * (1 + est.horizons_s.len() as u64) * 3;
+    if !est.horizons_s.is_empty() && est.predicted_positions.len() as u64 != want {
+        return Err(ValidationError::new(
+            ty,
+            "predicted_positions",
+            format!(
+                "length {} disagrees with token_count {} x (1 + {} horizons) x 3 = {want}",
+                est.predicted_positions.len(),
+                est.token_count,
+                est.horizons_s.len()
+            ),
+        ));
+    }
+    if est.horizons_s.is_empty() && !est.predicted_positions.is_empty() {
+        return Err(ValidationError::new(
+            ty,
+            "predicted_positions",
+            format!(
+                "{} values without horizons_s",
+                est.predicted_positions.len()
+            ),
+        ));
+    }
+    if !est.horizons_s.windows(2).all(|w| w[0] < w[1])
+        || !est.horizons_s.iter().all(|h| h.is_finite() && *h > 0.0)
+    {
+        return Err(ValidationError::new(
+            ty,
+            "horizons_s",
+            format!("must be positive and increasing, got {:?}", est.horizons_s),
+        ));
+    }
     Ok(())
 }

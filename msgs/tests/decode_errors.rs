@@ -243,3 +243,40 @@ proptest! {
         prop_assert_eq!(back, e);
     }
 }
+
+#[test]
+fn a_dynamics_estimate_whose_predictions_do_not_fit_its_rows_is_invalid() {
+    let ok = msg::DynamicsEstimate {
+        token_count: 2,
+        token_dim: 1,
+        tokens: vec![0.0; 2],
+        token_presence: vec![1.0; 2],
+        horizons_s: vec![0.25, 0.5],
+        predicted_positions: vec![0.0; 2 * 3 * 3],
+        ..Default::default()
+    };
+    assert!(ok.validate().is_ok());
+    let short = msg::DynamicsEstimate {
+        predicted_positions: vec![0.0; 17],
+        ..ok.clone()
+    };
+    let err = short.validate().unwrap_err().to_string();
+    assert!(
+        err.contains("predicted_positions") && err.contains("= 18"),
+        "{err}"
+    );
+    let unordered = msg::DynamicsEstimate {
+        horizons_s: vec![0.5, 0.25],
+        ..ok.clone()
+    };
+    assert!(unordered
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("horizons_s"));
+    let orphan = msg::DynamicsEstimate {
+        horizons_s: vec![],
+        ..ok
+    };
+    assert!(orphan.validate().is_err());
+}

@@ -24,6 +24,8 @@ class DynamicsEstimate(IdlStruct, typename="visdyn_msgs::msg::dds_::DynamicsEsti
     token_presence: types.sequence[types.float32] = field(default_factory=list)
     inference_ms: types.float32 = 0.0
     model_id: str = ""
+    horizons_s: types.sequence[types.float32] = field(default_factory=list)
+    predicted_positions: types.sequence[types.float32] = field(default_factory=list)
 
 
 DynamicsEstimate.ROS_TYPE_NAME = "visdyn_msgs/msg/DynamicsEstimate"

@@ -153,6 +153,9 @@ def fix_dynamics(f: Filler, m) -> None:
     m.token_dim = f.rng.randint(1, 8)
     m.tokens = [f32(f.rng.uniform(-3, 3)) for _ in range(m.token_count * m.token_dim)]
     m.token_presence = [f32(f.rng.random()) for _ in range(m.token_count)]
+    m.horizons_s = [f32(h) for h in (0.25, 0.5, 1.0)[: f.rng.randint(0, 3)]]
+    n = m.token_count * (1 + len(m.horizons_s)) * 3
+    m.predicted_positions = [f32(f.rng.uniform(-20, 20)) for _ in range(n)]
 
 
 FIXUPS = {

@@ -24,3 +24,13 @@ float32 inference_ms
 # Which model made it: a checkpoint id, or "passthrough" for the
 # privileged-truth pass-through used in graph tests.
 string model_id
+
+# Anticipation (issue 27), from the module's anticipation heads; both arrays
+# are empty when it has none. The horizons of the predictions, s, increasing.
+float32[] horizons_s
+
+# Per token row: its object's position relative to the drone now (x, y, z),
+# then at each horizon (the object at t + h minus the drone at t + h), all in
+# the frame of the privileged rows at this frame's time (the heading frame for
+# the shipped agents), m: token_count * (1 + len(horizons_s)) * 3 values.
+float32[] predicted_positions

@@ -51,6 +51,19 @@ pub struct Estimate {
     pub presence: Vec<f32>,
     /// Values per row.
     pub dim: usize,
+    /// Where each row's object is now and will be (a model with anticipation
+    /// heads; `DynamicsEstimate.horizons_s` / `predicted_positions`).
+    pub predicted: Option<Predicted>,
+}
+
+/// Anticipated positions of every token row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Predicted {
+    /// Horizons, s, increasing.
+    pub horizons_s: Vec<f32>,
+    /// Per row: the position relative to the drone now, then at each horizon
+    /// (x, y, z, m, in the frame of the rows): `rows * (1 + H) * 3` values.
+    pub positions: Vec<f32>,
 }
 
 /// Why a model could not estimate.
@@ -134,6 +147,7 @@ impl DynamicsModel for PrivilegedPassthrough {
             tokens: rows.rows,
             presence: rows.mask,
             dim: ROW_FEATURES,
+            predicted: None,
         })
     }
 }
@@ -310,8 +324,14 @@ impl<M: DynamicsModel> DynamicsNode<M> {
             window: &self.window,
             truth,
         };
+        let finite = |e: &Estimate| {
+            e.tokens.iter().all(|v| v.is_finite())
+                && e.predicted
+                    .as_ref()
+                    .is_none_or(|p| p.positions.iter().all(|v| v.is_finite()))
+        };
         let est = match self.model.estimate(&input) {
-            Ok(e) if e.tokens.iter().all(|v| v.is_finite()) => e,
+            Ok(e) if finite(&e) => e,
             Ok(_) => {
                 return Some(Err(DynamicsError::NonFinite {
                     model: self.model.id(),
@@ -321,6 +341,10 @@ impl<M: DynamicsModel> DynamicsNode<M> {
         };
         self.published += 1;
         self.last_estimated = Some(frame);
+        let (horizons_s, predicted_positions) = est
+            .predicted
+            .map(|p| (p.horizons_s, p.positions))
+            .unwrap_or_default();
         Some(Ok(msg::DynamicsEstimate {
             header,
             window_length: self.window.len() as u32,
@@ -330,6 +354,8 @@ impl<M: DynamicsModel> DynamicsNode<M> {
             token_presence: est.presence,
             inference_ms: (started.elapsed().as_secs_f64() * 1e3) as f32,
             model_id: self.model.id().to_string(),
+            horizons_s,
+            predicted_positions,
         }))
     }
 }
@@ -421,6 +447,7 @@ mod tests {
                 tokens: vec![0.0; 2],
                 presence: vec![1.0],
                 dim: 2,
+                predicted: None,
             })
         }
     }

@@ -30,12 +30,12 @@ use std::path::{Path, PathBuf};
 use tch::{nn, Device, Kind, Tensor};
 use visdyn_models::checkpoint::{self, paths};
 use visdyn_models::{
-    images_from_rgb8, Checkpoint, CommandFrame, Dinov2, Dinov2Config, Dynamics, ObjectTokens,
-    PatchEncoder, Policy as PolicyModel, PolicyInput as ModelInput, PolicyVariant,
+    images_from_rgb8, Anticipation, Checkpoint, CommandFrame, Dinov2, Dinov2Config, Dynamics,
+    ObjectTokens, PatchEncoder, Policy as PolicyModel, PolicyInput as ModelInput, PolicyVariant,
 };
 use visdyn_msgs::privileged::{privileged_rows_in, RowFrame};
 
-use crate::dynamics::{DynamicsError, DynamicsInput, DynamicsModel, Estimate};
+use crate::dynamics::{DynamicsError, DynamicsInput, DynamicsModel, Estimate, Predicted};
 use crate::policy::{Policy, PolicyError, PolicyInput};
 
 /// Why a checkpoint folder could not be loaded (the message names the file).
@@ -585,6 +585,9 @@ pub struct WindowEstimate {
 pub struct LearnedDynamics {
     dynamics: Checkpoint<Dynamics>,
     encoder: FrameEncoder,
+    /// Anticipation heads on the decoder queries (`anticipation.*` in the
+    /// folder, from `train anticipation`), when there are any.
+    anticipation: Option<Checkpoint<Anticipation>>,
     /// Image tokens of the frames of the window, by header stamp (ns), oldest first.
     cache: VecDeque<(i64, Tensor)>,
 }
@@ -595,10 +598,73 @@ impl LearnedDynamics {
         let base = require(dir, "dynamics", "the dynamics module checkpoint (phase 2)")?;
         let dynamics = Checkpoint::<Dynamics>::load(&base, Device::Cpu).map_err(model_err)?;
         let encoder = FrameEncoder::load(dir, "dynamics_encoder", dinov2_weights)?;
-        Self::new(dynamics, encoder).map_err(|message| LoadError::Mismatch {
+        let mismatch = |message| LoadError::Mismatch {
             dir: dir.to_path_buf(),
             message,
-        })
+        };
+        let mut module = Self::new(dynamics, encoder).map_err(mismatch)?;
+        let (_, json) = paths(&dir.join("anticipation"));
+        if json.exists() {
+            let base = require(dir, "anticipation", "the anticipation heads")?;
+            let head = Checkpoint::<Anticipation>::load(&base, Device::Cpu).map_err(model_err)?;
+            module = module.with_anticipation(head).map_err(mismatch)?;
+        }
+        Ok(module)
+    }
+
+    /// The module with anticipation heads (the error says why they do not fit).
+    pub fn with_anticipation(mut self, head: Checkpoint<Anticipation>) -> Result<Self, String> {
+        let (h, d) = (head.model.config(), self.dynamics.model.config());
+        if h.d_model != d.d_model || h.p_max != d.p_max || h.action_dim != d.action_dim {
+            return Err(format!(
+                "the anticipation heads read d_model {}, p_max {}, action_dim {}; the module has \
+                 d_model {}, p_max {}, action_dim {}",
+                h.d_model, h.p_max, h.action_dim, d.d_model, d.p_max, d.action_dim
+            ));
+        }
+        self.anticipation = Some(head);
+        Ok(self)
+    }
+
+    /// The anticipation heads' horizons, s (empty without heads).
+    pub fn horizons_s(&self) -> Vec<f64> {
+        self.anticipation
+            .as_ref()
+            .map(|h| h.model.config().horizons_s.clone())
+            .unwrap_or_default()
+    }
+
+    /// Where each token row's object is now and at each horizon
+    /// ([`Predicted::positions`]), from an estimate's decoder queries and the
+    /// newest action of its window; `None` without heads.
+    pub fn anticipate(
+        &self,
+        queries: &[f32],
+        last_action: [f32; 3],
+    ) -> Result<Option<Predicted>, String> {
+        let Some(head) = &self.anticipation else {
+            return Ok(None);
+        };
+        let c = head.model.config();
+        let q = c.p_max + 1;
+        let x = Tensor::from_slice(queries).view([1, q, c.d_model]);
+        let a = Tensor::from_slice(&last_action).view([1, 3]);
+        let out = tch::no_grad(|| head.model.forward(&x, &a)).map_err(|e| e.to_string())?;
+        let out = Vec::<f32>::try_from(&out.contiguous().view([-1])).map_err(|e| e.to_string())?;
+        let width = c.out_width() as usize;
+        let hz = c.horizons_s.len();
+        let mut positions = Vec::with_capacity(q as usize * (1 + hz) * 3);
+        for row in out.chunks(width) {
+            positions.extend_from_slice(&row[0..3]);
+            for k in 0..hz {
+                let o = visdyn_models::anticipation::STATE_WIDTH as usize + 3 * k;
+                positions.extend_from_slice(&row[o..o + 3]);
+            }
+        }
+        Ok(Some(Predicted {
+            horizons_s: c.horizons_s.iter().map(|&h| h as f32).collect(),
+            positions,
+        }))
     }
 
     /// The module from models in memory (the trainer's flights on the module it
@@ -623,6 +689,7 @@ impl LearnedDynamics {
         Ok(Self {
             dynamics,
             encoder,
+            anticipation: None,
             cache: VecDeque::new(),
         })
     }
@@ -748,11 +815,14 @@ impl DynamicsModel for LearnedDynamics {
             };
             frames.push((tokens, p.action.map(|v| v as f32)));
         }
-        let (tokens, presence) = self.estimate_window(&frames).map_err(failed)?;
+        let e = self.estimate_window_full(&frames).map_err(failed)?;
+        let last_action = frames.last().map_or([0.0; 3], |(_, a)| *a);
+        let predicted = self.anticipate(&e.queries, last_action).map_err(failed)?;
         Ok(Estimate {
-            tokens,
-            presence,
+            tokens: e.tokens,
+            presence: e.presence,
             dim: self.token_dim(),
+            predicted,
         })
     }
 }

@@ -10,6 +10,7 @@ use std::path::PathBuf;
 use anyhow::{Context as _, Result};
 use clap::Parser;
 use visdyn_bag_tools::eval::{dynamics_model, policy, Replay};
+use visdyn_bag_tools::predictions::PredictionScorer;
 use visdyn_bags::BagReader;
 
 /// Replay a bag through a dynamics model and a policy; report the errors.
@@ -29,6 +30,14 @@ struct Args {
     /// P_max: projectile rows.
     #[arg(long, default_value_t = 3)]
     max_projectiles: usize,
+    /// Also score the anticipated positions the recorded module published
+    /// (`DynamicsEstimate.horizons_s` / `predicted_positions`) against the
+    /// bag's truth: `predictions` in summary.json. A bag without them is an error.
+    #[arg(long)]
+    predictions: bool,
+    /// The frame of the recorded rows and predictions: heading or world.
+    #[arg(long, default_value = "heading")]
+    frame: String,
     /// Output directory for frames.csv and summary.json.
     #[arg(long, default_value = "bag_eval_out")]
     out: PathBuf,
@@ -42,14 +51,27 @@ fn main() -> Result<()> {
     let args = Args::parse();
     let model = dynamics_model(&args.dynamics, args.max_projectiles)?;
     let pol = policy(&args.policy)?;
+    let heading = match args.frame.as_str() {
+        "heading" => true,
+        "world" => false,
+        other => anyhow::bail!("--frame {other:?}: expected heading or world"),
+    };
     let mut replay = Replay::new(model, pol, args.window, args.max_projectiles);
+    let mut scorer = args.predictions.then(|| PredictionScorer::new(heading));
     let reader = BagReader::open(&args.bag)
         .with_context(|| format!("opening bag {}", args.bag.display()))?;
     for m in reader {
         let m = m.with_context(|| format!("reading {}", args.bag.display()))?;
         replay.on_message(&m)?;
+        if let Some(s) = scorer.as_mut() {
+            s.on_message(&m)?;
+        }
     }
     replay.finish();
+    let predictions = scorer
+        .map(|s| s.summary())
+        .transpose()
+        .with_context(|| format!("bag {}", args.bag.display()))?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let csv_path = args.out.join("frames.csv");
@@ -101,6 +123,7 @@ fn main() -> Result<()> {
         "window": args.window,
         "max_projectiles": args.max_projectiles,
         "summary": replay.summary(),
+        "predictions": predictions,
     });
     let summary_path = args.out.join("summary.json");
     std::fs::write(&summary_path, serde_json::to_string_pretty(&summary)?)

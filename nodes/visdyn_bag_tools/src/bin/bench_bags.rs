@@ -189,6 +189,8 @@ fn step(nanos: u64, side: u32, k: u32, img: &sensor_msgs::Image) -> Step {
             token_presence: vec![1.0; 4],
             inference_ms: 1.0,
             model_id: "passthrough".into(),
+            horizons_s: Vec::new(),
+            predicted_positions: Vec::new(),
         },
         target,
         cmd: geometry_msgs::Twist::default(),
