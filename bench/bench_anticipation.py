@@ -13,7 +13,12 @@ inside the camera's view, per horizon, the median position error (m) of
 * `truth_extrapolation_error_m`: the same from the true present state (the
   floor: only the drone's own acceleration is unknown to it);
 * `hold_present_error_m`: the present estimate repeated (a stand-in that does
-  not anticipate).
+  not anticipate);
+
+and for the image tokens of the frame k steps ahead (k = 8, 15, 30 at 30 Hz),
+their MSE over the tokens' variance: `token_nmse_module` (the token
+forecaster on the module's queries) and `token_nmse_copy` ("the next frame
+looks like this one").
 
 Writes results/anticipation/summary.json (the trainer's summary with the
 load, the command and the commit) and results/anticipation/errors.png (error
@@ -136,6 +141,8 @@ def main() -> int:
             "extrapolation_error_m",
             "truth_extrapolation_error_m",
             "hold_present_error_m",
+            "token_nmse_module",
+            "token_nmse_copy",
         )
     }
     line["load_1m_start"], line["load_1m_end"] = summary["bench"]["load_1m"]

@@ -178,6 +178,152 @@ impl Anticipation {
     }
 }
 
+/// Forecasting the image tokens of the frame `k` control steps ahead (issue
+/// 27, item 3): what the camera will see. Per image-token position `i`, from
+/// its present token `x_i`, the mean of the module's decoder queries (what
+/// it believes about the objects) and the last command: `x_i + fc2(gelu(fc1(
+/// [x_i, mean(queries), a])))` for every horizon (a residual on "the next
+/// frame looks like this one", the reference it is scored against).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TokenForecastConfig {
+    /// Horizons in control steps (30 Hz: 8, 15, 30 = 0.27, 0.5, 1 s), increasing.
+    pub horizons_steps: Vec<i64>,
+    /// Width of the image tokens (the module's image encoder).
+    pub image_dim: i64,
+    /// Width of the decoder queries.
+    pub d_model: i64,
+    pub action_dim: i64,
+    pub hidden: i64,
+}
+
+impl TokenForecastConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let f = "token_forecast";
+        for (name, v) in [
+            ("image_dim", self.image_dim),
+            ("d_model", self.d_model),
+            ("action_dim", self.action_dim),
+            ("hidden", self.hidden),
+        ] {
+            if v <= 0 {
+                return Err(ConfigError::new(
+                    format!("{f}.{name}"),
+                    format!("must be > 0, got {v}"),
+                ));
+            }
+        }
+        let ok = !self.horizons_steps.is_empty()
+            && self.horizons_steps.windows(2).all(|w| w[0] < w[1])
+            && self.horizons_steps.iter().all(|&k| (1..=300).contains(&k));
+        if !ok {
+            return Err(ConfigError::new(
+                format!("{f}.horizons_steps"),
+                format!(
+                    "must be strictly increasing, each in 1..=300, got {:?}",
+                    self.horizons_steps
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug)]
+pub struct TokenForecast {
+    config: TokenForecastConfig,
+    fc1: nn::Linear,
+    fc2: nn::Linear,
+}
+
+impl TokenForecast {
+    /// Variables under `p`: `fc1.{weight,bias}`, `fc2.{weight,bias}`.
+    pub fn new(p: &nn::Path, config: &TokenForecastConfig) -> Result<Self> {
+        config.validate()?;
+        let c = config;
+        let h = c.horizons_steps.len() as i64;
+        Ok(Self {
+            config: c.clone(),
+            fc1: nn::linear(
+                p / "fc1",
+                c.image_dim + c.d_model + c.action_dim,
+                c.hidden,
+                Default::default(),
+            ),
+            fc2: nn::linear(p / "fc2", c.hidden, h * c.image_dim, Default::default()),
+        })
+    }
+
+    pub fn config(&self) -> &TokenForecastConfig {
+        &self.config
+    }
+
+    /// image tokens `(batch, n, image_dim)` of the present frame, queries
+    /// `(batch, q, d_model)`, last command `(batch, action_dim)` ->
+    /// `(batch, horizons, n, image_dim)`.
+    pub fn forward(
+        &self,
+        tokens: &Tensor,
+        queries: &Tensor,
+        last_action: &Tensor,
+    ) -> Result<Tensor> {
+        let c = &self.config;
+        let t = check::float_input(
+            "image_tokens",
+            tokens,
+            &[
+                ("batch", Dim::Any),
+                ("tokens", Dim::Any),
+                ("image_dim", Dim::Is(c.image_dim)),
+            ],
+        )?;
+        let q = check::float_input(
+            "queries",
+            queries,
+            &[
+                ("batch", Dim::Any),
+                ("queries", Dim::Any),
+                ("d_model", Dim::Is(c.d_model)),
+            ],
+        )?;
+        let a = check::float_input(
+            "last_action",
+            last_action,
+            &[("batch", Dim::Any), ("action_dim", Dim::Is(c.action_dim))],
+        )?;
+        check::same_batch(&[
+            ("image_tokens", t[0]),
+            ("queries", q[0]),
+            ("last_action", a[0]),
+        ])?;
+        Ok(self.forward_unchecked(tokens, queries, last_action))
+    }
+
+    /// [`Self::forward`] without the input checks.
+    pub fn forward_unchecked(
+        &self,
+        tokens: &Tensor,
+        queries: &Tensor,
+        last_action: &Tensor,
+    ) -> Tensor {
+        let s = tokens.size();
+        let (b, n, di) = (s[0], s[1], s[2]);
+        let h = self.config.horizons_steps.len() as i64;
+        let ctx = queries
+            .mean_dim(1, false, tch::Kind::Float)
+            .unsqueeze(1)
+            .expand([b, n, -1], false);
+        let a = last_action.unsqueeze(1).expand([b, n, -1], false);
+        let delta = Tensor::cat(&[tokens.shallow_clone(), ctx, a], 2)
+            .apply(&self.fc1)
+            .gelu("none")
+            .apply(&self.fc2)
+            .view([b, n, h, di])
+            .permute([0, 2, 1, 3]);
+        delta + tokens.unsqueeze(1)
+    }
+}
+
 /// Ballistic extrapolation of a relative state by `h` seconds: the drone
 /// keeps its velocity, a projectile falls (`falls`), the gate does not.
 pub fn ballistic(position: [f64; 3], velocity: [f64; 3], h: f64, falls: bool) -> [f64; 3] {
@@ -241,6 +387,32 @@ mod tests {
             let e = c.validate().unwrap_err();
             assert_eq!(e.field, "anticipation.horizons_s");
         }
+    }
+
+    #[test]
+    fn the_token_forecast_starts_from_the_present_frame() {
+        let c = TokenForecastConfig {
+            horizons_steps: vec![8, 15],
+            image_dim: 4,
+            d_model: 6,
+            action_dim: 3,
+            hidden: 8,
+        };
+        let vs = nn::VarStore::new(Device::Cpu);
+        let m = TokenForecast::new(&vs.root(), &c).unwrap();
+        let x = Tensor::randn([2, 5, 4], (Kind::Float, Device::Cpu));
+        let q = Tensor::randn([2, 4, 6], (Kind::Float, Device::Cpu));
+        let a = Tensor::zeros([2, 3], (Kind::Float, Device::Cpu));
+        let y = m.forward(&x, &q, &a).unwrap();
+        assert_eq!(y.size(), vec![2, 2, 5, 4]);
+        let bad = TokenForecastConfig {
+            horizons_steps: vec![15, 8],
+            ..c
+        };
+        assert_eq!(
+            bad.validate().unwrap_err().field,
+            "token_forecast.horizons_steps"
+        );
     }
 
     #[test]

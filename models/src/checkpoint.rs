@@ -18,7 +18,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::anticipation::{Anticipation, AnticipationConfig};
+use crate::anticipation::{Anticipation, AnticipationConfig, TokenForecast, TokenForecastConfig};
 use crate::config::{
     Dinov2Config, DynamicsConfig, PatchEncoderConfig, PolicyConfig, PrivilegedConfig,
 };
@@ -76,6 +76,7 @@ impl_model!(PrivilegedEncoder, "privileged", PrivilegedConfig);
 impl_model!(Policy, "policy", PolicyConfig);
 impl_model!(Dynamics, "dynamics", DynamicsConfig);
 impl_model!(Anticipation, "anticipation", AnticipationConfig);
+impl_model!(TokenForecast, "token_forecast", TokenForecastConfig);
 
 impl Model for Dinov2 {
     const KIND: &'static str = "dinov2";

@@ -23,7 +23,7 @@ pub mod patch_encoder;
 pub mod policy;
 pub mod privileged;
 
-pub use anticipation::{Anticipation, AnticipationConfig};
+pub use anticipation::{Anticipation, AnticipationConfig, TokenForecast, TokenForecastConfig};
 pub use checkpoint::{Checkpoint, Model};
 pub use config::{
     CommandFrame, Dinov2Config, DynamicsConfig, Ordering, PatchEncoderConfig, PolicyConfig,

@@ -38,7 +38,9 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 use visdyn_models::anticipation::{ballistic, STATE_WIDTH};
-use visdyn_models::{Anticipation, AnticipationConfig, Checkpoint};
+use visdyn_models::{
+    Anticipation, AnticipationConfig, Checkpoint, TokenForecast, TokenForecastConfig,
+};
 use visdyn_nodes::learned::{LearnedPolicy, ObjectSource};
 
 use crate::env_pool::{TRACK_HEAD, TRACK_WIDTH};
@@ -85,6 +87,8 @@ pub struct StepRec {
     /// The privileged MLP's tokens of the true rows (for the matching only).
     pub true_tokens: Vec<f32>,
     pub last_action: [f32; 3],
+    /// The frame's image tokens as the module reads them (`tokens * image_dim`).
+    pub image_tokens: Vec<f32>,
 }
 
 /// Labelled samples in query order.
@@ -291,7 +295,9 @@ fn record(
         ablation: Ablation::none(),
     };
     evaluate_observed(&eval, &mut |v: &StepView<'_>| {
-        let (Some((tokens, _)), Some(queries)) = (v.estimate, v.queries) else {
+        let (Some((tokens, _)), Some(queries), Some(image_tokens)) =
+            (v.estimate, v.queries, v.image_tokens)
+        else {
             anyhow::bail!("anticipation: the flight has no dynamics module estimate");
         };
         let true_tokens = truth_tokens
@@ -312,19 +318,17 @@ fn record(
             tokens: tokens.clone(),
             true_tokens,
             last_action: v.prev_target,
+            image_tokens: image_tokens.to_vec(),
         });
         Ok(())
     })?;
     Ok(by_seed)
 }
 
-/// The anticipation head's sizes for `agent`'s module: (p_max, d_model, token_dim).
-fn module_sizes(agent: &Path) -> anyhow::Result<(usize, usize, usize)> {
-    let c = visdyn_models::checkpoint::read_config::<visdyn_models::Dynamics>(
-        &agent.join("dynamics.json"),
-    )
-    .map_err(|e| anyhow::anyhow!("{}: {e}", agent.display()))?;
-    Ok((c.p_max as usize, c.d_model as usize, c.token_dim as usize))
+/// `agent`'s module config (the heads' sizes).
+fn module_config(agent: &Path) -> anyhow::Result<visdyn_models::DynamicsConfig> {
+    visdyn_models::checkpoint::read_config::<visdyn_models::Dynamics>(&agent.join("dynamics.json"))
+        .map_err(|e| anyhow::anyhow!("{}: {e}", agent.display()))
 }
 
 fn tensor(v: &[f32], shape: &[i64]) -> Tensor {
@@ -519,6 +523,12 @@ pub struct Summary {
     pub epochs: usize,
     pub loss_curve: Vec<f64>,
     pub head: AnticipationConfig,
+    /// Image tokens k steps ahead, per preset: the forecaster's and "the
+    /// next frame looks like this one"'s error (MSE / the tokens' variance).
+    pub token_forecast: TokenForecastConfig,
+    pub token_nmse_module: BTreeMap<String, Vec<Option<f64>>>,
+    pub token_nmse_copy: BTreeMap<String, Vec<Option<f64>>>,
+    pub token_forecast_loss_curve: Vec<f64>,
     pub seed: i64,
 }
 
@@ -548,7 +558,24 @@ pub fn run(spec: &AnticipationSpec, out: &Path) -> anyhow::Result<Summary> {
         spec.train_episodes > 0 && spec.eval_episodes > 0 && !spec.conditions.is_empty(),
         "anticipation: train_episodes, eval_episodes and conditions must not be empty"
     );
-    let sizes = module_sizes(&spec.agent)?;
+    let module = module_config(&spec.agent)?;
+    let sizes = (
+        module.p_max as usize,
+        module.d_model as usize,
+        module.token_dim as usize,
+    );
+    let forecast_config = TokenForecastConfig {
+        horizons_steps: spec
+            .horizons_s
+            .iter()
+            .map(|h| (h / DT_SECS).round() as i64)
+            .collect(),
+        image_dim: module.image_dim,
+        d_model: module.d_model,
+        action_dim: 3,
+        hidden: spec.hidden,
+    };
+    forecast_config.validate()?;
     let config = AnticipationConfig {
         horizons_s: spec.horizons_s.clone(),
         d_model: sizes.1 as i64,
@@ -579,8 +606,25 @@ pub fn run(spec: &AnticipationSpec, out: &Path) -> anyhow::Result<Summary> {
             spec.train_episodes,
         )?);
     }
+    let q = module.p_max + 1;
+    let token_data = TokenData::new(
+        &train,
+        q,
+        module.d_model,
+        module.image_dim,
+        &forecast_config.horizons_steps,
+    );
     let train = label_all(&train, sizes, &spec.horizons_s);
     eprintln!("anticipation: {} training steps", train.n);
+    let (forecast, forecast_curve) = fit_forecast(
+        &forecast_config,
+        &token_data,
+        spec.epochs,
+        spec.batch,
+        spec.learning_rate,
+        spec.seed,
+    )?;
+    drop(token_data);
     let (head, curve) = fit(
         &config,
         &train,
@@ -591,6 +635,7 @@ pub fn run(spec: &AnticipationSpec, out: &Path) -> anyhow::Result<Summary> {
     )?;
     std::fs::create_dir_all(out)?;
     head.save(&out.join("anticipation"))?;
+    forecast.save(&out.join("token_forecast"))?;
     let mut summary = Summary {
         agent: spec.agent.display().to_string(),
         variant: spec.variant.clone(),
@@ -608,6 +653,10 @@ pub fn run(spec: &AnticipationSpec, out: &Path) -> anyhow::Result<Summary> {
         epochs: spec.epochs,
         loss_curve: curve,
         head: config.clone(),
+        token_forecast: forecast_config.clone(),
+        token_nmse_module: BTreeMap::new(),
+        token_nmse_copy: BTreeMap::new(),
+        token_forecast_loss_curve: forecast_curve,
         seed: spec.seed,
     };
     drop(train);
@@ -618,8 +667,20 @@ pub fn run(spec: &AnticipationSpec, out: &Path) -> anyhow::Result<Summary> {
             spec.eval_episodes
         );
         let eps = record(spec, &truth_tokens, cond, first, spec.eval_episodes)?;
+        let tokens = TokenData::new(
+            &eps,
+            q,
+            module.d_model,
+            module.image_dim,
+            &forecast_config.horizons_steps,
+        );
+        let (tm, tc): (Vec<_>, Vec<_>) = score_forecast(&forecast.model, &tokens)?
+            .into_iter()
+            .unzip();
+        summary.token_nmse_module.insert(cond.clone(), tm);
+        summary.token_nmse_copy.insert(cond.clone(), tc);
+        drop(tokens);
         let s = label_all(&eps, sizes, &spec.horizons_s);
-        let q = config.p_max + 1;
         let h = config.horizons_s.len() as i64;
         let [x, a, _, _] = s.tensors(q, config.d_model, config.out_width(), h);
         let preds = tch::no_grad(|| head.model.forward(&x, &a))?;
@@ -651,6 +712,177 @@ pub fn run(spec: &AnticipationSpec, out: &Path) -> anyhow::Result<Summary> {
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )?;
     Ok(summary)
+}
+
+/// Image tokens of a set of flights, for the forecaster: every step's
+/// tokens, queries and last command, and per step and horizon the index of
+/// the step `k` ahead in the same episode (`-1`: past its end).
+pub struct TokenData {
+    /// `(steps, tokens, image_dim)`
+    pub tokens: Tensor,
+    /// `(steps, q, d_model)`
+    pub queries: Tensor,
+    /// `(steps, 3)`
+    pub actions: Tensor,
+    /// `(steps, horizons)` int64
+    pub ahead: Tensor,
+}
+
+impl TokenData {
+    pub fn new(
+        eps: &BTreeMap<i64, Vec<StepRec>>,
+        q: i64,
+        d: i64,
+        image_dim: i64,
+        horizons_steps: &[i64],
+    ) -> Self {
+        let (mut tok, mut qs, mut acts) = (Vec::new(), Vec::new(), Vec::new());
+        let mut ahead: Vec<i64> = Vec::new();
+        let mut offset = 0i64;
+        for steps in eps.values() {
+            let len = steps.len() as i64;
+            for (t, s) in steps.iter().enumerate() {
+                tok.extend_from_slice(&s.image_tokens);
+                qs.extend_from_slice(&s.queries);
+                acts.extend_from_slice(&s.last_action);
+                for &k in horizons_steps {
+                    let dst = t as i64 + k;
+                    ahead.push(if dst < len { offset + dst } else { -1 });
+                }
+            }
+            offset += len;
+        }
+        let n = offset;
+        Self {
+            tokens: Tensor::from_slice(&tok).view([n, -1, image_dim]),
+            queries: Tensor::from_slice(&qs).view([n, q, d]),
+            actions: Tensor::from_slice(&acts).view([n, 3]),
+            ahead: Tensor::from_slice(&ahead).view([n, horizons_steps.len() as i64]),
+        }
+    }
+
+    pub fn len(&self) -> i64 {
+        self.queries.size()[0]
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The targets of `idx` `(b, H, n, di)` and their mask `(b, H)`.
+    fn targets(&self, idx: &Tensor) -> (Tensor, Tensor) {
+        let ahead = self.ahead.index_select(0, idx); // (b, H)
+        let mask = ahead.ge(0).to_kind(Kind::Float);
+        let s = ahead.size();
+        let flat = ahead.clamp_min(0).view([-1]);
+        let t = self.tokens.index_select(0, &flat);
+        let ts = t.size();
+        (t.view([s[0], s[1], ts[1], ts[2]]), mask)
+    }
+}
+
+/// Trains the token forecaster; returns it and the loss per epoch.
+pub fn fit_forecast(
+    config: &TokenForecastConfig,
+    data: &TokenData,
+    epochs: usize,
+    batch: i64,
+    learning_rate: f64,
+    seed: i64,
+) -> anyhow::Result<(Checkpoint<TokenForecast>, Vec<f64>)> {
+    anyhow::ensure!(!data.is_empty(), "token forecast: no training steps");
+    tch::manual_seed(seed);
+    let head = Checkpoint::<TokenForecast>::new(config, Device::Cpu)?;
+    let mut opt = nn::Adam::default().build(&head.vs, learning_rate)?;
+    let n = data.len();
+    let mut curve = Vec::with_capacity(epochs);
+    for _ in 0..epochs {
+        let order = Tensor::randperm(n, (Kind::Int64, Device::Cpu));
+        let (mut sum, mut count) = (0.0, 0usize);
+        let mut start = 0;
+        while start < n {
+            let idx = order.narrow(0, start, batch.min(n - start));
+            let (target, mask) = data.targets(&idx);
+            let pred = head.model.forward_unchecked(
+                &data.tokens.index_select(0, &idx),
+                &data.queries.index_select(0, &idx),
+                &data.actions.index_select(0, &idx),
+            );
+            let se = (pred - target)
+                .square()
+                .mean_dim([2i64, 3].as_slice(), false, Kind::Float);
+            let loss = (se * &mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0);
+            opt.backward_step(&loss);
+            sum += loss.double_value(&[]);
+            count += 1;
+            start += batch;
+        }
+        let l = sum / count.max(1) as f64;
+        anyhow::ensure!(l.is_finite(), "token forecast: the loss is not finite");
+        curve.push(l);
+    }
+    Ok((head, curve))
+}
+
+/// Per horizon: (the forecaster's, the copy's) MSE over the tokens'
+/// variance, on `data` (`None`: fewer than [`MIN_SAMPLES`] steps have that future).
+pub fn score_forecast(
+    head: &TokenForecast,
+    data: &TokenData,
+) -> anyhow::Result<Vec<(Option<f64>, Option<f64>)>> {
+    let h = head.config().horizons_steps.len() as i64;
+    if data.is_empty() {
+        return Ok(vec![(None, None); h as usize]);
+    }
+    let var = data
+        .tokens
+        .var_dim(0, false, false)
+        .mean(Kind::Float)
+        .double_value(&[])
+        .max(1e-12);
+    let (mut se_m, mut se_c, mut cnt) = (
+        vec![0.0; h as usize],
+        vec![0.0; h as usize],
+        vec![0.0; h as usize],
+    );
+    let n = data.len();
+    let mut start = 0;
+    while start < n {
+        let len = 512.min(n - start);
+        let idx = Tensor::arange_start(start, start + len, (Kind::Int64, Device::Cpu));
+        let (target, mask) = data.targets(&idx);
+        let x = data.tokens.index_select(0, &idx);
+        let pred = tch::no_grad(|| {
+            head.forward(
+                &x,
+                &data.queries.index_select(0, &idx),
+                &data.actions.index_select(0, &idx),
+            )
+        })?;
+        let m = (pred - &target)
+            .square()
+            .mean_dim([2i64, 3].as_slice(), false, Kind::Float);
+        let c =
+            (x.unsqueeze(1) - &target)
+                .square()
+                .mean_dim([2i64, 3].as_slice(), false, Kind::Float);
+        for j in 0..h {
+            let mj = mask.select(1, j);
+            se_m[j as usize] += (m.select(1, j) * &mj).sum(Kind::Float).double_value(&[]);
+            se_c[j as usize] += (c.select(1, j) * &mj).sum(Kind::Float).double_value(&[]);
+            cnt[j as usize] += mj.sum(Kind::Float).double_value(&[]);
+        }
+        start += len;
+    }
+    Ok((0..h as usize)
+        .map(|j| {
+            if cnt[j] < MIN_SAMPLES as f64 {
+                (None, None)
+            } else {
+                (Some(se_m[j] / cnt[j] / var), Some(se_c[j] / cnt[j] / var))
+            }
+        })
+        .collect())
 }
 
 #[cfg(test)]
@@ -708,6 +940,7 @@ mod tests {
                     tokens: vec![0.0, 0.0, 1.0, 1.0, 0.0, 0.0],
                     true_tokens: vec![1.0, 1.0, 0.0, 0.0, 0.0, 0.0],
                     last_action: [3.0, 0.0, 0.0],
+                    image_tokens: vec![t as f32; 4],
                 }
             })
             .collect()
@@ -807,5 +1040,34 @@ mod tests {
         };
         let (_, curve) = fit(&config, &s, 60, 16, 3e-3, 0).unwrap();
         assert!(curve.last().unwrap() < &(curve[0] * 0.5), "{curve:?}");
+    }
+
+    #[test]
+    fn token_futures_stay_in_their_episode_and_the_forecaster_beats_copying_a_drift() {
+        // two episodes; every token of step t is t (it drifts: copying lags)
+        let mut eps = BTreeMap::new();
+        for (seed, len) in [(1i64, 5usize), (2, 40)] {
+            let mut f = flight(len, len);
+            for (t, s) in f.iter_mut().enumerate() {
+                s.image_tokens = vec![t as f32 * 0.1; 4];
+            }
+            eps.insert(seed, f);
+        }
+        let data = TokenData::new(&eps, (P + 1) as i64, D as i64, 2, &[2]);
+        assert_eq!(data.len(), 45);
+        let ahead = Vec::<i64>::try_from(&data.ahead.view([-1])).unwrap();
+        assert_eq!(&ahead[..6], &[2, 3, 4, -1, -1, 7]);
+        let config = TokenForecastConfig {
+            horizons_steps: vec![2],
+            image_dim: 2,
+            d_model: D as i64,
+            action_dim: 3,
+            hidden: 16,
+        };
+        let (head, curve) = fit_forecast(&config, &data, 200, 16, 3e-3, 0).unwrap();
+        assert!(curve.last().unwrap() < &curve[0]);
+        let scores = score_forecast(&head.model, &data).unwrap();
+        let (module, copy) = (scores[0].0.unwrap(), scores[0].1.unwrap());
+        assert!(module < copy, "module {module} copy {copy}");
     }
 }

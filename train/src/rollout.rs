@@ -248,6 +248,8 @@ pub struct StepView<'a> {
     pub estimate: Option<&'a (Vec<f32>, Vec<f32>)>,
     /// Its decoder's query outputs, `(P_max + 1) * d_model` (anticipation heads' input).
     pub queries: Option<&'a [f32]>,
+    /// This frame's image tokens as the module reads them, `tokens * image_dim`.
+    pub image_tokens: Option<&'a [f32]>,
     /// `World.track_row` of this frame (ids and world positions: labels for
     /// anticipation; never reaches a pilot).
     pub track: &'a [f32],
@@ -345,9 +347,11 @@ pub fn fly(
             let true_mask = Vec::<f32>::try_from(&obs.mask.get(i as i64).contiguous())?;
             let mut mask = true_mask.clone();
             let mut queries = None;
+            let mut image_tokens = None;
             let mut estimate = match &dynamics {
                 Some(d) => {
                     let tokens = d.encode(&image, h, w).map_err(anyhow::Error::msg)?;
+                    image_tokens = Some(Vec::<f32>::try_from(&tokens.contiguous().view([-1]))?);
                     st.window.push((tokens, st.prev_target));
                     if st.window.len() > history {
                         drop(st.window.remove(0));
@@ -412,6 +416,7 @@ pub fn fly(
                 mask: &true_mask,
                 estimate: estimate.as_ref(),
                 queries: queries.as_deref(),
+                image_tokens: image_tokens.as_deref(),
                 track: &pool.track_row(i),
                 prev_target: st.prev_target,
                 target,

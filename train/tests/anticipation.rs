@@ -55,6 +55,13 @@ fn heads_on_a_few_flights_beat_holding_still_and_the_files_say_what_was_run() {
         );
     }
     assert!(s.loss_curve.last().unwrap() < &s.loss_curve[0]);
+    // image tokens 8 and 15 steps ahead: both scores there, finite
+    for key in [&s.token_nmse_module, &s.token_nmse_copy] {
+        let v = &key["nominal"];
+        assert!(v.iter().all(|x| x.is_some_and(f64::is_finite)), "{v:?}");
+    }
+    assert_eq!(s.token_forecast.horizons_steps, vec![8, 15]);
+    assert!(out.path().join("token_forecast.safetensors").exists());
     // the head is a checkpoint the node side can load, and it knows its horizons
     let head = Checkpoint::<Anticipation>::load(&out.path().join("anticipation"), tch::Device::Cpu)
         .unwrap();

@@ -616,6 +616,8 @@ fn main() -> anyhow::Result<()> {
                 "module_error_m": summary.module_error_m,
                 "extrapolation_error_m": summary.extrapolation_error_m,
                 "truth_extrapolation_error_m": summary.truth_extrapolation_error_m,
+                "token_nmse_module": summary.token_nmse_module,
+                "token_nmse_copy": summary.token_nmse_copy,
             });
             println!("{line}");
             Ok(())
