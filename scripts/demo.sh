@@ -77,7 +77,7 @@ echo
 echo "==> the recorded bag"
 "$CARGO_TARGET_DIR/debug/bag_info" "$out/bag" | tail -n 15
 echo "==> the flight as a GIF"
-python scripts/flight_gif.py "$out/bag" "$out/flight.gif"
+python scripts/flight_gif.py "$out/bag" "$out/flight.gif" --frame "$frame"
 echo "==> the flight as a Foxglove scene file"
 "$CARGO_TARGET_DIR/debug/bag_view" "$out/bag" --scene-out "$out/scene.mcap" >/dev/null
 echo

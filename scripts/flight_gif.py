@@ -1,9 +1,14 @@
 """A flight from a recorded bag as an animated GIF: the onboard camera view
 (what the policy saw, enlarged) beside a top-down plot of the trajectory
 over the course (gates from /visdyn/target_gate, path from /odom), with the
-projectiles in flight and the episode's score.
+projectiles in flight and the episode's score. When the dynamics module
+anticipated (`/visdyn/dynamics` with `horizons_s`: an agent folder with
+anticipation heads), its predicted tracks of the projectiles it believes
+present (orange: now, then each horizon) are drawn beside their true paths
+over the next second (faint red).
 
     python scripts/flight_gif.py bags/pybullet_seed3 docs/img/flight.gif [--every 2] [--scale 4]
+        [--frame heading|world]   (the frame of the module's rows: the policy's)
 
 Reads the bag with PyPI `mcap` + `mcap-ros2-support` and the schemas the bag
 carries (an outside reader, as any ROS 2 user would read it).
@@ -25,7 +30,10 @@ TOPICS = {
     "/visdyn/target_gate",
     "/visdyn/episode",
     "/visdyn/projectiles",
+    "/visdyn/dynamics",
 }
+#: A projectile row counts as believed present above this probability.
+PRESENT = 0.5
 
 
 @dataclass
@@ -41,6 +49,10 @@ class Flight:
     events: list[tuple[int, str]] = field(default_factory=list)
     #: (stamp, gates passed, hits): the running totals every episode event carries
     totals: list[tuple[int, int, int]] = field(default_factory=list)
+    #: the module's anticipation: (stamp, per believed-present projectile row,
+    #: its world (x, y) now and at each horizon)
+    predictions: list[tuple[int, list[list[tuple[float, float]]]]] = field(default_factory=list)
+    horizons_s: list[float] = field(default_factory=list)
 
     def score_at(self, stamp: int) -> tuple[int, int]:
         """Gates passed and hits by ``stamp``, from the events' running totals
@@ -57,8 +69,9 @@ def _yaw(q) -> float:
     return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
 
-def read_flight(bag: Path, episode: int = 0) -> Flight:
-    """The `episode`-th episode of a bag (folder with metadata.yaml, or one .mcap)."""
+def read_flight(bag: Path, episode: int = 0, frame: str = "heading") -> Flight:
+    """The `episode`-th episode of a bag (folder with metadata.yaml, or one .mcap);
+    `frame`: the frame of the module's rows and predictions (heading or world)."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
@@ -67,6 +80,8 @@ def read_flight(bag: Path, episode: int = 0) -> Flight:
         raise SystemExit(f"flight_gif: no .mcap files in {bag}")
     fl = Flight()
     current = -1
+    poses: dict[int, tuple[float, float, float]] = {}  # odom stamp -> x, y, yaw
+    estimates = []  # (stamp, token_count, presence, horizons, positions)
     for path in files:
         with open(path, "rb") as f:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
@@ -97,6 +112,14 @@ def read_flight(bag: Path, episode: int = 0) -> Flight:
                 elif topic == "/odom":
                     p = msg.pose.pose.position
                     fl.path.append((_ns(msg.header.stamp), p.x, p.y))
+                    poses[_ns(msg.header.stamp)] = (p.x, p.y, _yaw(msg.pose.pose.orientation))
+                elif topic == "/visdyn/dynamics":
+                    if getattr(msg, "horizons_s", None):
+                        estimates.append(
+                            (_ns(msg.header.stamp), int(msg.token_count),
+                             list(msg.token_presence), list(msg.horizons_s),
+                             list(msg.predicted_positions))
+                        )  # fmt: skip
                 elif topic == "/visdyn/target_gate":
                     c = msg.pose.position
                     fl.gates.setdefault(msg.gate_index, (c.x, c.y, _yaw(msg.pose.orientation)))
@@ -105,6 +128,26 @@ def read_flight(bag: Path, episode: int = 0) -> Flight:
                         fl.projectiles.append((_ns(msg.header.stamp), pr.position.x, pr.position.y))
     if not fl.frames:
         raise SystemExit(f"flight_gif: episode {episode} of {bag} has no rgb8 camera frames")
+    stamps = sorted(poses)
+    for stamp, rows, presence, horizons, pos in estimates:
+        # the drone's pose of the frame (the odometry at or just before it)
+        before = [s for s in stamps if s <= stamp]
+        if not before:
+            continue
+        x, y, yaw = poses[before[-1]]
+        c, s_ = (math.cos(yaw), math.sin(yaw)) if frame == "heading" else (1.0, 0.0)
+        per = (1 + len(horizons)) * 3
+        tracks = []
+        for r in range(rows - 1):  # the last row is the gate
+            if presence[r] <= PRESENT:
+                continue
+            pts = pos[r * per : (r + 1) * per]
+            tracks.append(
+                [(x + c * pts[i] - s_ * pts[i + 1], y + s_ * pts[i] + c * pts[i + 1])
+                 for i in range(0, per, 3)]
+            )  # fmt: skip
+        fl.predictions.append((stamp, tracks))
+        fl.horizons_s = horizons
     return fl
 
 
@@ -139,6 +182,10 @@ def render(fl: Flight, every: int = 2, scale: int = 4, hold: int = 8) -> list[np
     (drone,) = ax.plot([], [], "bo", ms=5, animated=True)
     # the last 0.1 s of each projectile in flight
     (shots,) = ax.plot([], [], "r.", ms=4, animated=True)
+    # anticipation: the module's predicted tracks, and the true next second
+    (future,) = ax.plot([], [], ".", color="r", alpha=0.25, ms=2, animated=True)
+    (tracks,) = ax.plot([], [], "-x", color="orange", lw=1, ms=3, animated=True)
+    pred_s = np.array([s for s, _ in fl.predictions], dtype=np.int64)
     title = ax.set_title("t 00.0 s  gates 0  hits 0", fontsize=8, animated=True)
     ax.set_xlim(cx - span, cx + span)
     ax.set_ylim(cy - span, cy + span)
@@ -156,11 +203,22 @@ def render(fl: Flight, every: int = 2, scale: int = 4, hold: int = 8) -> list[np
         drone.set_data(upto[-1:, 1], upto[-1:, 2])
         near = shot_xy[(shot_s >= stamp - 100_000_000) & (shot_s <= stamp)]
         shots.set_data(near[:, 0], near[:, 1])
+        animated = [trail, drone, shots, title]
+        if len(pred_s):
+            ahead = shot_xy[(shot_s > stamp) & (shot_s <= stamp + 1_000_000_000)]
+            future.set_data(ahead[:, 0], ahead[:, 1])
+            i = np.searchsorted(pred_s, stamp, side="right") - 1
+            xs, ys = [], []
+            for track in fl.predictions[i][1] if i >= 0 else []:
+                xs += [p[0] for p in track] + [np.nan]
+                ys += [p[1] for p in track] + [np.nan]
+            tracks.set_data(xs, ys)
+            animated += [future, tracks]
         gates, hits = fl.score_at(stamp)
         t = (stamp - fl.frame_stamps[0]) * 1e-9
         title.set_text(f"t {t:4.1f} s  gates {gates}  hits {hits}")
         fig.canvas.restore_region(static)
-        for artist in (trail, drone, shots, title):
+        for artist in animated:
             ax.draw_artist(artist)
         plot = np.asarray(fig.canvas.buffer_rgba())[..., :3]
         view = np.repeat(np.repeat(fl.frames[k], scale, axis=0), scale, axis=1)
@@ -185,11 +243,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--every", type=int, default=2, help="show every n-th camera frame")
     ap.add_argument("--scale", type=int, default=4, help="onboard view enlargement")
     ap.add_argument("--control-hz", type=float, default=30.0)
+    ap.add_argument(
+        "--frame",
+        choices=("heading", "world"),
+        default="heading",
+        help="the frame of the module's rows (the policy's command frame)",
+    )
     args = ap.parse_args(argv)
     if args.every < 1 or args.scale < 1:
         print("flight_gif: --every and --scale must be >= 1", file=sys.stderr)
         return 2
-    fl = read_flight(args.bag, args.episode)
+    fl = read_flight(args.bag, args.episode, args.frame)
     frames = render(fl, args.every, args.scale)
     write_gif(frames, args.out, fps=args.control_hz / args.every)
     print(f"flight_gif: {len(frames)} frames -> {args.out}")

@@ -9,8 +9,10 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 
+import pytest
 from conftest import ROOT, NodeProcess, bridge_cmd, sim_node_cmd
 
 VISION = ROOT / "models" / "shipped" / "vision"
@@ -85,6 +87,18 @@ def test_the_module_publishes_its_predictions_and_bag_eval_scores_them(
     assert all(e is not None and 0.0 <= e < 100.0 for e in p["gate_error_m"]), p
     assert p["projectile_present_error_m"] is not None, "the fake world throws from t = 1 s"
     assert sum(p["projectile_pairs"]) > 0, p
+    # the demo's picture draws the predicted tracks beside the true ones
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import flight_gif
+
+    fl = flight_gif.read_flight(bag, episode=0)
+    assert fl.horizons_s == pytest.approx([0.25, 0.5, 1.0])
+    assert len(fl.predictions) > 50
+    tracks = [t for _, ts in fl.predictions for t in ts]
+    assert tracks and all(len(t) == 4 for t in tracks), "now + 3 horizons per track"
+    gif = tmp_path / "flight.gif"
+    assert flight_gif.main([str(bag), str(gif), "--episode", "0"]) == 0
+    assert gif.stat().st_size > 10_000
 
 
 def test_a_bag_without_predictions_says_so(rust_bin, tmp_path):

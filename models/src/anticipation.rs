@@ -32,6 +32,19 @@ pub const STATE_WIDTH: i64 = 6;
 /// The longest horizon a head may be configured for, s.
 pub const MAX_HORIZON_S: f64 = 5.0;
 
+/// Each `(name, value)` must be > 0 (an error naming `prefix.name`).
+fn positive_fields(prefix: &str, fields: &[(&str, i64)]) -> Result<(), ConfigError> {
+    for &(name, v) in fields {
+        if v <= 0 {
+            return Err(ConfigError::new(
+                format!("{prefix}.{name}"),
+                format!("must be > 0, got {v}"),
+            ));
+        }
+    }
+    Ok(())
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AnticipationConfig {
@@ -60,19 +73,15 @@ impl Default for AnticipationConfig {
 impl AnticipationConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let f = "anticipation";
-        for (name, v) in [
-            ("d_model", self.d_model),
-            ("action_dim", self.action_dim),
-            ("p_max", self.p_max),
-            ("hidden", self.hidden),
-        ] {
-            if v <= 0 {
-                return Err(ConfigError::new(
-                    format!("{f}.{name}"),
-                    format!("must be > 0, got {v}"),
-                ));
-            }
-        }
+        positive_fields(
+            f,
+            &[
+                ("d_model", self.d_model),
+                ("action_dim", self.action_dim),
+                ("p_max", self.p_max),
+                ("hidden", self.hidden),
+            ],
+        )?;
         if self.horizons_s.is_empty() {
             return Err(ConfigError::new(
                 format!("{f}.horizons_s"),
@@ -200,19 +209,15 @@ pub struct TokenForecastConfig {
 impl TokenForecastConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let f = "token_forecast";
-        for (name, v) in [
-            ("image_dim", self.image_dim),
-            ("d_model", self.d_model),
-            ("action_dim", self.action_dim),
-            ("hidden", self.hidden),
-        ] {
-            if v <= 0 {
-                return Err(ConfigError::new(
-                    format!("{f}.{name}"),
-                    format!("must be > 0, got {v}"),
-                ));
-            }
-        }
+        positive_fields(
+            f,
+            &[
+                ("image_dim", self.image_dim),
+                ("d_model", self.d_model),
+                ("action_dim", self.action_dim),
+                ("hidden", self.hidden),
+            ],
+        )?;
         let ok = !self.horizons_steps.is_empty()
             && self.horizons_steps.windows(2).all(|w| w[0] < w[1])
             && self.horizons_steps.iter().all(|&k| (1..=300).contains(&k));

@@ -251,10 +251,9 @@ impl Dynamics {
     }
 }
 
-/// `(p!, p, p)` float one-hot: `[k, i, j] = 1` when assignment k sends query i to slot j
-/// (assignments in lexicographic order).
-pub fn permutation_matrices(p: i64) -> Tensor {
-    let p = p as usize;
+/// Every assignment of `p` queries to `p` slots (`perm[i]`: query i's slot),
+/// in lexicographic order.
+pub fn permutations(p: usize) -> Vec<Vec<usize>> {
     let mut perms: Vec<Vec<usize>> = vec![Vec::new()];
     for _ in 0..p {
         let mut next_perms = Vec::new();
@@ -267,6 +266,14 @@ pub fn permutation_matrices(p: i64) -> Tensor {
         }
         perms = next_perms;
     }
+    perms
+}
+
+/// `(p!, p, p)` float one-hot: `[k, i, j] = 1` when assignment k sends query i to slot j
+/// (assignments in lexicographic order, [`permutations`]).
+pub fn permutation_matrices(p: i64) -> Tensor {
+    let perms = permutations(p as usize);
+    let p = p as usize;
     let mut data = vec![0f32; perms.len() * p * p];
     for (k, perm) in perms.iter().enumerate() {
         for (i, &j) in perm.iter().enumerate() {

@@ -38,6 +38,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 use visdyn_models::anticipation::{ballistic, STATE_WIDTH};
+use visdyn_models::dynamics::permutations;
 use visdyn_models::{
     Anticipation, AnticipationConfig, Checkpoint, TokenForecast, TokenForecastConfig,
 };
@@ -105,22 +106,6 @@ pub struct Samples {
     /// `(n, q)`: 1 where the query's projectile is inside the camera's view at t.
     pub visible: Vec<f32>,
     pub n: usize,
-}
-
-fn permutations(p: usize) -> Vec<Vec<usize>> {
-    let mut out: Vec<Vec<usize>> = vec![Vec::new()];
-    for _ in 0..p {
-        let mut next = Vec::new();
-        for perm in &out {
-            for j in (0..p).filter(|j| !perm.contains(j)) {
-                let mut v = perm.clone();
-                v.push(j);
-                next.push(v);
-            }
-        }
-        out = next;
-    }
-    out
 }
 
 /// Query i -> row `perm[i]` for the projectile queries: the smallest summed
