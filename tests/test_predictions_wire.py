@@ -87,6 +87,11 @@ def test_the_module_publishes_its_predictions_and_bag_eval_scores_them(
     assert all(e is not None and 0.0 <= e < 100.0 for e in p["gate_error_m"]), p
     assert p["projectile_present_error_m"] is not None, "the fake world throws from t = 1 s"
     assert sum(p["projectile_pairs"]) > 0, p
+    one = bag_eval(rust_bin, bag, tmp_path / "eval1", "--horizon", "0.5")
+    assert one.returncode == 0, one.stderr[-2000:]
+    assert json.loads(one.stdout)["predictions"]["horizons_s"] == [0.5]
+    wrong = bag_eval(rust_bin, bag, tmp_path / "eval2", "--horizon", "0.3")
+    assert wrong.returncode != 0 and "[0.25, 0.5, 1.0]" in wrong.stderr, wrong.stderr[-800:]
     # the demo's picture draws the predicted tracks beside the true ones
     sys.path.insert(0, str(ROOT / "scripts"))
     import flight_gif

@@ -41,6 +41,8 @@ pub enum PredictionError {
          horizons_s / predicted_positions (its schema lacks them)"
     )]
     OldSchema,
+    #[error("horizon {asked} s: the recorded module was trained for the horizons {have:?} s only")]
+    Horizon { asked: f32, have: Vec<f32> },
     #[error("estimate at {stamp_nanos} ns: {message}")]
     Malformed { stamp_nanos: u64, message: String },
     #[error(transparent)]
@@ -75,6 +77,28 @@ pub struct PredictionSummary {
     /// The predicted present positions against the truth now.
     pub projectile_present_error_m: Option<f64>,
     pub gate_present_error_m: Option<f64>,
+}
+
+impl PredictionSummary {
+    /// The scores of one horizon only (an error naming the horizons there are).
+    pub fn at_horizon(&self, h: f32) -> Result<PredictionSummary, PredictionError> {
+        let k = self
+            .horizons_s
+            .iter()
+            .position(|&x| (x - h).abs() < 1e-4)
+            .ok_or_else(|| PredictionError::Horizon {
+                asked: h,
+                have: self.horizons_s.clone(),
+            })?;
+        Ok(PredictionSummary {
+            horizons_s: vec![self.horizons_s[k]],
+            projectile_error_m: vec![self.projectile_error_m[k]],
+            projectile_pairs: vec![self.projectile_pairs[k]],
+            gate_error_m: vec![self.gate_error_m[k]],
+            gate_pairs: vec![self.gate_pairs[k]],
+            ..self.clone()
+        })
+    }
 }
 
 /// Collects a bag's estimates and truth, then scores them.
@@ -383,6 +407,25 @@ mod tests {
         assert_eq!(a, vec![(0, 1), (1, 0)]);
         // more true objects than rows: only as many as there are rows
         assert_eq!(assign(&pred[..1], &truth).len(), 1);
+    }
+
+    #[test]
+    fn a_horizon_the_module_was_not_trained_for_is_refused_with_the_ones_it_has() {
+        let s = PredictionSummary {
+            horizons_s: vec![0.25, 0.5],
+            estimates_with_predictions: 3,
+            projectile_error_m: vec![Some(1.0), Some(2.0)],
+            projectile_pairs: vec![3, 2],
+            gate_error_m: vec![Some(0.5), None],
+            gate_pairs: vec![3, 0],
+            projectile_present_error_m: Some(0.1),
+            gate_present_error_m: Some(0.2),
+        };
+        let one = s.at_horizon(0.5).unwrap();
+        assert_eq!(one.horizons_s, vec![0.5]);
+        assert_eq!(one.projectile_error_m, vec![Some(2.0)]);
+        let e = s.at_horizon(0.3).unwrap_err().to_string();
+        assert!(e.contains("0.3 s") && e.contains("[0.25, 0.5]"), "{e}");
     }
 
     #[test]

@@ -35,6 +35,10 @@ struct Args {
     /// bag's truth: `predictions` in summary.json. A bag without them is an error.
     #[arg(long)]
     predictions: bool,
+    /// With --predictions: report this horizon only (s; refused when the
+    /// recorded module has no such horizon).
+    #[arg(long)]
+    horizon: Option<f32>,
     /// The frame of the recorded rows and predictions: heading or world.
     #[arg(long, default_value = "heading")]
     frame: String,
@@ -68,8 +72,18 @@ fn main() -> Result<()> {
         }
     }
     replay.finish();
+    anyhow::ensure!(
+        args.horizon.is_none() || args.predictions,
+        "--horizon needs --predictions"
+    );
     let predictions = scorer
-        .map(|s| s.summary())
+        .map(|s| {
+            let all = s.summary()?;
+            match args.horizon {
+                Some(h) => all.at_horizon(h),
+                None => Ok(all),
+            }
+        })
         .transpose()
         .with_context(|| format!("bag {}", args.bag.display()))?;
     std::fs::create_dir_all(&args.out)
