@@ -9,7 +9,9 @@ policy: docs/training.md, "Checking a policy against a module").
         models/shipped/rma runs/agents/tolerant1c_rma_module
 
 Copies ``policy.*`` and ``encoder.*`` from POLICY_CHECKPOINT and
-``dynamics.*`` / ``dynamics_encoder.*`` from MODULE_AGENT into OUT, after
+``dynamics.*`` / ``dynamics_encoder.*`` (and the module's anticipation heads
+``anticipation.*``, when it has them: they read its decoder) from
+MODULE_AGENT into OUT, after
 checking that the module predicts this policy's tokens: the privileged MLP
 (``privileged.*`` of policy.safetensors) is bit-identical in both, else it
 is refused, naming the tensors that differ. (The module reads images through
@@ -53,7 +55,10 @@ def compose(policy: Path, module: Path, out: Path) -> None:
     if not (module / "dynamics_encoder.safetensors").exists():
         raise SystemExit(f"compose_agent: no {module / 'dynamics_encoder.safetensors'}")
     out.mkdir(parents=True, exist_ok=True)
-    for src, parts in ((policy, ("policy", "encoder")), (module, ("dynamics", "dynamics_encoder"))):
+    for src, parts in (
+        (policy, ("policy", "encoder")),
+        (module, ("dynamics", "dynamics_encoder", "anticipation")),
+    ):
         for part in parts:
             for ext in ("json", "safetensors"):
                 f = src / f"{part}.{ext}"
