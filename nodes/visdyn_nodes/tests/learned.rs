@@ -504,3 +504,42 @@ fn the_dynamics_module_gives_the_same_estimate_with_cached_and_fresh_tokens() {
     assert_eq!(c.tokens, f.tokens);
     assert_eq!(c.token_presence, f.token_presence);
 }
+
+#[test]
+fn anticipation_heads_beside_the_module_are_published_and_a_mismatched_pair_is_refused() {
+    use visdyn_models::{Anticipation, AnticipationConfig};
+    let dir = folder("anticipation");
+    write_agent(&dir, PolicyVariant::Full, true);
+    let d = DynamicsConfig::default();
+    let head = |d_model: i64| {
+        Checkpoint::<Anticipation>::new(
+            &AnticipationConfig {
+                horizons_s: vec![0.25, 0.5],
+                d_model,
+                action_dim: d.action_dim,
+                p_max: d.p_max,
+                hidden: 8,
+            },
+            Device::Cpu,
+        )
+        .unwrap()
+    };
+    head(d.d_model).save(&dir.join("anticipation")).unwrap();
+    let mut m = LearnedDynamics::load(&dir, None).unwrap();
+    assert_eq!(m.horizons_s(), vec![0.25, 0.5]);
+    let mut node = DynamicsNode::new(m, 4, 0.0);
+    node.on_image(image(1, 64), 0.0);
+    let est = node.poll(0.0).unwrap().unwrap();
+    assert_eq!(est.horizons_s, vec![0.25, 0.5]);
+    let rows = (d.p_max + 1) as usize;
+    assert_eq!(est.predicted_positions.len(), rows * 3 * 3);
+    assert!(est.validate().is_ok());
+    // without the heads: the same estimate, no predictions
+    std::fs::remove_file(dir.join("anticipation.json")).unwrap();
+    m = LearnedDynamics::load(&dir, None).unwrap();
+    assert!(m.horizons_s().is_empty());
+    // heads made for another module are refused at load, naming both
+    head(d.d_model / 2).save(&dir.join("anticipation")).unwrap();
+    let err = LearnedDynamics::load(&dir, None).err().unwrap().to_string();
+    assert!(err.contains("anticipation heads read d_model 32"), "{err}");
+}
