@@ -303,7 +303,7 @@ fn record(
             tokens: tokens.clone(),
             true_tokens,
             last_action: v.prev_target,
-            image_tokens: image_tokens.to_vec(),
+            image_tokens: Vec::<f32>::try_from(&image_tokens.contiguous().view([-1]))?,
         });
         Ok(())
     })?;

@@ -248,8 +248,9 @@ pub struct StepView<'a> {
     pub estimate: Option<&'a (Vec<f32>, Vec<f32>)>,
     /// Its decoder's query outputs, `(P_max + 1) * d_model` (anticipation heads' input).
     pub queries: Option<&'a [f32]>,
-    /// This frame's image tokens as the module reads them, `tokens * image_dim`.
-    pub image_tokens: Option<&'a [f32]>,
+    /// This frame's image tokens as the module reads them, `(1, tokens, image_dim)`
+    /// (the tensor the window holds; an observer that wants numbers converts it).
+    pub image_tokens: Option<&'a Tensor>,
     /// `World.track_row` of this frame (ids and world positions: labels for
     /// anticipation; never reaches a pilot).
     pub track: &'a [f32],
@@ -351,7 +352,7 @@ pub fn fly(
             let mut estimate = match &dynamics {
                 Some(d) => {
                     let tokens = d.encode(&image, h, w).map_err(anyhow::Error::msg)?;
-                    image_tokens = Some(Vec::<f32>::try_from(&tokens.contiguous().view([-1]))?);
+                    image_tokens = Some(tokens.shallow_clone());
                     st.window.push((tokens, st.prev_target));
                     if st.window.len() > history {
                         drop(st.window.remove(0));
@@ -416,7 +417,7 @@ pub fn fly(
                 mask: &true_mask,
                 estimate: estimate.as_ref(),
                 queries: queries.as_deref(),
-                image_tokens: image_tokens.as_deref(),
+                image_tokens: image_tokens.as_ref(),
                 track: &pool.track_row(i),
                 prev_target: st.prev_target,
                 target,
