@@ -348,7 +348,19 @@ pub struct PolicyConfig {
     /// checkpoints written before the field (and for B3, which has no images).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub image_grid: Option<[i64; 2]>,
+    /// Future-position tokens (issue 27, item 6): per object row, where it will
+    /// be relative to the drone at each of these horizons, s (increasing, at
+    /// most [`MAX_FUTURE_HORIZONS`]), as one extra token of type `FUTURE`. From
+    /// privileged rows the policy extrapolates them itself (ballistic, the
+    /// drone holding its velocity); with predicted tokens they are an input
+    /// (the dynamics module's anticipation heads). Empty (the default, and
+    /// every checkpoint written before the field): no such tokens.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub future_horizons_s: Vec<f64>,
 }
+
+/// Most horizons a policy's future tokens may have.
+pub const MAX_FUTURE_HORIZONS: usize = 8;
 
 /// The speed cap of the policy checkpoints written before
 /// `PolicyConfig::speed_cap_mps` existed: all were trained with the
@@ -377,6 +389,7 @@ impl Default for PolicyConfig {
             privileged: PrivilegedConfig::default(),
             speed_cap_mps: SPEED_CAP_BEFORE_FIELD_MPS,
             image_grid: None,
+            future_horizons_s: Vec::new(),
         }
     }
 }
@@ -428,6 +441,29 @@ impl PolicyConfig {
         self.privileged
             .validate()
             .map_err(|e| ConfigError::new(format!("{f}.{}", e.field), e.message))?;
+        let h = &self.future_horizons_s;
+        if !h.is_empty() {
+            if !self.uses_objects() {
+                return Err(ConfigError::new(
+                    format!("{f}.future_horizons_s"),
+                    format!(
+                        "variant `{}` takes no object tokens, so no future tokens",
+                        self.variant.name()
+                    ),
+                ));
+            }
+            let ok = h.len() <= MAX_FUTURE_HORIZONS
+                && h.iter().all(|x| x.is_finite() && *x > 0.0 && *x <= 10.0)
+                && h.windows(2).all(|w| w[0] < w[1]);
+            if !ok {
+                return Err(ConfigError::new(
+                    format!("{f}.future_horizons_s"),
+                    format!(
+                        "must be 1-{MAX_FUTURE_HORIZONS} increasing horizons in (0, 10] s, got {h:?}"
+                    ),
+                ));
+            }
+        }
         if self.privileged.token_dim != self.d_model {
             return Err(ConfigError::new(
                 format!("{f}.privileged.token_dim"),

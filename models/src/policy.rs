@@ -8,11 +8,15 @@
 //! | 1.. | frames x n image tokens | `image_proj(image tokens) + frame_embed[f]` | `IMAGE` |
 //! | .. | P_max projectile tokens | privileged MLP or dynamics prediction | `PROJECTILE` |
 //! | .. | 1 gate token | privileged MLP or dynamics prediction | `GATE` |
+//! | .. | P_max + 1 future tokens (only with `future_horizons_s`) | `future_proj(future positions)` | `future_type` |
 //! | last | 1 previous-action token | `action_proj(prev_action)` | `ACTION` |
 //!
 //! Absent projectiles are masked out of attention (key mask). Projectile tokens share
 //! one type embedding and carry no slot embedding, so the policy is invariant to their
-//! order. A pre-LN transformer runs over the sequence; the readout token's output
+//! order. Future tokens (issue 27, item 6) hold each object row's position relative
+//! to the drone at `future_horizons_s`: extrapolated by the policy itself from
+//! privileged rows ([`ballistic_futures`]), the dynamics module's anticipation
+//! heads' predictions with predicted tokens; each shares its object's key mask. A pre-LN transformer runs over the sequence; the readout token's output
 //! (after LayerNorm) gives the Gaussian mean over (vx, vy, vz) (`actor_mean`) and the
 //! value (`critic`); the log standard deviation is a learned state-independent
 //! vector (`log_std`).
@@ -23,6 +27,7 @@
 
 use tch::{nn, Kind, Tensor};
 
+use crate::anticipation::GRAVITY_MPS2;
 use crate::check::{self, Dim};
 use crate::config::{PolicyConfig, PolicyVariant};
 use crate::error::{ModelError, Result};
@@ -64,6 +69,11 @@ pub struct PolicyInput<'a> {
     pub image_tokens: Option<&'a Tensor>,
     /// Object tokens for `full` and `b3`; `None` for `b1`, `b2`.
     pub objects: Option<ObjectTokens<'a>>,
+    /// `(batch, p_max + 1, 3 x horizons)`: each object row's predicted relative
+    /// position at `future_horizons_s` (x, y, z per horizon, in the policy's
+    /// frame), for a policy with future tokens flown on predicted tokens; `None`
+    /// otherwise (from privileged rows the policy extrapolates them itself).
+    pub futures: Option<&'a Tensor>,
 }
 
 /// The Gaussian over the action and the value.
@@ -93,6 +103,51 @@ pub struct Policy {
     log_std: Tensor,
     /// `(p_max + 1,)` int64: the type of each object row (projectiles, then gate).
     object_types: Tensor,
+    /// Future tokens (`future_horizons_s` not empty): the projection of an object
+    /// row's future positions, and their type embedding `(d_model,)`.
+    future_proj: Option<nn::Linear>,
+    future_type: Option<Tensor>,
+    /// `(1, p_max + 1, horizons, 3)`: the fall of each row by each horizon
+    /// (projectiles fall, the gate does not), and `(1, 1, horizons, 1)` the
+    /// horizons, for [`ballistic_futures`].
+    future_fall: Option<Tensor>,
+    future_h: Option<Tensor>,
+}
+
+/// Each privileged row's relative position after each horizon `h`, s: the
+/// row's relative position + relative velocity x h, less the fall of a
+/// projectile (the first `p_max` rows) by `g h^2 / 2`; the drone keeps its
+/// velocity (`visdyn_models::anticipation::ballistic`, as tensors). features
+/// `(batch, p_max + 1, row_features)` (row layout: [`crate::config::PrivilegedConfig`])
+/// -> `(batch, p_max + 1, 3 x horizons)`.
+pub fn ballistic_futures(features: &Tensor, horizons_s: &[f64], p_max: i64) -> Tensor {
+    let dev = features.device();
+    let (h, fall) = future_constants(horizons_s, p_max, dev);
+    futures_from(features, &h, &fall)
+}
+
+fn future_constants(horizons_s: &[f64], p_max: i64, dev: tch::Device) -> (Tensor, Tensor) {
+    let n = horizons_s.len() as i64;
+    let hs: Vec<f32> = horizons_s.iter().map(|h| *h as f32).collect();
+    let h = Tensor::from_slice(&hs).view([1, 1, n, 1]).to_device(dev);
+    let mut fall = vec![0f32; ((p_max + 1) * n * 3) as usize];
+    for r in 0..p_max {
+        for (k, hk) in horizons_s.iter().enumerate() {
+            fall[((r * n + k as i64) * 3 + 2) as usize] = (-0.5 * GRAVITY_MPS2 * hk * hk) as f32;
+        }
+    }
+    let fall = Tensor::from_slice(&fall)
+        .view([1, p_max + 1, n, 3])
+        .to_device(dev);
+    (h, fall)
+}
+
+fn futures_from(features: &Tensor, h: &Tensor, fall: &Tensor) -> Tensor {
+    let s = features.size();
+    let pos = features.narrow(2, 0, 3).unsqueeze(2); // (b, rows, 1, 3)
+    let vel = features.narrow(2, 3, 3).unsqueeze(2);
+    let n = h.size()[2];
+    (pos + vel * h + fall).reshape([s[0], s[1], n * 3])
 }
 
 impl Policy {
@@ -148,6 +203,30 @@ impl Policy {
         let mut types = vec![TYPE_PROJECTILE; c.privileged.p_max as usize];
         types.push(TYPE_GATE);
         let object_types = Tensor::from_slice(&types).to_device(p.device());
+        let n_future = c.future_horizons_s.len() as i64;
+        let (future_proj, future_type, future_h, future_fall) = if n_future > 0 {
+            let (h, fall) = future_constants(&c.future_horizons_s, c.privileged.p_max, p.device());
+            (
+                Some(nn::linear(
+                    p / "future_proj",
+                    3 * n_future,
+                    d,
+                    Default::default(),
+                )),
+                Some(p.var(
+                    "future_type",
+                    &[d],
+                    nn::Init::Randn {
+                        mean: 0.0,
+                        stdev: 0.02,
+                    },
+                )),
+                Some(h),
+                Some(fall),
+            )
+        } else {
+            (None, None, None, None)
+        };
         Ok(Self {
             config: config.clone(),
             readout_token,
@@ -162,6 +241,10 @@ impl Policy {
             critic,
             log_std,
             object_types,
+            future_proj,
+            future_type,
+            future_fall,
+            future_h,
         })
     }
 
@@ -265,6 +348,47 @@ impl Policy {
                 batches.push(("mask", m[0]));
             }
         }
+        let n_future = c.future_horizons_s.len() as i64;
+        match (n_future, input.objects, input.futures) {
+            (0, _, Some(_)) => {
+                return Err(ModelError::Input {
+                    input: "futures",
+                    message: "this policy has no future tokens (policy.future_horizons_s is empty)"
+                        .into(),
+                })
+            }
+            (_, Some(ObjectTokens::Privileged { .. }), Some(_)) => {
+                return Err(ModelError::Input {
+                    input: "futures",
+                    message: "with privileged rows the policy extrapolates its future tokens \
+                              itself; pass none"
+                        .into(),
+                })
+            }
+            (n, Some(ObjectTokens::Predicted { .. }), None) if n > 0 => {
+                return Err(ModelError::Input {
+                    input: "futures",
+                    message: format!(
+                        "this policy takes future tokens at {:?} s with predicted tokens: \
+                         the dynamics module's anticipation heads must give them",
+                        c.future_horizons_s
+                    ),
+                })
+            }
+            (n, _, Some(f)) => {
+                let s = check::float_input(
+                    "futures",
+                    f,
+                    &[
+                        ("batch", Dim::Any),
+                        ("p_max+1", Dim::Is(rows)),
+                        ("3 x horizons", Dim::Is(3 * n)),
+                    ],
+                )?;
+                batches.push(("futures", s[0]));
+            }
+            _ => {}
+        }
         check::same_batch(&batches)?;
         Ok(self.forward_unchecked(input))
     }
@@ -304,6 +428,19 @@ impl Policy {
             // (batch, p_max + 1, d)
             parts.push(tokens + te.index_select(0, &self.object_types));
             keep.push(mask.gt(0.5));
+            if let (Some(proj), Some(ft)) = (&self.future_proj, &self.future_type) {
+                let fut = match (input.objects, input.futures) {
+                    (_, Some(f)) => f.shallow_clone(),
+                    (Some(ObjectTokens::Privileged { features, .. }), None) => futures_from(
+                        features,
+                        self.future_h.as_ref().expect("future constants"),
+                        self.future_fall.as_ref().expect("future constants"),
+                    ),
+                    _ => unreachable!("checked: predicted tokens come with futures"),
+                };
+                parts.push(fut.apply(proj) + ft);
+                keep.push(mask.gt(0.5));
+            }
         }
         let act = input.prev_action.apply(&self.action_proj) + te.get(TYPE_ACTION);
         parts.push(act.unsqueeze(1));

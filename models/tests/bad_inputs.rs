@@ -144,6 +144,7 @@ fn a_policy_reports_the_inputs_its_variant_needs() {
             prev_action: &pa,
             image_tokens: Some(&img),
             objects: None,
+            futures: None,
         })
         .unwrap_err();
     assert!(
@@ -156,6 +157,7 @@ fn a_policy_reports_the_inputs_its_variant_needs() {
             prev_action: &pa,
             image_tokens: Some(&img),
             objects: None,
+            futures: None,
         })
         .unwrap_err();
     assert!(err.to_string().contains("takes no image tokens"), "{err}");
@@ -164,6 +166,7 @@ fn a_policy_reports_the_inputs_its_variant_needs() {
             prev_action: &pa,
             image_tokens: Some(&img),
             objects: None,
+            futures: None,
         })
         .unwrap_err();
     assert!(err.to_string().contains("frames=4"), "{err}");
@@ -182,6 +185,7 @@ fn a_policy_rejects_bad_masks_batch_mismatches_and_nan_actions() {
                 features: &features,
                 mask: &half_mask,
             }),
+            futures: None,
         })
         .unwrap_err();
     assert!(
@@ -197,6 +201,7 @@ fn a_policy_rejects_bad_masks_batch_mismatches_and_nan_actions() {
                 features: &features,
                 mask: &mask,
             }),
+            futures: None,
         })
         .unwrap_err();
     assert!(
@@ -213,6 +218,7 @@ fn a_policy_rejects_bad_masks_batch_mismatches_and_nan_actions() {
                 features: &features,
                 mask: &mask,
             }),
+            futures: None,
         })
         .unwrap_err();
     assert!(
@@ -233,6 +239,7 @@ fn a_policy_rejects_bad_masks_batch_mismatches_and_nan_actions() {
                 features: &wide,
                 mask: &mask,
             }),
+            futures: None,
         })
         .unwrap_err();
     assert!(err.to_string().contains("row_features=9"), "{err}");

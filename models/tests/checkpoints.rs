@@ -60,6 +60,7 @@ fn full_policy_output(policy: &Policy, x: &FullInputs) -> Tensor {
                 features: &x.features,
                 mask: &x.mask,
             }),
+            futures: None,
         })
         .unwrap();
     Tensor::cat(&[out.mean, out.value.unsqueeze(1)], 1)

@@ -81,6 +81,7 @@ fn the_policy_output_does_not_depend_on_the_order_of_projectile_tokens() {
                     features: f,
                     mask: m,
                 }),
+                futures: None,
             })
             .unwrap();
         Tensor::cat(&[out.mean, out.value.unsqueeze(1)], 1)

@@ -165,6 +165,7 @@ impl Agent {
         tokens: &Tensor,
         presence: &Tensor,
         prev_action: &Tensor,
+        futures: Option<&Tensor>,
     ) -> PolicyOutput {
         let img = hist.map(|h| self.image_tokens(h));
         let input = PolicyInput {
@@ -174,6 +175,7 @@ impl Agent {
                 tokens,
                 mask: presence,
             }),
+            futures,
         };
         self.policy.model.forward_unchecked(&input)
     }
@@ -216,10 +218,17 @@ impl Agent {
                 mask,
             },
         };
+        // noisy tokens stand in for a module's; their future tokens stay the
+        // rows' own extrapolation (what the policy makes of clean rows)
+        let horizons = &self.policy.model.config().future_horizons_s;
+        let futures = (noisy.is_some() && !horizons.is_empty()).then(|| {
+            visdyn_models::policy::ballistic_futures(&features, horizons, mask.size()[1] - 1)
+        });
         let input = PolicyInput {
             prev_action,
             image_tokens: img.as_ref(),
             objects: uses_objects.then_some(objects),
+            futures: futures.as_ref(),
         };
         self.policy.model.forward_unchecked(&input)
     }

@@ -183,6 +183,13 @@ pub struct ModelConfig {
     /// phase-2 module of the `init_from` policy already predicts. Default: none.
     #[serde(default)]
     pub freeze: Vec<String>,
+    /// Future-position tokens (issue 27, item 6;
+    /// `visdyn_models::PolicyConfig::future_horizons_s`): the horizons, s, at
+    /// which the policy sees each object row's relative position extrapolated
+    /// from its privileged row. A run from `init_from` without them starts
+    /// their projection fresh. Default: none.
+    #[serde(default)]
+    pub future_horizons_s: Vec<f64>,
 }
 
 /// Periodic evaluation on fixed seeds: the policy flown as the nodes fly it
@@ -602,6 +609,9 @@ impl TrainConfig {
         };
         p.image_grid = (p.image_frames() > 0).then(|| self.image_grid());
         p.privileged.p_max = self.p_max() as i64;
+        if !self.model.future_horizons_s.is_empty() {
+            p.future_horizons_s = self.model.future_horizons_s.clone();
+        }
         p.frame = self.command_frame();
         p.speed_cap_mps = f64::from(crate::phase1::speed_cap(self)); // carried in the checkpoint
         p
@@ -921,8 +931,15 @@ impl TrainConfig {
             }
         }
         let pc = self.policy_config();
-        pc.validate()
-            .map_err(|e| err(&format!("model.{}", e.field), e.message))?;
+        pc.validate().map_err(|e| {
+            let key = match e.field.as_str() {
+                "policy.future_horizons_s" if !m.future_horizons_s.is_empty() => {
+                    "model.future_horizons_s".to_string()
+                }
+                f => format!("model.{f}"),
+            };
+            err(&key, e.message)
+        })?;
         if m.dinov2_weights.is_none() {
             self.patch_config()
                 .validate()
@@ -1066,6 +1083,12 @@ impl TrainConfig {
                 Some(
                     "the module predicts the privileged MLP's tokens: model.freeze must hold \
                      \"privileged\""
+                        .into(),
+                )
+            } else if !self.model.future_horizons_s.is_empty() {
+                Some(
+                    "flies on the module's tokens, which carry no future positions: drop \
+                     model.future_horizons_s (the fine-tune in the loop has no anticipation heads)"
                         .into(),
                 )
             } else {

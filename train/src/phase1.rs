@@ -921,6 +921,7 @@ fn collect(
                     &e.tokens,
                     &e.presence,
                     &obs.prev_action,
+                    None, // no future tokens in the loop (validated)
                 ),
                 None => agent.forward_with_token_noise(
                     history.hist.as_ref(),
@@ -1076,7 +1077,9 @@ fn value_of(
     };
     Ok(tch::no_grad(|| {
         match &estimate {
-            Some(e) => agent.forward_predicted(hist, &e.tokens, &e.presence, &obs.prev_action),
+            Some(e) => {
+                agent.forward_predicted(hist, &e.tokens, &e.presence, &obs.prev_action, None)
+            }
             None => agent.forward(hist, &obs.privileged, &obs.mask, &obs.prev_action),
         }
         .value
@@ -1096,6 +1099,7 @@ impl Batch {
                 &tokens.index_select(0, idx),
                 &presence.index_select(0, idx),
                 &prev,
+                None,
             ),
             None => agent.forward(
                 hist.as_ref(),
@@ -1502,7 +1506,19 @@ pub fn provenance(
 pub fn load_weights(agent: &Agent, ck: &Path) -> anyhow::Result<()> {
     use visdyn_models::checkpoint::{copy_into, read_tensors};
     let p = ck.join("policy.safetensors");
-    copy_into(&agent.policy.vs, read_tensors(&p)?, &p, &[])?;
+    let mut tensors = read_tensors(&p)?;
+    // a start without future tokens (model.future_horizons_s): their
+    // projection and type embedding start as this run initialised them
+    if !agent.policy.model.config().future_horizons_s.is_empty()
+        && !tensors.iter().any(|(k, _)| k.starts_with("future_"))
+    {
+        for (k, v) in agent.policy.vs.variables() {
+            if k.starts_with("future_") {
+                tensors.push((k, v.detach().copy()));
+            }
+        }
+    }
+    copy_into(&agent.policy.vs, tensors, &p, &[])?;
     if let Encoder::Patch(e) = &agent.encoder {
         let p = ck.join("encoder.safetensors");
         copy_into(&e.vs, read_tensors(&p)?, &p, &[])?;

@@ -267,6 +267,9 @@ struct Drone {
     safety: CmdVelSafety,
     window: Vec<(Tensor, [f32; 3])>,
     prev_target: [f32; 3],
+    /// The anticipation heads' positions of this step's estimate, for a
+    /// policy with future tokens.
+    futures: Option<visdyn_nodes::dynamics::Predicted>,
     step: u64,
 }
 
@@ -277,6 +280,7 @@ impl Drone {
         self.safety.reset();
         self.window.clear();
         self.prev_target = [0.0; 3];
+        self.futures = None;
         self.step = 0;
     }
 }
@@ -305,11 +309,21 @@ pub fn fly(
             (policy.source() == ObjectSource::Predicted) == dynamics.is_some(),
             "a policy flies on predictions exactly when the flight has a dynamics module"
         );
+        if let (true, Some(d)) = (policy.needs_futures(), dynamics.as_ref()) {
+            let heads = d.horizons_s();
+            anyhow::ensure!(
+                heads == policy.future_horizons_s(),
+                "the policy takes future tokens at {:?} s; the dynamics module's anticipation \
+                 heads predict {heads:?} s (none: no anticipation.* in the agent folder)",
+                policy.future_horizons_s()
+            );
+        }
         drones.push(Drone {
             policy,
             safety: CmdVelSafety::new(CmdVelConfig::default())?,
             window: Vec::new(),
             prev_target: [0.0; 3],
+            futures: None,
             step: 0,
         });
     }
@@ -360,6 +374,11 @@ pub fn fly(
                     let e = d
                         .estimate_window_full(&st.window)
                         .map_err(anyhow::Error::msg)?;
+                    if st.policy.needs_futures() {
+                        // the heads read the queries and the window's newest action
+                        let last = st.window.last().map_or([0.0; 3], |w| w.1);
+                        st.futures = d.anticipate(&e.queries, last).map_err(anyhow::Error::msg)?;
+                    }
                     queries = Some(e.queries);
                     Some((e.tokens, e.presence))
                 }
@@ -393,6 +412,10 @@ pub fn fly(
                     // variant), as policy_node does: none reaches a vision agent
                     privileged: st.policy.needs_truth().then_some((&rows, &mask)),
                     predicted: estimate.as_ref().map(|(t, p)| (t.as_slice(), p.as_slice())),
+                    futures: st
+                        .futures
+                        .as_ref()
+                        .map(|f| (f.horizons_s.as_slice(), f.positions.as_slice())),
                     prev_action: st.prev_target,
                 })
                 .map_err(anyhow::Error::msg)?;

@@ -297,3 +297,58 @@ fn a_finetune_with_the_module_in_the_loop_flies_on_it_and_resumes_bit_exact() {
         .to_string();
     assert!(e.contains("another privileged MLP"), "{e}");
 }
+
+/// Issue 27, item 6: a policy given future tokens (`model.future_horizons_s`)
+/// starts from one without them: the start's weights are kept, the future
+/// projection starts fresh and trains, its checkpoints carry the horizons;
+/// the fine-tune in the loop (no anticipation heads there) refuses them.
+#[test]
+fn future_tokens_start_fresh_on_a_start_without_them_and_the_loop_refuses_them() {
+    let _serial = common::serial();
+    common::python();
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = common::smoke_with_imitation(3);
+    cfg.model.freeze = vec!["encoder".into(), "privileged".into()];
+    let (start, module) = start_and_module(&cfg, tmp.path());
+    cfg.model.init_from = Some(start.clone());
+    cfg.model.future_horizons_s = vec![0.25, 0.5, 1.0];
+    let run = tmp.path().join("futures");
+    phase1::train(&cfg, &opts(run.clone())).unwrap();
+    let last = latest_checkpoint(&run).unwrap().unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(last.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(
+        json["config"]["future_horizons_s"],
+        serde_json::json!([0.25, 0.5, 1.0]),
+        "{json}"
+    );
+    let got = common::read_tensors(&last.join("policy.safetensors"));
+    let was = common::read_tensors(&start.join("policy.safetensors"));
+    for (name, t) in &was {
+        if name.starts_with("privileged.") {
+            assert!(t.equal(&got[name]), "{name}: frozen, yet moved");
+        }
+    }
+    assert!(got.contains_key("future_proj.weight") && got.contains_key("future_type"));
+    assert!(!was.contains_key("future_proj.weight"));
+    let first = common::read_tensors(&run.join("checkpoints/iter-000001/policy.safetensors"));
+    assert!(
+        !first["future_proj.weight"].equal(&got["future_proj.weight"]),
+        "the future projection did not train"
+    );
+
+    // in the loop: refused, naming the key
+    let mut looped = cfg.clone();
+    looped.imitation.iterations = 0;
+    looped.finetune.dynamics = Some(module);
+    let e = phase1::check_config(&looped).unwrap_err().to_string();
+    assert!(
+        e.contains("finetune.dynamics") && e.contains("future_horizons_s"),
+        "{e}"
+    );
+    // bad horizons: refused, naming the run's key
+    let mut bad = cfg.clone();
+    bad.model.future_horizons_s = vec![0.5, 0.25];
+    let e = phase1::check_config(&bad).unwrap_err().to_string();
+    assert!(e.contains("model.future_horizons_s"), "{e}");
+}

@@ -88,6 +88,7 @@ impl Stack {
                 tokens: &dyn_out.tokens,
                 mask: &dyn_out.mask,
             }),
+            futures: None,
         };
         let out = if checked {
             self.policy.forward(&input)?

@@ -149,6 +149,7 @@ pub fn run_policy(policy: &Policy, case: &Case) -> HashMap<String, Tensor> {
         prev_action: case.input("prev_action"),
         image_tokens: case.inputs.get("image_tokens"),
         objects,
+        futures: None,
     };
     let out = policy.forward(&input).unwrap();
     outputs(vec![

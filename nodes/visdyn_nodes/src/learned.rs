@@ -201,8 +201,54 @@ pub struct Frame<'a> {
     pub privileged: Option<(&'a [f32], &'a [f32])>,
     /// `(P_max + 1) * d_model` predicted tokens and `P_max + 1` presence (ObjectSource::Predicted).
     pub predicted: Option<(&'a [f32], &'a [f32])>,
+    /// For a policy with future tokens flown on predicted tokens: the
+    /// anticipation heads' horizons, s, and their positions in the
+    /// [`Predicted::positions`] layout (`(P_max + 1) * (1 + H) * 3`; the
+    /// estimate's `horizons_s` / `predicted_positions`). Must match the
+    /// policy's `future_horizons_s` ([`futures_for`]).
+    pub futures: Option<(&'a [f32], &'a [f32])>,
     /// The previous (clamped) velocity target, m/s.
     pub prev_action: [f32; 3],
+}
+
+/// The future tokens' input of a policy trained for `horizons_s`, from an
+/// estimate's anticipation `(heads_horizons_s, positions)` in the
+/// [`Predicted::positions`] layout: per row, the horizons' positions without
+/// the present one, `rows * 3H` values. Refused, naming both, when the heads
+/// predict other horizons, and when the sizes disagree.
+pub fn futures_for(
+    horizons_s: &[f64],
+    heads_horizons_s: &[f32],
+    positions: &[f32],
+    rows: usize,
+) -> Result<Vec<f32>, String> {
+    let same = horizons_s.len() == heads_horizons_s.len()
+        && horizons_s
+            .iter()
+            .zip(heads_horizons_s)
+            .all(|(a, b)| (a - f64::from(*b)).abs() < 1e-4);
+    if !same {
+        return Err(format!(
+            "the policy takes future tokens at {horizons_s:?} s; the anticipation heads \
+             predict {heads_horizons_s:?} s"
+        ));
+    }
+    let h = horizons_s.len();
+    let width = (1 + h) * 3;
+    if positions.len() != rows * width {
+        return Err(format!(
+            "predicted positions: {} values, expected {rows} rows x (1 + {h}) x 3 = {}",
+            positions.len(),
+            rows * width
+        ));
+    }
+    if !positions.iter().all(|v| v.is_finite()) {
+        return Err("predicted positions: not finite".into());
+    }
+    Ok(positions
+        .chunks(width)
+        .flat_map(|row| row[3..].iter().copied())
+        .collect())
 }
 
 /// `policy_node`'s `speed_cap_mps` parameter (it defaults to the cap the
@@ -377,6 +423,17 @@ impl LearnedPolicy {
         row_frame(self.frame())
     }
 
+    /// The horizons, s, of its future tokens (empty: none; issue 27, item 6).
+    pub fn future_horizons_s(&self) -> &[f64] {
+        &self.policy.model.config().future_horizons_s
+    }
+
+    /// Whether it needs the anticipation heads' positions with its estimates
+    /// ([`Frame::futures`]): future tokens, flown on predicted tokens.
+    pub fn needs_futures(&self) -> bool {
+        self.source == ObjectSource::Predicted && !self.future_horizons_s().is_empty()
+    }
+
     /// Whether the variant takes object tokens at all (B1, B2 do not).
     pub fn uses_objects(&self) -> bool {
         self.policy.model.config().uses_objects()
@@ -486,10 +543,26 @@ impl LearnedPolicy {
             }
             _ => None,
         };
+        let futures = match (self.needs_futures(), frame.futures) {
+            (false, _) => None,
+            (true, None) => {
+                return Err(format!(
+                    "this policy takes future tokens at {:?} s: the estimate carries no \
+                     anticipation (the agent's dynamics module needs anticipation.* heads)",
+                    self.future_horizons_s()
+                ))
+            }
+            (true, Some((hz, pos))) => {
+                let f = futures_for(self.future_horizons_s(), hz, pos, rows as usize)?;
+                let h = self.future_horizons_s().len() as i64;
+                Some(Tensor::from_slice(&f).view([1, rows, 3 * h]))
+            }
+        };
         let input = ModelInput {
             prev_action: &prev,
             image_tokens: image_tokens.as_ref(),
             objects,
+            futures: futures.as_ref(),
         };
         let out = tch::no_grad(|| self.policy.model.forward(&input)).map_err(|e| e.to_string())?;
         let cap = f64::from(self.speed_cap_mps);
@@ -563,6 +636,10 @@ impl Policy for LearnedPolicy {
                 .as_ref()
                 .map(|r| (r.rows.as_slice(), r.mask.as_slice())),
             predicted,
+            futures: input
+                .dynamics
+                .filter(|d| !d.horizons_s.is_empty())
+                .map(|d| (d.horizons_s.as_slice(), d.predicted_positions.as_slice())),
             prev_action: input.prev_action.map(|v| v as f32),
         };
         let a = self.act_frame(&frame).map_err(model)?;

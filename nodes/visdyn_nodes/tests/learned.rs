@@ -131,6 +131,7 @@ fn act_on_rows(
             width: 64,
             privileged: Some((&rows.rows, &rows.mask)),
             predicted: None,
+            futures: None,
             prev_action: [0.0; 3],
         })
         .unwrap()
@@ -152,6 +153,7 @@ fn the_privileged_policy_acts_within_the_cap_and_the_same_through_messages_and_a
             width: 64,
             privileged: Some((&rows.rows, &rows.mask)),
             predicted: None,
+            futures: None,
             prev_action: [0.1, 0.0, 0.0],
         })
         .unwrap();
@@ -371,6 +373,7 @@ fn an_agent_on_a_frozen_vit_loads_from_its_folder_and_a_patch_grid_mismatch_is_r
             width: 64,
             privileged: Some((&rows, &mask)),
             predicted: None,
+            futures: None,
             prev_action: [0.0; 3],
         })
         .unwrap();
@@ -422,6 +425,7 @@ fn the_b2_history_starts_with_the_first_frame_and_a_reset_forgets_it() {
             width: 64,
             privileged: None,
             predicted: None,
+            futures: None,
             prev_action: [0.0; 3],
         })
         .unwrap()
@@ -542,4 +546,112 @@ fn anticipation_heads_beside_the_module_are_published_and_a_mismatched_pair_is_r
     head(d.d_model / 2).save(&dir.join("anticipation")).unwrap();
     let err = LearnedDynamics::load(&dir, None).err().unwrap().to_string();
     assert!(err.contains("anticipation heads read d_model 32"), "{err}");
+}
+
+#[test]
+fn a_policy_with_future_tokens_flies_on_the_heads_predictions_and_names_what_it_misses() {
+    use visdyn_models::{Anticipation, AnticipationConfig};
+    use visdyn_nodes::learned::futures_for;
+    let dir = folder("futures");
+    write_agent(&dir, PolicyVariant::Full, true);
+    // the same agent's policy with future tokens at 0.25 / 0.5 s
+    tch::manual_seed(7);
+    let pc = PolicyConfig {
+        future_horizons_s: vec![0.25, 0.5],
+        ..PolicyConfig::for_variant(PolicyVariant::Full)
+    };
+    Checkpoint::<Policy>::new(&pc, Device::Cpu)
+        .unwrap()
+        .save(&dir.join("policy"))
+        .unwrap();
+    let d = DynamicsConfig::default();
+    let heads = |horizons_s: Vec<f64>| {
+        Checkpoint::<Anticipation>::new(
+            &AnticipationConfig {
+                horizons_s,
+                d_model: d.d_model,
+                action_dim: d.action_dim,
+                p_max: d.p_max,
+                hidden: 8,
+            },
+            Device::Cpu,
+        )
+        .unwrap()
+        .save(&dir.join("anticipation"))
+        .unwrap()
+    };
+    heads(vec![0.25, 0.5]);
+    let policy = LearnedPolicy::load(&dir, ObjectSource::Predicted, None, 3.0).unwrap();
+    assert!(policy.needs_futures());
+    assert_eq!(policy.future_horizons_s(), &[0.25, 0.5]);
+    let mut dnode = DynamicsNode::new(LearnedDynamics::load(&dir, None).unwrap(), 4, 0.5);
+    let mut pnode = PolicyNode::new(policy, 0.5);
+    let mut targets = Vec::new();
+    for sec in 1..=3 {
+        dnode.on_image(image(sec, 64), 0.0);
+        pnode.on_image(image(sec, 64), 0.0);
+        let est = dnode.poll(0.0).unwrap().unwrap();
+        let mut moved = est.clone();
+        pnode.on_dynamics(est);
+        let t = pnode.poll(0.0).unwrap().unwrap();
+        targets.push(t.twist.linear.x);
+        dnode.on_action(&t);
+        // the futures are read: the same estimate with its predictions moved acts otherwise
+        for v in &mut moved.predicted_positions {
+            *v += 2.0;
+        }
+        let mut other = PolicyNode::new(
+            LearnedPolicy::load(&dir, ObjectSource::Predicted, None, 3.0).unwrap(),
+            0.5,
+        );
+        other.on_image(image(sec, 64), 0.0);
+        other.on_dynamics(moved);
+        let o = other.poll(0.0).unwrap().unwrap();
+        if sec == 1 {
+            assert!(
+                (o.twist.linear.x - t.twist.linear.x).abs()
+                    + (o.twist.linear.y - t.twist.linear.y).abs()
+                    > 1e-6,
+                "future tokens ignored"
+            );
+        }
+    }
+    assert!(targets.iter().all(|v| v.is_finite()));
+
+    // without heads the estimate carries no predictions: refused, naming them
+    std::fs::remove_file(dir.join("anticipation.json")).unwrap();
+    let mut dnode = DynamicsNode::new(LearnedDynamics::load(&dir, None).unwrap(), 4, 0.5);
+    let mut policy = LearnedPolicy::load(&dir, ObjectSource::Predicted, None, 3.0).unwrap();
+    dnode.on_image(image(1, 64), 0.0);
+    let est = dnode.poll(0.0).unwrap().unwrap();
+    let err = policy
+        .act_frame(&Frame {
+            image: &image(1, 64).data,
+            height: 64,
+            width: 64,
+            privileged: None,
+            predicted: Some((&est.tokens, &est.token_presence)),
+            futures: None,
+            prev_action: [0.0; 3],
+        })
+        .unwrap_err();
+    assert!(
+        err.contains("future tokens at [0.25, 0.5]") && err.contains("anticipation"),
+        "{err}"
+    );
+    // heads of other horizons, and positions of the wrong size, are refused
+    let e = futures_for(&[0.25, 0.5], &[0.25, 1.0], &[0.0; 36], 4).unwrap_err();
+    assert!(
+        e.contains("[0.25, 0.5]") && e.contains("[0.25, 1.0]"),
+        "{e}"
+    );
+    let e = futures_for(&[0.25, 0.5], &[0.25, 0.5], &[0.0; 35], 4).unwrap_err();
+    assert!(e.contains("expected 4 rows"), "{e}");
+    let e = futures_for(&[0.25, 0.5], &[0.25, 0.5], &[f32::NAN; 36], 4).unwrap_err();
+    assert!(e.contains("not finite"), "{e}");
+    // the layout: the present position dropped, the horizons kept
+    let pos: Vec<f32> = (0..36).map(|i| i as f32).collect();
+    let f = futures_for(&[0.25, 0.5], &[0.25, 0.5], &pos, 4).unwrap();
+    assert_eq!(&f[..6], &[3., 4., 5., 6., 7., 8.]);
+    assert_eq!(f.len(), 24);
 }
