@@ -1030,17 +1030,21 @@ fn save_checkpoint(
     let (tmp, final_dir) = checkpoint_tmp(run_dir, state.round)?;
     // a complete vision-only agent: the frozen phase-1 parts, then phase 2's
     model.agent.policy.save(&tmp.join("policy"))?;
-    if let Encoder::Patch(e) = &model.agent.encoder {
-        e.save(&tmp.join("encoder"))?;
-    }
+    // the policy's image encoder, patch encoder or frozen ViT (a phase-2
+    // checkpoint is an agent folder: policy_node and dynamics_node load it)
+    let policy_encoder = |name: &str| -> anyhow::Result<()> {
+        match &model.agent.encoder {
+            Encoder::Patch(e) => e.save(&tmp.join(name))?,
+            Encoder::Dinov2(e) => e.save(&tmp.join(name))?,
+            Encoder::None => {}
+        }
+        Ok(())
+    };
+    policy_encoder("encoder")?;
     model.dynamics.save(&tmp.join("dynamics"))?;
     match &model.encoder {
         DynEncoder::Trainable(e) => e.save(&tmp.join("dynamics_encoder"))?,
-        DynEncoder::Policy => {
-            if let Encoder::Patch(e) = &model.agent.encoder {
-                e.save(&tmp.join("dynamics_encoder"))?;
-            }
-        }
+        DynEncoder::Policy => policy_encoder("dynamics_encoder")?,
     }
     let trainable: Vec<(String, Tensor)> = named
         .iter()

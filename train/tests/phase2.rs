@@ -371,3 +371,40 @@ fn phase2_takes_a_shipped_agent_folder_and_names_a_missing_phase1_config() {
     let ck = latest_checkpoint(&run).unwrap().unwrap();
     assert!(ck.join("dynamics.safetensors").exists());
 }
+
+/// A phase-2 run on a policy with a frozen ViT (`model.dinov2_weights`)
+/// writes checkpoints that are whole agent folders: the ViT as `encoder.*`
+/// and, the module reading the policy's encoder, as `dynamics_encoder.*`.
+#[test]
+fn a_phase2_checkpoint_on_a_frozen_vit_is_an_agent_folder() {
+    let _serial = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let (dcfg, weights) = common::tiny_dinov2(tmp.path());
+    let mut cfg = TrainConfig::load(&common::repo_root().join("train/configs/smoke.toml")).unwrap();
+    cfg.model.dinov2_weights = Some(weights);
+    cfg.model.dinov2 = Some(dcfg);
+    tch::manual_seed(3);
+    let agent = Agent::new(&cfg, Device::Cpu).unwrap();
+    let ck1 = tmp.path().join("phase1");
+    std::fs::create_dir_all(&ck1).unwrap();
+    agent.policy.save(&ck1.join("policy")).unwrap();
+    match &agent.encoder {
+        Encoder::Dinov2(e) => e.save(&ck1.join("encoder")).unwrap(),
+        _ => panic!("not a ViT agent"),
+    }
+    std::fs::write(ck1.join("config.toml"), cfg.to_toml()).unwrap();
+    let run = tmp.path().join("vit");
+    phase2::train(&config(&ck1, 1), &opts(&run, false)).unwrap();
+    let ck = latest_checkpoint(&run).unwrap().unwrap();
+    for f in ["policy", "encoder", "dynamics", "dynamics_encoder"] {
+        assert!(ck.join(format!("{f}.safetensors")).exists(), "{f}");
+    }
+    visdyn_nodes::learned::LearnedDynamics::load(&ck, None).unwrap();
+    visdyn_nodes::learned::LearnedPolicy::load(
+        &ck,
+        visdyn_nodes::learned::ObjectSource::Predicted,
+        None,
+        3.0,
+    )
+    .unwrap();
+}
