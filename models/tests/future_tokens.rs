@@ -84,52 +84,32 @@ fn privileged_rows_give_the_same_action_as_their_tokens_with_their_futures() {
         .forward(&f, &mask)
         .unwrap();
     let fut = ballistic_futures(&f, &HORIZONS, 3);
-    let given = p
-        .model
-        .forward(&PolicyInput {
-            prev_action: &prev,
-            image_tokens: None,
-            objects: Some(ObjectTokens::Predicted {
-                tokens: &tokens,
-                mask: &mask,
-            }),
-            futures: Some(&fut),
-        })
-        .unwrap();
+    // the policy on the rows' tokens with these futures
+    let on_tokens = |futures: &Tensor| {
+        p.model
+            .forward(&PolicyInput {
+                prev_action: &prev,
+                image_tokens: None,
+                objects: Some(ObjectTokens::Predicted {
+                    tokens: &tokens,
+                    mask: &mask,
+                }),
+                futures: Some(futures),
+            })
+            .unwrap()
+    };
+    let given = on_tokens(&fut);
     assert!(max_diff(&own.mean, &given.mean) < 1e-5);
     assert!(max_diff(&own.value, &given.value) < 1e-5);
     // the futures are read: other futures, another action
-    let other = p
-        .model
-        .forward(&PolicyInput {
-            prev_action: &prev,
-            image_tokens: None,
-            objects: Some(ObjectTokens::Predicted {
-                tokens: &tokens,
-                mask: &mask,
-            }),
-            futures: Some(&(&fut + 3.0)),
-        })
-        .unwrap();
+    let other = on_tokens(&(&fut + 3.0));
     assert!(max_diff(&own.mean, &other.mean) > 1e-4);
     // an absent row's futures are masked out with its token
     let mut hidden = Vec::<f32>::try_from(&fut.contiguous().view([-1])).unwrap();
     for x in &mut hidden[2 * 9..3 * 9] {
         *x += 50.0; // sample 0, row 2: absent
     }
-    let hidden = Tensor::from_slice(&hidden).view([2, 4, 9]);
-    let masked = p
-        .model
-        .forward(&PolicyInput {
-            prev_action: &prev,
-            image_tokens: None,
-            objects: Some(ObjectTokens::Predicted {
-                tokens: &tokens,
-                mask: &mask,
-            }),
-            futures: Some(&hidden),
-        })
-        .unwrap();
+    let masked = on_tokens(&Tensor::from_slice(&hidden).view([2, 4, 9]));
     assert!(max_diff(&own.mean, &masked.mean) < 1e-5);
 }
 

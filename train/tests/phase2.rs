@@ -110,11 +110,7 @@ fn phase2_trains_reports_held_out_nmse_writes_an_agent_and_resumes_exactly() {
 
     // the checkpoint folder is a vision-only agent the nodes load
     let ck = latest_checkpoint(&a).unwrap().unwrap();
-    for f in ["policy", "encoder", "dynamics", "dynamics_encoder"] {
-        assert!(ck.join(format!("{f}.safetensors")).exists(), "{f}");
-    }
-    let dynamics = visdyn_nodes::learned::LearnedDynamics::load(&ck, None).unwrap();
-    assert_eq!(dynamics.history_frames(), 4);
+    assert_eq!(agent_folder(&ck).history_frames(), 4);
     // where its weights came from: this run's rounds on a policy without a
     // provenance (a folder written by hand here)
     let p = visdyn_train::run::Provenance::read(&ck).unwrap().unwrap();
@@ -126,13 +122,6 @@ fn phase2_trains_reports_held_out_nmse_writes_an_agent_and_resumes_exactly() {
                 .as_deref()
                 .is_some_and(|f| f.ends_with("phase1"))
     );
-    visdyn_nodes::learned::LearnedPolicy::load(
-        &ck,
-        visdyn_nodes::learned::ObjectSource::Predicted,
-        None,
-        3.0,
-    )
-    .unwrap();
 
     // broken: 1 round, then --resume to 2: the same rows and weights
     let b = tmp.path().join("b");
@@ -395,16 +384,20 @@ fn a_phase2_checkpoint_on_a_frozen_vit_is_an_agent_folder() {
     std::fs::write(ck1.join("config.toml"), cfg.to_toml()).unwrap();
     let run = tmp.path().join("vit");
     phase2::train(&config(&ck1, 1), &opts(&run, false)).unwrap();
-    let ck = latest_checkpoint(&run).unwrap().unwrap();
+    agent_folder(&latest_checkpoint(&run).unwrap().unwrap());
+}
+
+/// `ck` holds a whole vision-only agent, which the nodes load: its module.
+fn agent_folder(ck: &Path) -> visdyn_nodes::learned::LearnedDynamics {
     for f in ["policy", "encoder", "dynamics", "dynamics_encoder"] {
         assert!(ck.join(format!("{f}.safetensors")).exists(), "{f}");
     }
-    visdyn_nodes::learned::LearnedDynamics::load(&ck, None).unwrap();
     visdyn_nodes::learned::LearnedPolicy::load(
-        &ck,
+        ck,
         visdyn_nodes::learned::ObjectSource::Predicted,
         None,
         3.0,
     )
     .unwrap();
+    visdyn_nodes::learned::LearnedDynamics::load(ck, None).unwrap()
 }
