@@ -73,7 +73,9 @@ bench-latency: setup
 
 EPISODES ?= 100
 evaluate: setup
-	@$(ENV) python -m visdyn_bridge.evaluation --episodes $(EPISODES) --out results/eval
+	@$(ENV) cargo build --release --locked -p visdyn-train --bin train && \
+	  VISDYN_TRAIN_BIN="$$CARGO_TARGET_DIR/release/train" \
+	  python -m visdyn_bridge.evaluation --episodes $(EPISODES) --out results/eval
 
 bags: setup
 	@$(ENV) cargo build --locked -p visdyn_bag_tools -p visdyn-bags -p visdyn_nodes --bins && \

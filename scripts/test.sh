@@ -37,6 +37,9 @@ cargo build --workspace --bins --locked
 cargo test --workspace --locked
 
 step "python tests"
+# the trainer binary the Python tests fly with: this checkout's, just built
+# (the target folder is shared; a release binary there may be another tree's)
+export VISDYN_TRAIN_BIN="$CARGO_TARGET_DIR/debug/train"
 scripts/isolated.sh python -m pytest -q
 
 step "done in $(( $(date +%s) - t0 ))s"

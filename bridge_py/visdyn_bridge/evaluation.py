@@ -422,7 +422,16 @@ def run_expert(
 
 
 def train_binary() -> Path:
-    """The Rust trainer's binary (release if built, else debug)."""
+    """The Rust trainer's binary: ``$VISDYN_TRAIN_BIN`` when set (the test
+    suite and ``make evaluate`` set it to the binary they have just built from
+    this checkout: the cargo target folder is shared between checkouts, so a
+    binary found there may be another tree's), else release if built, else
+    debug."""
+    named = os.environ.get("VISDYN_TRAIN_BIN")
+    if named:
+        if not Path(named).is_file():
+            raise EvaluationError(f"VISDYN_TRAIN_BIN={named}: no such file")
+        return Path(named)
     target = Path(
         os.environ.get("CARGO_TARGET_DIR", Path(__file__).resolve().parents[2] / "target")
     )
