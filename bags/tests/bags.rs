@@ -12,10 +12,33 @@ use visdyn_msgs::{
     builtin_interfaces::Time, cdr, geometry_msgs, msg, sensor_msgs, std_msgs, topics,
 };
 
-fn tmp(name: &str) -> PathBuf {
+/// A scratch folder of this test process, removed when dropped (the suite
+/// leaves nothing in the temp folder).
+struct Tmp(PathBuf);
+
+impl std::ops::Deref for Tmp {
+    type Target = PathBuf;
+    fn deref(&self) -> &PathBuf {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Tmp {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Tmp {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn tmp(name: &str) -> Tmp {
     let d = std::env::temp_dir().join(format!("visdyn_bags_{}_{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
-    d
+    Tmp(d)
 }
 
 fn header(nanos: u64) -> std_msgs::Header {
@@ -248,7 +271,7 @@ fn windows_hold_the_last_n_frames_with_the_previous_actions_and_the_newest_truth
         &[2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0, 1.0, 0.0]
     );
     let padded = WindowReader::new(
-        vec![dir],
+        vec![dir.to_path_buf()],
         DatasetOptions {
             pad_start: true,
             ..Default::default()
@@ -287,7 +310,7 @@ fn a_window_never_spans_a_reset() {
         }
     }
     w.finish().unwrap();
-    let windows: Vec<_> = WindowReader::new(vec![dir], DatasetOptions::default())
+    let windows: Vec<_> = WindowReader::new(vec![dir.to_path_buf()], DatasetOptions::default())
         .map(|w| w.unwrap())
         .collect();
     // 5 frames per episode, N = 4: 2 windows each, none across the RESET.

@@ -481,7 +481,10 @@ impl EnvPool {
                 .arg(&cfg_path)
                 .stdin(Stdio::null())
                 .stdout(Stdio::null())
-                .stderr(stderr);
+                .stderr(stderr)
+                // the worker's texture files live in the pool's folder, removed
+                // with it even when a worker is killed (its atexit never runs)
+                .env(TEXTURE_DIR_ENV, tmp.join(format!("textures-{i}")));
             if !spec.conditions.is_empty() {
                 cmd.arg("--conditions").arg(&cond_path);
             }
@@ -1048,6 +1051,10 @@ impl Drop for EnvPool {
         let _ = std::fs::remove_dir_all(&self.tmp);
     }
 }
+
+/// The folder a worker writes its texture files into
+/// (`visdyn_bridge.sim.textures`; unset, a temp folder removed at exit).
+pub const TEXTURE_DIR_ENV: &str = "VISDYN_TEXTURE_DIR";
 
 fn available_cpus() -> Vec<usize> {
     // SAFETY: sched_getaffinity on our own process with a zeroed set.

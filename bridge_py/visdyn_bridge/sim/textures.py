@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import atexit
 import hashlib
+import os
 import shutil
 import struct
 import tempfile
@@ -44,11 +45,22 @@ def write_png(path: str | Path, rgb: np.ndarray) -> Path:
     return path
 
 
+#: The folder to write texture files into, owned by whoever sets it (the
+#: trainer's EnvPool gives each worker one inside its own folder, removed with
+#: it even when the worker is killed); unset, a temp folder removed at exit.
+TEXTURE_DIR_ENV = "VISDYN_TEXTURE_DIR"
+
+
 def _cache_dir() -> Path:
     global _CACHE_DIR
     if _CACHE_DIR is None:
-        _CACHE_DIR = Path(tempfile.mkdtemp(prefix="visdyn_tex_"))
-        atexit.register(shutil.rmtree, _CACHE_DIR, True)
+        given = os.environ.get(TEXTURE_DIR_ENV)
+        if given:
+            _CACHE_DIR = Path(given)
+            _CACHE_DIR.mkdir(parents=True, exist_ok=True)
+        else:
+            _CACHE_DIR = Path(tempfile.mkdtemp(prefix="visdyn_tex_"))
+            atexit.register(shutil.rmtree, _CACHE_DIR, True)
     return _CACHE_DIR
 
 

@@ -19,11 +19,28 @@ use visdyn_nodes::learned::{
 };
 use visdyn_nodes::policy::{Policy as _, PolicyError, PolicyNode};
 
-fn folder(name: &str) -> PathBuf {
+/// A scratch agent folder of this test process, removed when dropped (the
+/// suite leaves nothing in the temp folder).
+struct Folder(PathBuf);
+
+impl std::ops::Deref for Folder {
+    type Target = PathBuf;
+    fn deref(&self) -> &PathBuf {
+        &self.0
+    }
+}
+
+impl Drop for Folder {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn folder(name: &str) -> Folder {
     let dir = std::env::temp_dir().join(format!("visdyn-learned-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    dir
+    Folder(dir)
 }
 
 fn write_agent(dir: &Path, variant: PolicyVariant, with_dynamics: bool) {

@@ -159,6 +159,20 @@ pub fn tiny_dinov2(dir: &std::path::Path) -> (visdyn_models::Dinov2Config, PathB
 /// Waits for `run_dir`'s latest checkpoint to reach iteration `at_least`, then
 /// SIGKILLs `child`; returns the iteration it was killed after (panics after
 /// `within`).
+/// A trainer killed with SIGKILL cannot remove its env pools' folders
+/// (`visdyn-pool-<pid>-*` in the temp folder: configs, worker logs, textures):
+/// the test that killed it does.
+pub fn remove_pool_folders(pid: u32) {
+    let prefix = format!("visdyn-pool-{pid}-");
+    if let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) {
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+}
+
 pub fn kill_after_checkpoint(
     child: &mut std::process::Child,
     run_dir: &std::path::Path,
@@ -173,12 +187,14 @@ pub fn kill_after_checkpoint(
             if it >= at_least {
                 child.kill().unwrap(); // SIGKILL
                 child.wait().unwrap();
+                remove_pool_folders(child.id());
                 return it;
             }
         }
         if t0.elapsed() > within {
             let _ = child.kill();
             let _ = child.wait();
+            remove_pool_folders(child.id());
             panic!("no checkpoint {at_least} within {within:?}");
         }
         std::thread::sleep(Duration::from_millis(5));
