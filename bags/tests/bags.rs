@@ -2,7 +2,7 @@
 //! truncated and corrupted files (proptest): every complete chunk, typed
 //! errors, never a panic or a hang.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use proptest::prelude::*;
 use visdyn_bags::dataset::{DatasetOptions, WindowReader};
@@ -12,33 +12,13 @@ use visdyn_msgs::{
     builtin_interfaces::Time, cdr, geometry_msgs, msg, sensor_msgs, std_msgs, topics,
 };
 
-/// A scratch folder of this test process, removed when dropped (the suite
-/// leaves nothing in the temp folder).
-struct Tmp(PathBuf);
-
-impl std::ops::Deref for Tmp {
-    type Target = PathBuf;
-    fn deref(&self) -> &PathBuf {
-        &self.0
-    }
-}
-
-impl AsRef<Path> for Tmp {
-    fn as_ref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Tmp {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-fn tmp(name: &str) -> Tmp {
-    let d = std::env::temp_dir().join(format!("visdyn_bags_{}_{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    Tmp(d)
+/// A scratch folder of this test process (`tempfile`: removed when dropped,
+/// so the suite leaves nothing in the temp folder); the bag goes in `path()`.
+fn tmp(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("visdyn_bags_{name}_"))
+        .tempdir()
+        .unwrap()
 }
 
 fn header(nanos: u64) -> std_msgs::Header {
@@ -145,7 +125,8 @@ fn small_chunks(compression: Compression) -> WriterOptions {
 #[test]
 fn a_bag_reads_back_every_message_in_order_with_every_compression() {
     for c in [Compression::None, Compression::Lz4, Compression::Zstd] {
-        let dir = tmp(&format!("rt_{c:?}"));
+        let scratch = tmp(&format!("rt_{c:?}"));
+        let dir = scratch.path().join("bag");
         let written = write_episode(&dir, 20, small_chunks(c));
         let mut reader = BagReader::open(&dir).unwrap();
         let read: Vec<_> = reader
@@ -170,7 +151,8 @@ fn a_bag_reads_back_every_message_in_order_with_every_compression() {
 #[test]
 fn every_read_thread_count_gives_the_same_messages_and_held_messages_stay_intact() {
     for c in [Compression::None, Compression::Lz4, Compression::Zstd] {
-        let dir = tmp(&format!("threads_{c:?}"));
+        let scratch = tmp(&format!("threads_{c:?}"));
+        let dir = scratch.path().join("bag");
         let written = write_episode(
             &dir,
             40,
@@ -202,7 +184,8 @@ fn every_read_thread_count_gives_the_same_messages_and_held_messages_stay_intact
 
 #[test]
 fn a_bag_split_by_duration_reads_back_in_log_time_order() {
-    let dir = tmp("split");
+    let scratch = tmp("split");
+    let dir = scratch.path().join("bag");
     let written = write_episode(
         &dir,
         30,
@@ -228,7 +211,8 @@ fn a_bag_split_by_duration_reads_back_in_log_time_order() {
 
 #[test]
 fn a_bag_split_by_size_keeps_files_near_the_limit() {
-    let dir = tmp("split_size");
+    let scratch = tmp("split_size");
+    let dir = scratch.path().join("bag");
     write_episode(
         &dir,
         60,
@@ -245,7 +229,8 @@ fn a_bag_split_by_size_keeps_files_near_the_limit() {
 
 #[test]
 fn windows_hold_the_last_n_frames_with_the_previous_actions_and_the_newest_truth() {
-    let dir = tmp("windows");
+    let scratch = tmp("windows");
+    let dir = scratch.path().join("bag");
     write_episode(&dir, 6, small_chunks(Compression::Lz4));
     let windows: Vec<_> = WindowReader::new(vec![dir.clone()], DatasetOptions::default())
         .map(|w| w.unwrap())
@@ -271,7 +256,7 @@ fn windows_hold_the_last_n_frames_with_the_previous_actions_and_the_newest_truth
         &[2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0, 1.0, 0.0]
     );
     let padded = WindowReader::new(
-        vec![dir.to_path_buf()],
+        vec![dir],
         DatasetOptions {
             pad_start: true,
             ..Default::default()
@@ -285,7 +270,8 @@ fn windows_hold_the_last_n_frames_with_the_previous_actions_and_the_newest_truth
 
 #[test]
 fn a_window_never_spans_a_reset() {
-    let dir = tmp("reset");
+    let scratch = tmp("reset");
+    let dir = scratch.path().join("bag");
     let mut w = BagWriter::create(&dir, small_chunks(Compression::None)).unwrap();
     let ep = w.add_topic(TopicInfo::of(&topics::EPISODE)).unwrap();
     let pr = w.add_topic(TopicInfo::of(&topics::PROJECTILES)).unwrap();
@@ -310,7 +296,7 @@ fn a_window_never_spans_a_reset() {
         }
     }
     w.finish().unwrap();
-    let windows: Vec<_> = WindowReader::new(vec![dir.to_path_buf()], DatasetOptions::default())
+    let windows: Vec<_> = WindowReader::new(vec![dir], DatasetOptions::default())
         .map(|w| w.unwrap())
         .collect();
     // 5 frames per episode, N = 4: 2 windows each, none across the RESET.
@@ -322,7 +308,8 @@ fn a_window_never_spans_a_reset() {
 fn the_writer_reports_a_full_disk() {
     // /dev/full accepts the open and fails every write with ENOSPC: make the
     // bag's first file a link to it before the first write creates it.
-    let dir = tmp("full");
+    let scratch = tmp("full");
+    let dir = scratch.path().join("bag");
     let mut w = BagWriter::create(
         &dir,
         WriterOptions {
@@ -357,7 +344,8 @@ fn the_writer_reports_a_full_disk() {
 }
 
 fn file_bytes() -> Vec<u8> {
-    let dir = tmp("fuzz_src");
+    let scratch = tmp("fuzz_src");
+    let dir = scratch.path().join("bag");
     write_episode(&dir, 12, small_chunks(Compression::Zstd));
     std::fs::read(dir.join(format!(
         "{}_0.mcap",

@@ -15,8 +15,9 @@
 //! one type embedding and carry no slot embedding, so the policy is invariant to their
 //! order. Future tokens (issue 27, item 6) hold each object row's position relative
 //! to the drone at `future_horizons_s`: extrapolated by the policy itself from
-//! privileged rows ([`ballistic_futures`]), the dynamics module's anticipation
-//! heads' predictions with predicted tokens; each shares its object's key mask. A pre-LN transformer runs over the sequence; the readout token's output
+//! privileged rows ([`Policy::privileged_futures`]), the dynamics module's
+//! anticipation heads' predictions with predicted tokens; each shares its
+//! object's key mask. A pre-LN transformer runs over the sequence; the readout token's output
 //! (after LayerNorm) gives the Gaussian mean over (vx, vy, vz) (`actor_mean`) and the
 //! value (`critic`); the log standard deviation is a learned state-independent
 //! vector (`log_std`).
@@ -103,51 +104,62 @@ pub struct Policy {
     log_std: Tensor,
     /// `(p_max + 1,)` int64: the type of each object row (projectiles, then gate).
     object_types: Tensor,
-    /// Future tokens (`future_horizons_s` not empty): the projection of an object
-    /// row's future positions, and their type embedding `(d_model,)`.
-    future_proj: Option<nn::Linear>,
-    future_type: Option<Tensor>,
-    /// `(1, p_max + 1, horizons, 3)`: the fall of each row by each horizon
-    /// (projectiles fall, the gate does not), and `(1, 1, horizons, 1)` the
-    /// horizons, for [`ballistic_futures`].
-    future_fall: Option<Tensor>,
-    future_h: Option<Tensor>,
+    /// Future tokens, when `future_horizons_s` is not empty.
+    futures: Option<FutureTokens>,
 }
 
-/// Each privileged row's relative position after each horizon `h`, s: the
-/// row's relative position + relative velocity x h, less the fall of a
-/// projectile (the first `p_max` rows) by `g h^2 / 2`; the drone keeps its
-/// velocity (`visdyn_models::anticipation::ballistic`, as tensors). features
-/// `(batch, p_max + 1, row_features)` (row layout: [`crate::config::PrivilegedConfig`])
-/// -> `(batch, p_max + 1, 3 x horizons)`.
-pub fn ballistic_futures(features: &Tensor, horizons_s: &[f64], p_max: i64) -> Tensor {
-    let dev = features.device();
-    let (h, fall) = future_constants(horizons_s, p_max, dev);
-    futures_from(features, &h, &fall)
+/// The parts of a policy's future tokens.
+#[derive(Debug)]
+struct FutureTokens {
+    /// An object row's future positions `(3 x horizons)` -> a token.
+    proj: nn::Linear,
+    /// Their type embedding `(d_model,)`.
+    type_embed: Tensor,
+    /// `(1, 1, horizons, 1)`: the horizons, s.
+    h: Tensor,
+    /// `(1, p_max + 1, horizons, 3)`: each row's fall by each horizon
+    /// (projectiles fall by `g h^2 / 2`, the gate does not).
+    fall: Tensor,
 }
 
-fn future_constants(horizons_s: &[f64], p_max: i64, dev: tch::Device) -> (Tensor, Tensor) {
-    let n = horizons_s.len() as i64;
-    let hs: Vec<f32> = horizons_s.iter().map(|h| *h as f32).collect();
-    let h = Tensor::from_slice(&hs).view([1, 1, n, 1]).to_device(dev);
-    let mut fall = vec![0f32; ((p_max + 1) * n * 3) as usize];
-    for r in 0..p_max {
-        for (k, hk) in horizons_s.iter().enumerate() {
-            fall[((r * n + k as i64) * 3 + 2) as usize] = (-0.5 * GRAVITY_MPS2 * hk * hk) as f32;
+impl FutureTokens {
+    fn new(p: &nn::Path, horizons_s: &[f64], p_max: i64, d: i64) -> Self {
+        let n = horizons_s.len() as i64;
+        let hs: Vec<f32> = horizons_s.iter().map(|h| *h as f32).collect();
+        let mut fall = vec![0f32; ((p_max + 1) * n * 3) as usize];
+        for r in 0..p_max {
+            for (k, hk) in horizons_s.iter().enumerate() {
+                fall[((r * n + k as i64) * 3 + 2) as usize] =
+                    (-0.5 * GRAVITY_MPS2 * hk * hk) as f32;
+            }
+        }
+        Self {
+            proj: nn::linear(p / "future_proj", 3 * n, d, Default::default()),
+            type_embed: p.var(
+                "future_type",
+                &[d],
+                nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            ),
+            h: Tensor::from_slice(&hs)
+                .view([1, 1, n, 1])
+                .to_device(p.device()),
+            fall: Tensor::from_slice(&fall)
+                .view([1, p_max + 1, n, 3])
+                .to_device(p.device()),
         }
     }
-    let fall = Tensor::from_slice(&fall)
-        .view([1, p_max + 1, n, 3])
-        .to_device(dev);
-    (h, fall)
-}
 
-fn futures_from(features: &Tensor, h: &Tensor, fall: &Tensor) -> Tensor {
-    let s = features.size();
-    let pos = features.narrow(2, 0, 3).unsqueeze(2); // (b, rows, 1, 3)
-    let vel = features.narrow(2, 3, 3).unsqueeze(2);
-    let n = h.size()[2];
-    (pos + vel * h + fall).reshape([s[0], s[1], n * 3])
+    /// Ballistic extrapolation of privileged rows (see [`Policy::privileged_futures`]).
+    fn of_rows(&self, features: &Tensor) -> Tensor {
+        let s = features.size();
+        let pos = features.narrow(2, 0, 3).unsqueeze(2); // (b, rows, 1, 3)
+        let vel = features.narrow(2, 3, 3).unsqueeze(2);
+        let n = self.h.size()[2];
+        (pos + vel * &self.h + &self.fall).reshape([s[0], s[1], n * 3])
+    }
 }
 
 impl Policy {
@@ -203,30 +215,8 @@ impl Policy {
         let mut types = vec![TYPE_PROJECTILE; c.privileged.p_max as usize];
         types.push(TYPE_GATE);
         let object_types = Tensor::from_slice(&types).to_device(p.device());
-        let n_future = c.future_horizons_s.len() as i64;
-        let (future_proj, future_type, future_h, future_fall) = if n_future > 0 {
-            let (h, fall) = future_constants(&c.future_horizons_s, c.privileged.p_max, p.device());
-            (
-                Some(nn::linear(
-                    p / "future_proj",
-                    3 * n_future,
-                    d,
-                    Default::default(),
-                )),
-                Some(p.var(
-                    "future_type",
-                    &[d],
-                    nn::Init::Randn {
-                        mean: 0.0,
-                        stdev: 0.02,
-                    },
-                )),
-                Some(h),
-                Some(fall),
-            )
-        } else {
-            (None, None, None, None)
-        };
+        let futures = (!c.future_horizons_s.is_empty())
+            .then(|| FutureTokens::new(p, &c.future_horizons_s, c.privileged.p_max, d));
         Ok(Self {
             config: config.clone(),
             readout_token,
@@ -241,11 +231,20 @@ impl Policy {
             critic,
             log_std,
             object_types,
-            future_proj,
-            future_type,
-            future_fall,
-            future_h,
+            futures,
         })
+    }
+
+    /// The future tokens' input this policy makes of privileged rows: each
+    /// row's relative position after each horizon `h`, s, its relative
+    /// position + relative velocity x h, less the fall of a projectile (the
+    /// first `p_max` rows) by `g h^2 / 2`; the drone keeps its velocity
+    /// ([`crate::anticipation::ballistic`], as tensors). features
+    /// `(batch, p_max + 1, row_features)` (row layout:
+    /// [`crate::config::PrivilegedConfig`]) -> `(batch, p_max + 1, 3 x
+    /// horizons)`; `None` for a policy without future tokens.
+    pub fn privileged_futures(&self, features: &Tensor) -> Option<Tensor> {
+        self.futures.as_ref().map(|f| f.of_rows(features))
     }
 
     pub fn config(&self) -> &PolicyConfig {
@@ -428,17 +427,13 @@ impl Policy {
             // (batch, p_max + 1, d)
             parts.push(tokens + te.index_select(0, &self.object_types));
             keep.push(mask.gt(0.5));
-            if let (Some(proj), Some(ft)) = (&self.future_proj, &self.future_type) {
+            if let Some(ft) = &self.futures {
                 let fut = match (input.objects, input.futures) {
                     (_, Some(f)) => f.shallow_clone(),
-                    (Some(ObjectTokens::Privileged { features, .. }), None) => futures_from(
-                        features,
-                        self.future_h.as_ref().expect("future constants"),
-                        self.future_fall.as_ref().expect("future constants"),
-                    ),
+                    (Some(ObjectTokens::Privileged { features, .. }), None) => ft.of_rows(features),
                     _ => unreachable!("checked: predicted tokens come with futures"),
                 };
-                parts.push(fut.apply(proj) + ft);
+                parts.push(fut.apply(&ft.proj) + &ft.type_embed);
                 keep.push(mask.gt(0.5));
             }
         }

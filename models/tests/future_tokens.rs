@@ -4,7 +4,6 @@
 //! their object's mask; inputs that do not fit are refused, naming why.
 
 use tch::{Device, Kind, Tensor};
-use visdyn_models::policy::ballistic_futures;
 use visdyn_models::{Checkpoint, ObjectTokens, Policy, PolicyConfig, PolicyInput, PolicyVariant};
 
 const F32: (Kind, Device) = (Kind::Float, Device::Cpu);
@@ -27,6 +26,13 @@ fn rows() -> (Tensor, Tensor) {
     (f, mask)
 }
 
+/// The rows' tokens (the policy's privileged MLP) and their ballistic futures:
+/// what a module and its heads would give if they were exact.
+fn tokens_and_futures(p: &Policy, f: &Tensor, mask: &Tensor) -> (Tensor, Tensor) {
+    let tokens = p.privileged_encoder().unwrap().forward(f, mask).unwrap();
+    (tokens, p.privileged_futures(f).unwrap())
+}
+
 fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
     (a - b).abs().max().double_value(&[])
 }
@@ -38,7 +44,8 @@ fn ballistic_futures_move_with_the_relative_velocity_and_only_projectiles_fall()
     v[..6].copy_from_slice(&[2.0, 0.0, 1.0, -4.0, 0.0, 0.0]);
     v[27..33].copy_from_slice(&[3.0, 0.0, 0.0, -1.0, 0.0, 0.0]);
     let f = Tensor::from_slice(&v).view([1, 4, 9]);
-    let out = ballistic_futures(&f, &HORIZONS, 3);
+    let p = Checkpoint::<Policy>::new(&config(), Device::Cpu).unwrap();
+    let out = p.model.privileged_futures(&f).unwrap();
     assert_eq!(out.size(), vec![1, 4, 9]);
     let got = Vec::<f32>::try_from(&out.view([-1])).unwrap();
     for (k, h) in HORIZONS.iter().enumerate() {
@@ -77,13 +84,7 @@ fn privileged_rows_give_the_same_action_as_their_tokens_with_their_futures() {
             futures: None,
         })
         .unwrap();
-    let tokens = p
-        .model
-        .privileged_encoder()
-        .unwrap()
-        .forward(&f, &mask)
-        .unwrap();
-    let fut = ballistic_futures(&f, &HORIZONS, 3);
+    let (tokens, fut) = tokens_and_futures(&p.model, &f, &mask);
     // the policy on the rows' tokens with these futures
     let on_tokens = |futures: &Tensor| {
         p.model
@@ -124,13 +125,8 @@ fn future_inputs_that_do_not_fit_are_refused_naming_why() {
         Device::Cpu,
     )
     .unwrap();
-    let tokens = with
-        .model
-        .privileged_encoder()
-        .unwrap()
-        .forward(&f, &mask)
-        .unwrap();
-    let fut = ballistic_futures(&f, &HORIZONS, 3);
+    let (tokens, fut) = tokens_and_futures(&with.model, &f, &mask);
+    assert!(without.model.privileged_futures(&f).is_none());
     let run = |p: &Policy, predicted: bool, futures: Option<&Tensor>| {
         let objects = if predicted {
             ObjectTokens::Predicted {

@@ -220,10 +220,9 @@ impl Agent {
         };
         // noisy tokens stand in for a module's; their future tokens stay the
         // rows' own extrapolation (what the policy makes of clean rows)
-        let horizons = &self.policy.model.config().future_horizons_s;
-        let futures = (noisy.is_some() && !horizons.is_empty()).then(|| {
-            visdyn_models::policy::ballistic_futures(&features, horizons, mask.size()[1] - 1)
-        });
+        let futures = noisy
+            .as_ref()
+            .and_then(|_| self.policy.model.privileged_futures(&features));
         let input = PolicyInput {
             prev_action,
             image_tokens: img.as_ref(),

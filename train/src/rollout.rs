@@ -310,13 +310,11 @@ pub fn fly(
             "a policy flies on predictions exactly when the flight has a dynamics module"
         );
         if let (true, Some(d)) = (policy.needs_futures(), dynamics.as_ref()) {
-            let heads = d.horizons_s();
-            anyhow::ensure!(
-                heads == policy.future_horizons_s(),
-                "the policy takes future tokens at {:?} s; the dynamics module's anticipation \
-                 heads predict {heads:?} s (none: no anticipation.* in the agent folder)",
-                policy.future_horizons_s()
-            );
+            visdyn_nodes::learned::check_future_horizons(
+                policy.future_horizons_s(),
+                &d.horizons_s(),
+            )
+            .map_err(anyhow::Error::msg)?;
         }
         drones.push(Drone {
             policy,
@@ -376,8 +374,9 @@ pub fn fly(
                         .map_err(anyhow::Error::msg)?;
                     if st.policy.needs_futures() {
                         // the heads read the queries and the window's newest action
-                        let last = st.window.last().map_or([0.0; 3], |w| w.1);
-                        st.futures = d.anticipate(&e.queries, last).map_err(anyhow::Error::msg)?;
+                        st.futures = d
+                            .anticipate(&e.queries, st.prev_target)
+                            .map_err(anyhow::Error::msg)?;
                     }
                     queries = Some(e.queries);
                     Some((e.tokens, e.presence))

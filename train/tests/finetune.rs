@@ -312,6 +312,8 @@ fn future_tokens_start_fresh_on_a_start_without_them_and_the_loop_refuses_them()
     let (start, module) = start_and_module(&cfg, tmp.path());
     cfg.model.init_from = Some(start.clone());
     cfg.model.future_horizons_s = vec![0.25, 0.5, 1.0];
+    // the student on noisy tokens (the tolerant recipe) with the rows' futures
+    cfg.imitation.token_noise = 0.5;
     let run = tmp.path().join("futures");
     phase1::train(&cfg, &opts(run.clone())).unwrap();
     let last = latest_checkpoint(&run).unwrap().unwrap();

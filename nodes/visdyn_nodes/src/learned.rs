@@ -222,17 +222,8 @@ pub fn futures_for(
     positions: &[f32],
     rows: usize,
 ) -> Result<Vec<f32>, String> {
-    let same = horizons_s.len() == heads_horizons_s.len()
-        && horizons_s
-            .iter()
-            .zip(heads_horizons_s)
-            .all(|(a, b)| (a - f64::from(*b)).abs() < 1e-4);
-    if !same {
-        return Err(format!(
-            "the policy takes future tokens at {horizons_s:?} s; the anticipation heads \
-             predict {heads_horizons_s:?} s"
-        ));
-    }
+    let heads: Vec<f64> = heads_horizons_s.iter().map(|&h| f64::from(h)).collect();
+    check_future_horizons(horizons_s, &heads)?;
     let h = horizons_s.len();
     let width = (1 + h) * 3;
     if positions.len() != rows * width {
@@ -249,6 +240,25 @@ pub fn futures_for(
         .chunks(width)
         .flat_map(|row| row[3..].iter().copied())
         .collect())
+}
+
+/// A policy trained for future tokens at `horizons_s` against the horizons
+/// of the anticipation heads that would feed it (the wire carries them as
+/// f32: equal to 1e-4 s); refused, naming both (empty heads: none).
+pub fn check_future_horizons(horizons_s: &[f64], heads_s: &[f64]) -> Result<(), String> {
+    let same = horizons_s.len() == heads_s.len()
+        && horizons_s
+            .iter()
+            .zip(heads_s)
+            .all(|(a, b)| (a - b).abs() < 1e-4);
+    if same {
+        Ok(())
+    } else {
+        Err(format!(
+            "the policy takes future tokens at {horizons_s:?} s; the anticipation heads \
+             predict {heads_s:?} s (none: no anticipation.* beside the module)"
+        ))
+    }
 }
 
 /// `policy_node`'s `speed_cap_mps` parameter (it defaults to the cap the

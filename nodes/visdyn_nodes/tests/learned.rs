@@ -3,7 +3,7 @@
 //! trained ones are loaded the same way).
 #![cfg(feature = "learned")]
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use tch::Device;
 use visdyn_models::{
@@ -19,28 +19,13 @@ use visdyn_nodes::learned::{
 };
 use visdyn_nodes::policy::{Policy as _, PolicyError, PolicyNode};
 
-/// A scratch agent folder of this test process, removed when dropped (the
-/// suite leaves nothing in the temp folder).
-struct Folder(PathBuf);
-
-impl std::ops::Deref for Folder {
-    type Target = PathBuf;
-    fn deref(&self) -> &PathBuf {
-        &self.0
-    }
-}
-
-impl Drop for Folder {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-fn folder(name: &str) -> Folder {
-    let dir = std::env::temp_dir().join(format!("visdyn-learned-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    Folder(dir)
+/// A scratch agent folder of this test process (`tempfile`: removed when
+/// dropped, so the suite leaves nothing in the temp folder).
+fn folder(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("visdyn-learned-{name}-"))
+        .tempdir()
+        .unwrap()
 }
 
 fn write_agent(dir: &Path, variant: PolicyVariant, with_dynamics: bool) {
@@ -156,7 +141,8 @@ fn act_on_rows(
 
 #[test]
 fn the_privileged_policy_acts_within_the_cap_and_the_same_through_messages_and_arrays() {
-    let dir = folder("privileged");
+    let scratch = folder("privileged");
+    let dir = scratch.path().to_path_buf();
     write_agent(&dir, PolicyVariant::Full, false);
     let mut a = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 0.05).unwrap();
     assert!(a.needs_truth() && !a.needs_dynamics());
@@ -197,7 +183,8 @@ fn the_privileged_policy_acts_within_the_cap_and_the_same_through_messages_and_a
 
 #[test]
 fn a_policy_flies_with_the_speed_cap_its_checkpoint_carries() {
-    let dir = folder("speedcap");
+    let scratch = folder("speedcap");
+    let dir = scratch.path().to_path_buf();
     tch::manual_seed(7);
     let pc = PolicyConfig {
         speed_cap_mps: 0.05, // trained with a tiny cap, so the clamp shows
@@ -253,7 +240,8 @@ fn checkpoints_older_than_the_speed_cap_field_load_with_the_cap_they_were_traine
 
 #[test]
 fn a_heading_frame_policy_takes_heading_rows_from_the_messages_and_says_its_frame() {
-    let dir = folder("heading");
+    let scratch = folder("heading");
+    let dir = scratch.path().to_path_buf();
     write_agent_in(&dir, PolicyVariant::Full, false, CommandFrame::Heading);
     let a = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0).unwrap();
     assert_eq!(a.frame(), CommandFrame::Heading);
@@ -283,7 +271,8 @@ fn a_heading_frame_policy_takes_heading_rows_from_the_messages_and_says_its_fram
         "the node rotates the message rows into the heading frame"
     );
     // a world-frame agent still says world
-    let w = folder("heading-world");
+    let w_scratch = folder("heading-world");
+    let w = w_scratch.path().to_path_buf();
     write_agent(&w, PolicyVariant::Full, false);
     let a = LearnedPolicy::load(&w, ObjectSource::Privileged, None, 3.0).unwrap();
     assert_eq!(visdyn_nodes::policy::Policy::frame(&a), "world");
@@ -291,7 +280,8 @@ fn a_heading_frame_policy_takes_heading_rows_from_the_messages_and_says_its_fram
 
 #[test]
 fn a_wrong_image_size_or_encoding_is_a_clear_error_not_a_panic() {
-    let dir = folder("badimage");
+    let scratch = folder("badimage");
+    let dir = scratch.path().to_path_buf();
     write_agent(&dir, PolicyVariant::Full, false);
     let a = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0).unwrap();
     let mut node = PolicyNode::new(a, 0.5);
@@ -316,7 +306,8 @@ fn a_wrong_image_size_or_encoding_is_a_clear_error_not_a_panic() {
 
 #[test]
 fn a_missing_or_mismatched_file_names_itself() {
-    let dir = folder("missing");
+    let scratch = folder("missing");
+    let dir = scratch.path().to_path_buf();
     write_agent(&dir, PolicyVariant::Full, false);
     std::fs::remove_file(dir.join("encoder.safetensors")).unwrap();
     let err = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0)
@@ -328,7 +319,8 @@ fn a_missing_or_mismatched_file_names_itself() {
     );
     let err = LearnedDynamics::load(&dir, None).err().unwrap();
     assert!(err.to_string().contains("dynamics.safetensors"), "{err}");
-    let b1 = folder("b1");
+    let b1_scratch = folder("b1");
+    let b1 = b1_scratch.path().to_path_buf();
     write_agent(&b1, PolicyVariant::B1CurrentImage, false);
     let err = LearnedPolicy::load(&b1, ObjectSource::Predicted, None, 3.0)
         .err()
@@ -338,7 +330,8 @@ fn a_missing_or_mismatched_file_names_itself() {
         "{err}"
     );
     // a corrupt weights file is an error naming it
-    let bad = folder("corrupt");
+    let bad_scratch = folder("corrupt");
+    let bad = bad_scratch.path().to_path_buf();
     write_agent(&bad, PolicyVariant::Full, false);
     std::fs::write(bad.join("policy.safetensors"), b"not a safetensors file").unwrap();
     let err = LearnedPolicy::load(&bad, ObjectSource::Privileged, None, 3.0)
@@ -365,7 +358,8 @@ fn vit(patch_size: i64) -> Dinov2Config {
 #[test]
 fn an_agent_on_a_frozen_vit_loads_from_its_folder_and_a_patch_grid_mismatch_is_refused() {
     tch::manual_seed(3);
-    let dir = folder("vit");
+    let scratch = folder("vit");
+    let dir = scratch.path().to_path_buf();
     let pc = PolicyConfig {
         image_dim: 32,
         image_grid: Some([8, 8]),
@@ -431,7 +425,8 @@ fn an_agent_on_a_frozen_vit_loads_from_its_folder_and_a_patch_grid_mismatch_is_r
 
 #[test]
 fn the_b2_history_starts_with_the_first_frame_and_a_reset_forgets_it() {
-    let dir = folder("b2");
+    let scratch = folder("b2");
+    let dir = scratch.path().to_path_buf();
     write_agent(&dir, PolicyVariant::B2ImageHistory, false);
     let mut a = LearnedPolicy::load(&dir, ObjectSource::Privileged, None, 3.0).unwrap();
     assert!(!a.needs_truth(), "B2 takes no privileged input");
@@ -465,7 +460,8 @@ fn the_b2_history_starts_with_the_first_frame_and_a_reset_forgets_it() {
 
 #[test]
 fn the_vision_only_policy_flies_on_the_dynamics_modules_estimate_of_the_same_frame() {
-    let dir = folder("vision");
+    let scratch = folder("vision");
+    let dir = scratch.path().to_path_buf();
     write_agent(&dir, PolicyVariant::Full, true);
     let dynamics = LearnedDynamics::load(&dir, None).unwrap();
     assert_eq!(dynamics.history_frames(), 4);
@@ -499,7 +495,8 @@ fn the_vision_only_policy_flies_on_the_dynamics_modules_estimate_of_the_same_fra
 
 #[test]
 fn the_dynamics_module_gives_the_same_estimate_with_cached_and_fresh_tokens() {
-    let dir = folder("cache");
+    let scratch = folder("cache");
+    let dir = scratch.path().to_path_buf();
     write_agent(&dir, PolicyVariant::Full, true);
     let mut cached = DynamicsNode::new(LearnedDynamics::load(&dir, None).unwrap(), 4, 0.5);
     let mut last = None;
@@ -529,7 +526,8 @@ fn the_dynamics_module_gives_the_same_estimate_with_cached_and_fresh_tokens() {
 #[test]
 fn anticipation_heads_beside_the_module_are_published_and_a_mismatched_pair_is_refused() {
     use visdyn_models::{Anticipation, AnticipationConfig};
-    let dir = folder("anticipation");
+    let scratch = folder("anticipation");
+    let dir = scratch.path().to_path_buf();
     write_agent(&dir, PolicyVariant::Full, true);
     let d = DynamicsConfig::default();
     let head = |d_model: i64| {
@@ -569,7 +567,8 @@ fn anticipation_heads_beside_the_module_are_published_and_a_mismatched_pair_is_r
 fn a_policy_with_future_tokens_flies_on_the_heads_predictions_and_names_what_it_misses() {
     use visdyn_models::{Anticipation, AnticipationConfig};
     use visdyn_nodes::learned::futures_for;
-    let dir = folder("futures");
+    let scratch = folder("futures");
+    let dir = scratch.path().to_path_buf();
     write_agent(&dir, PolicyVariant::Full, true);
     // the same agent's policy with future tokens at 0.25 / 0.5 s
     tch::manual_seed(7);
