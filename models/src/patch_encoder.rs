@@ -98,12 +98,31 @@ impl PatchEncoder {
     /// [`Self::forward`] without the input checks (for training loops whose inputs are
     /// known good).
     pub fn forward_unchecked(&self, images: &Tensor) -> Tensor {
-        let x = imagenet_normalize(images)
-            .apply(&self.conv1)
-            .gelu("none")
-            .apply(&self.conv2);
-        // (batch, dim, h / p, w / p) -> (batch, tokens, dim)
-        let x = x.flatten(2, -1).transpose(1, 2) + &self.pos_embed;
+        let x = imagenet_normalize(images).apply(&self.conv1).gelu("none");
+        let x = self.conv2_as_matmul(&x) + &self.pos_embed;
         x.apply(&self.norm)
+    }
+
+    /// conv2 (kernel = stride = k, no padding: non-overlapping patches) as one
+    /// matmul over the flattened patches, straight into token order:
+    /// `(batch, stem, h', w')` -> `(batch, tokens, dim)`, tokens row-major as
+    /// the conv's `flatten(2).transpose(1, 2)` gives them. The same function
+    /// of the same `conv2.*` weights (to float rounding); libtorch's CPU conv
+    /// took 4x longer for this shape (issue 26: 2.5 ms against 0.6 ms for a
+    /// batch of 2 at 16-pixel patches).
+    fn conv2_as_matmul(&self, x: &Tensor) -> Tensor {
+        let s = x.size(); // (b, c, h', w')
+        let k = self.config.patch_size / 2;
+        let (gh, gw) = (s[2] / k, s[3] / k);
+        let patches = x
+            .view([s[0], s[1], gh, k, gw, k])
+            .permute([0, 2, 4, 1, 3, 5])
+            .reshape([s[0], gh * gw, s[1] * k * k]);
+        let w = self.conv2.ws.view([self.config.dim, -1]); // (dim, c k k)
+        let y = patches.matmul(&w.tr());
+        match &self.conv2.bs {
+            Some(b) => y + b,
+            None => y,
+        }
     }
 }
