@@ -43,7 +43,9 @@ ROOT = Path(__file__).resolve().parents[1]
 REDUCED = ROOT / "train" / "configs" / "phase1_reduced.toml"
 BENCH = ROOT / "train" / "configs" / "bench_ppo.toml"
 EVAL_EPISODES = 20
-EVAL_EVERY_ITERATIONS = 4  # x 512 env steps
+# Every iteration (x 512 env steps), for every side: at every 4 (2,048 steps),
+# a side at 90% after 1,024 steps was timed at 4,096 (research/0040).
+EVAL_EVERY_ITERATIONS = 1
 EVAL_SEED = 1_000_000  # seeds.toml "phase1_eval"
 IMITATION_ITERATIONS = 20
 

@@ -66,29 +66,62 @@ def steps() -> dict[str, Step]:
     s: list[Step] = []
     # the privileged policy (research/0032: 16-pixel patches; 0031: PPO did not
     # beat imitation, so the agent is imitation-final)
-    s.append(Step("privileged", "phase1", config="phase1_privileged_heading",
-                  ship=("privileged", "imitation-final")))
+    s.append(
+        Step(
+            "privileged",
+            "phase1",
+            config="phase1_privileged_heading",
+            ship=("privileged", "imitation-final"),
+        )
+    )
     priv = "privileged/checkpoints/imitation-final"
     s.append(Step("bags_privileged", "record", ["privileged"], source=priv))
     # RMA as written: the policy frozen, the module trained to its tokens (0036)
-    s.append(Step("rma", "phase2", ["privileged", "bags_privileged"],
-                  config="phase2_vision_heading",
-                  overrides={"policy.checkpoint": priv, "data.bags": bags("bags_privileged")},
-                  ship=("rma", "")))
+    s.append(
+        Step(
+            "rma",
+            "phase2",
+            ["privileged", "bags_privileged"],
+            config="phase2_vision_heading",
+            overrides={"policy.checkpoint": priv, "data.bags": bags("bags_privileged")},
+            ship=("rma", ""),
+        )
+    )
     # the vision-only agent: RMA + the noise-tolerant fine-tune (0017, 0019), x3
     for k in SEEDS_3:
         tol, bag, vis = f"tolerant_s{k}", f"bags_tolerant_s{k}", f"vision_s{k}"
-        s.append(Step(tol, "phase1", ["privileged"], config="phase1_privileged_tolerant1c",
-                      seed=k, overrides={"model.init_from": priv}))
+        s.append(
+            Step(
+                tol,
+                "phase1",
+                ["privileged"],
+                config="phase1_privileged_tolerant1c",
+                seed=k,
+                overrides={"model.init_from": priv},
+            )
+        )
         s.append(Step(bag, "record", [tol], source=f"{tol}/checkpoints/imitation-final"))
-        s.append(Step(vis, "phase2", [tol, bag, "rma"], config="phase2_vision_tolerant1c",
-                      seed=k, overrides={
-                          "policy.checkpoint": f"{tol}/checkpoints/imitation-final",
-                          "data.bags": bags(bag),
-                          "dynamics.init": "rma/checkpoints/latest"},
-                      ship=("vision", "") if k == 1 else None,
-                      extras=[("heads_s1", ["anticipation.json", "anticipation.safetensors"]),
-                              ("tracks_s1", ["decoder.json"])] if k == 1 else []))
+        s.append(
+            Step(
+                vis,
+                "phase2",
+                [tol, bag, "rma"],
+                config="phase2_vision_tolerant1c",
+                seed=k,
+                overrides={
+                    "policy.checkpoint": f"{tol}/checkpoints/imitation-final",
+                    "data.bags": bags(bag),
+                    "dynamics.init": "rma/checkpoints/latest",
+                },
+                ship=("vision", "") if k == 1 else None,
+                extras=[
+                    ("heads_s1", ["anticipation.json", "anticipation.safetensors"]),
+                    ("tracks_s1", ["decoder.json"]),
+                ]
+                if k == 1
+                else [],
+            )
+        )
         # the module's anticipation heads (research/0035), carried by the shipped agent
         s.append(Step(f"heads_s{k}", "anticipation", [vis], source=vis))
     # the view's token decoder for the shipped vision agent (docs/view.md)
@@ -96,16 +129,32 @@ def steps() -> dict[str, Step]:
     # the baselines: B1 once, B2 x3, B3 (phase 1 on truth without images, then its module)
     s.append(Step("b1", "phase1", config="phase1_b1_heading", ship=("b1", "imitation-final")))
     for k in SEEDS_3:
-        s.append(Step(f"b2_s{k}", "phase1", config="phase1_b2_heading", seed=k,
-                      ship=("b2", "imitation-final") if k == 1 else None))
+        s.append(
+            Step(
+                f"b2_s{k}",
+                "phase1",
+                config="phase1_b2_heading",
+                seed=k,
+                ship=("b2", "imitation-final") if k == 1 else None,
+            )
+        )
     s.append(Step("b3_policy", "phase1", config="phase1_b3_heading"))
     b3p = "b3_policy/checkpoints/imitation-final"
     s.append(Step("bags_b3", "record", ["b3_policy"], source=b3p))
-    s.append(Step("b3", "phase2", ["b3_policy", "bags_b3", "privileged"],
-                  config="phase2_b3_heading",
-                  overrides={"policy.checkpoint": b3p, "data.bags": bags("bags_b3"),
-                             "dynamics.encoder_init": priv},
-                  ship=("b3", "")))
+    s.append(
+        Step(
+            "b3",
+            "phase2",
+            ["b3_policy", "bags_b3", "privileged"],
+            config="phase2_b3_heading",
+            overrides={
+                "policy.checkpoint": b3p,
+                "data.bags": bags("bags_b3"),
+                "dynamics.encoder_init": priv,
+            },
+            ship=("b3", ""),
+        )
+    )
     return {x.name: x for x in s}
 
 
@@ -131,7 +180,7 @@ class Runner:
     def path(self, ref: str) -> str:
         """A step-relative path (``STEP/...``, ``@rollouts/STEP/...``) made concrete."""
         if ref.startswith("@rollouts/"):
-            step, _, rest = ref[len("@rollouts/"):].partition("/")
+            step, _, rest = ref[len("@rollouts/") :].partition("/")
             return str(self.runs / "rollouts" / f"{self.prefix}{step}" / rest)
         step, _, rest = ref.partition("/")
         if rest.endswith("checkpoints/latest"):
@@ -175,7 +224,9 @@ class Runner:
         latest = d / "checkpoints" / "latest"
         if not latest.exists():
             return False
-        state = json.loads((d / "checkpoints" / latest.read_text().strip() / "state.json").read_text())
+        state = json.loads(
+            (d / "checkpoints" / latest.read_text().strip() / "state.json").read_text()
+        )
         cfg = tomllib.loads((d / "config.toml").read_text())
         have = state["round"] if st.kind == "phase2" else state["iteration"]
         return have >= self.target(st, cfg)
@@ -183,14 +234,35 @@ class Runner:
     def command(self, st: Step) -> list[str]:
         d = self.run_dir(st)
         if st.kind == "record":
-            return [str(ROOT / "scripts" / "record_rollouts.sh"), self.path(st.source), str(d),
-                    str(BAG_EPISODES), str(BAG_SEED)]
+            return [
+                str(ROOT / "scripts" / "record_rollouts.sh"),
+                self.path(st.source),
+                str(d),
+                str(BAG_EPISODES),
+                str(BAG_SEED),
+            ]
         if st.kind == "anticipation":
-            return [str(self.exe), "anticipation", "--agent", self.agent_dir(st.source),
-                    "--out", str(d)]
+            return [
+                str(self.exe),
+                "anticipation",
+                "--agent",
+                self.agent_dir(st.source),
+                "--out",
+                str(d),
+            ]
         if st.kind == "tracks":
-            return [str(self.exe), "tracks", "--agent", self.agent_dir(st.source), "--seed",
-                    "5000", "--probe-episodes", "20", "--out", str(d)]
+            return [
+                str(self.exe),
+                "tracks",
+                "--agent",
+                self.agent_dir(st.source),
+                "--seed",
+                "5000",
+                "--probe-episodes",
+                "20",
+                "--out",
+                str(d),
+            ]
         phase = st.kind
         common = ["--runs-dir", str(self.runs)]
         if (d / "checkpoints" / "latest").exists():
@@ -258,7 +330,11 @@ def ship(r: Runner, all_steps: dict[str, Step]) -> None:
                 raise SystemExit(f"retrain: {n} is not done, nothing shipped")
     for st in shipped:
         dest, ck = st.ship
-        args = [str(ROOT / "scripts" / "ship_model.sh"), str(r.run_dir(st)), str(ROOT / "models" / "shipped" / dest)]
+        args = [
+            str(ROOT / "scripts" / "ship_model.sh"),
+            str(r.run_dir(st)),
+            str(ROOT / "models" / "shipped" / dest),
+        ]
         subprocess.run(args + ([ck] if ck else []), check=True)
         for step, files in st.extras:
             src = r.run_dir(all_steps[step])

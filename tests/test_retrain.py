@@ -41,7 +41,14 @@ def test_the_order_runs_what_a_step_needs_before_it():
     # asking for one step brings exactly its ancestors
     names = [st.name for st in retrain.order(steps, ["vision_s2"])]
     assert names[-1] == "vision_s2"
-    assert set(names) == {"privileged", "bags_privileged", "rma", "tolerant_s2", "bags_tolerant_s2", "vision_s2"}
+    assert set(names) == {
+        "privileged",
+        "bags_privileged",
+        "rma",
+        "tolerant_s2",
+        "bags_tolerant_s2",
+        "vision_s2",
+    }
     with pytest.raises(SystemExit, match="no step 'nope'"):
         retrain.order(steps, ["nope"])
 
@@ -82,8 +89,12 @@ def test_configs_are_the_product_configs_with_names_seeds_and_inputs_only(tmp_pa
                 assert v.startswith(str(tmp_path)), (st.name, key, v)
                 assert any(f"retrain_{n}" in v for n in st.needs), (st.name, key, v)
     vision = tomllib.loads(r.config(steps["vision_s2"])[0].read_text())
-    assert vision["dynamics"]["init"] == str(tmp_path / "retrain_rma" / "checkpoints" / "iter-000030")
-    assert vision["policy"]["checkpoint"].endswith("retrain_tolerant_s2/checkpoints/imitation-final")
+    assert vision["dynamics"]["init"] == str(
+        tmp_path / "retrain_rma" / "checkpoints" / "iter-000030"
+    )
+    assert vision["policy"]["checkpoint"].endswith(
+        "retrain_tolerant_s2/checkpoints/imitation-final"
+    )
 
 
 def _flat(d: dict, prefix: str = "") -> dict:

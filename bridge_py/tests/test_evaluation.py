@@ -12,12 +12,17 @@ from visdyn_bridge.evaluation import (
     Episode,
     EvaluationError,
     evaluate,
+    family_paired_rows,
     gate_rate_interval,
     main,
     paired,
+    paired_groups,
     paired_rows,
     read_human_runs,
+    seed_spreads,
+    summarize,
     wilson_interval,
+    write_outputs,
 )
 
 
@@ -282,3 +287,64 @@ def test_the_cache_key_covers_the_simulator_the_packages_and_the_flying_binary(
         assert ev.fingerprint("vision", agent) != base, n
         c.write_bytes(old)
     assert ev.fingerprint("b1", agent) != base
+
+
+def test_training_seeds_are_averaged_per_episode_and_their_spread_reported(tmp_path):
+    # three training seeds of vision, three of b2, one b1; episode seeds 1-4
+    # (b2_s3 did not fly seed 4: only the seeds every run flew count)
+    gates = {
+        "vision": [5, 5, 0, 5],
+        "vision_s2": [5, 0, 0, 5],
+        "vision_s3": [5, 5, 5, 0],
+        "b2": [0, 0, 0, 5],
+        "b2_s2": [5, 0, 0, 0],
+        "b2_s3": [0, 0, 5],
+        "b1": [0, 5, 0, 0],
+    }
+    eps = [_ep(v, s + 1, g) for v, gs in gates.items() for s, g in enumerate(gs)]
+    one = paired_groups(
+        [[e for e in eps if e.variant == "vision"]],
+        [[e for e in eps if e.variant == "b1"]],
+        "vision",
+        "b1",
+        "nominal",
+    )
+    assert one == paired(
+        [e for e in eps if e.variant == "vision"],
+        [e for e in eps if e.variant == "b1"],
+        "vision",
+        "b1",
+        "nominal",
+    )
+    rows = family_paired_rows(eps, ["nominal"])
+    by = {(p.a, p.b): p for p in rows}
+    assert set(by) == {("vision*", "b1"), ("vision*", "b2*")}, "only agents that flew"
+    p = by[("vision*", "b2*")]
+    assert p.seeds == 3
+    # per episode seed: vision mean of fractions minus b2's
+    want = [(1 - 1 / 3), (2 / 3 - 0), (1 / 3 - 1 / 3)]
+    assert p.gate_diff == pytest.approx(sum(want) / 3)
+    assert p.gate_ci[0] <= p.gate_diff <= p.gate_ci[1]
+    assert by[("vision*", "b1")].seeds == 4
+    assert by[("vision*", "b1")].both_completed == 0, "course time only where every run completed"
+    summaries = {(v, "nominal"): summarize(v, "nominal", [e for e in eps if e.variant == v])
+                 for v in gates}  # fmt: skip
+    (spread_v, spread_b) = seed_spreads(summaries, ["nominal"])
+    assert spread_v.seeds == ["vision", "vision_s2", "vision_s3"]
+    assert spread_v.gate_success == [0.75, 0.5, 0.75]
+    assert spread_v.gate_mean() == pytest.approx(2 / 3)
+    assert spread_b.gate_success == pytest.approx([0.25, 0.25, 1 / 3])
+    del summaries[("b2_s3", "nominal")]
+    assert [s.variant for s in seed_spreads(summaries, ["nominal"])] == ["vision"]
+    # the harness's outputs: summary.csv keeps its columns, one row per seed
+    text = write_outputs(tmp_path, eps, summaries, list(gates), ["nominal"],
+                         {"seeds": [1, 4]}, plots=False)  # fmt: skip
+    assert "`vision*` - `b2*`" in text
+    assert "Training seeds" in text and "vision-only, training seed 2" in text
+    with open(tmp_path / "summary.csv") as f:
+        r = csv.DictReader(f)
+        assert r.fieldnames[:4] == ["variant", "condition", "episodes", "gate_success_rate"]
+        assert {x["variant"] for x in r} == set(gates) - {"b2_s3"}
+    with open(tmp_path / "seeds.csv") as f:
+        (row,) = list(csv.DictReader(f))
+    assert row["variant"] == "vision" and row["gate_success_rates"] == "0.7500 0.5000 0.7500"

@@ -57,11 +57,16 @@ from typing import Any
 import numpy as np
 
 CONDITIONS = ("nominal", "wind", "lighting", "scenery")
-LEARNED = ("privileged", "rma", "vision", "b1", "b2", "b3")
+#: Agents trained more than once (issue 22): the family's own folder is its
+#: training seed 1, the others fly from ``<weights>/<family>_s<k>``.
+TRAINING_SEEDS = {"vision": ("vision_s2", "vision_s3"), "b2": ("b2_s2", "b2_s3")}
+SEED_VARIANTS = tuple(v for members in TRAINING_SEEDS.values() for v in members)
+LEARNED = ("privileged", "rma", "vision", "b1", "b2", "b3", *SEED_VARIANTS)
 VARIANTS = ("expert", *LEARNED, "human")
 #: How ``train evaluate`` flies a variant whose folder name is not a variant
-#: of its own: the RMA agent is a vision-only agent (policy + module).
-TRAIN_VARIANT = {"rma": "vision"}
+#: of its own: the RMA agent is a vision-only agent (policy + module), and a
+#: training seed flies as its family.
+TRAIN_VARIANT = {"rma": "vision", **{v: f for f, vs in TRAINING_SEEDS.items() for v in vs}}
 LABELS = {
     "expert": "scripted expert",
     "privileged": "privileged policy (phase 1)",
@@ -71,6 +76,10 @@ LABELS = {
     "b2": "B2: last N RGB frames",
     "b3": "B3: predicted privileged, no RGB",
     "human": "human pilot",
+    "vision_s2": "vision-only, training seed 2",
+    "vision_s3": "vision-only, training seed 3",
+    "b2_s2": "B2, training seed 2",
+    "b2_s3": "B2, training seed 3",
 }
 BOOTSTRAP_SEED = 20261213
 BOOTSTRAP_SAMPLES = 2000
@@ -248,19 +257,51 @@ def paired(
     a: Sequence[Episode], b: Sequence[Episode], a_name: str, b_name: str, condition: str
 ) -> Paired | None:
     """The paired difference ``a - b`` over the seeds both have (None: none)."""
-    by_seed = {e.seed: e for e in b}
-    pairs = [(e, by_seed[e.seed]) for e in a if e.seed in by_seed]
-    if not pairs:
+    return paired_groups([a], [b], a_name, b_name, condition)
+
+
+def paired_groups(
+    a: Sequence[Sequence[Episode]],
+    b: Sequence[Sequence[Episode]],
+    a_name: str,
+    b_name: str,
+    condition: str,
+) -> Paired | None:
+    """``paired`` for agents trained more than once: each side is the mean over
+    its training seeds (one episode list per seed) on every episode seed that
+    all of them flew, so the CI is over episode seeds for the seed-averaged
+    agents (the spread between training seeds is reported beside it:
+    ``seed_spreads``). The course time is over the episode seeds every run on
+    both sides completed. One list per side is ``paired``."""
+    sides = [[{e.seed: e for e in eps} for eps in side] for side in (a, b)]
+    common = set.intersection(*(set(m) for side in sides for m in side))
+    order = [e.seed for e in a[0] if e.seed in common]
+    if not order:
         return None
-    g = np.array([x.gates_passed / x.gate_count - y.gates_passed / y.gate_count for x, y in pairs])
-    h = np.array([float(x.hits > 0) - float(y.hits > 0) for x, y in pairs])
-    done = [(x, y) for x, y in pairs if x.outcome == "success" and y.outcome == "success"]
-    t = np.array([x.time_s - y.time_s for x, y in done])
+
+    def mean(side, f) -> np.ndarray:
+        return np.array([np.mean([f(m[k]) for m in side]) for k in order])
+
+    def frac(e: Episode) -> float:
+        return e.gates_passed / e.gate_count
+
+    def hit(e: Episode) -> float:
+        return float(e.hits > 0)
+
+    g = mean(sides[0], frac) - mean(sides[1], frac)
+    h = mean(sides[0], hit) - mean(sides[1], hit)
+    done = [k for k in order if all(m[k].outcome == "success" for side in sides for m in side)]
+    t = np.array(
+        [
+            np.mean([m[k].time_s for m in sides[0]]) - np.mean([m[k].time_s for m in sides[1]])
+            for k in done
+        ]
+    )
     return Paired(
         a=a_name,
         b=b_name,
         condition=condition,
-        seeds=len(pairs),
+        seeds=len(order),
         gate_diff=float(g.mean()),
         gate_ci=_bootstrap_mean_ci(g),
         hit_diff=float(h.mean()),
@@ -269,6 +310,115 @@ def paired(
         course_time_diff_s=float(t.mean()) if len(t) else None,
         course_time_ci_s=_bootstrap_mean_ci(t) if len(t) >= 5 else None,
     )
+
+
+def family(variant: str) -> list[str]:
+    """The training seeds of a variant: itself and its ``TRAINING_SEEDS``."""
+    return [variant, *TRAINING_SEEDS.get(variant, ())]
+
+
+@dataclass
+class SeedSpread:
+    """One agent's training seeds under one condition: the gate success and
+    hit rates of each seed, their mean and their range."""
+
+    variant: str
+    condition: str
+    seeds: list[str]
+    gate_success: list[float]
+    hit_rate: list[float]
+
+    def gate_mean(self) -> float:
+        return float(np.mean(self.gate_success))
+
+    def hit_mean(self) -> float:
+        return float(np.mean(self.hit_rate))
+
+
+def seed_spreads(
+    rows: dict[tuple[str, str], Summary | str], conditions: Sequence[str]
+) -> list[SeedSpread]:
+    """Every agent with more than one training seed, under every condition
+    where all of its seeds were flown."""
+    out = []
+    for v in TRAINING_SEEDS:
+        members = family(v)
+        for c in conditions:
+            got = [rows.get((m, c)) for m in members]
+            if all(isinstance(x, Summary) for x in got):
+                out.append(
+                    SeedSpread(
+                        v, c, members, [x.gate_success_rate for x in got], [x.hit_rate for x in got]
+                    )
+                )
+    return out
+
+
+def family_paired_rows(episodes: Sequence[Episode], conditions: Sequence[str]) -> list[Paired]:
+    """The comparisons the targets name with each agent that has training seeds
+    taken as the mean over them (``vision*``, ``b2*``); only where every seed
+    of both sides was flown."""
+    out = []
+    for c in conditions:
+        mine = [e for e in episodes if e.condition == c]
+        for va, vb in COMPARISONS:
+            if va not in TRAINING_SEEDS and vb not in TRAINING_SEEDS:
+                continue
+            groups = [[[e for e in mine if e.variant == m] for m in family(v)] for v in (va, vb)]
+            if any(not g for side in groups for g in side):
+                continue
+            name = [f"{v}*" if v in TRAINING_SEEDS else v for v in (va, vb)]
+            p = paired_groups(groups[0], groups[1], name[0], name[1], c)
+            if p is not None:
+                out.append(p)
+    return out
+
+
+def seeds_markdown(spreads: Sequence[SeedSpread]) -> str:
+    if not spreads:
+        return ""
+    lines = [
+        "Training seeds (`x*` above is the mean over them): gate success and share of"
+        " episodes with a hit, mean [lowest, highest seed]:",
+        "",
+        "| agent | condition | seeds | gate success | hits |",
+        "|---|---|---|---|---|",
+    ]
+    for s in spreads:
+        lines.append(
+            f"| {LABELS.get(s.variant, s.variant)} | {s.condition} | {', '.join(s.seeds)} |"
+            f" {_pct(s.gate_mean())} [{_pct(min(s.gate_success))}, {_pct(max(s.gate_success))}] |"
+            f" {_pct(s.hit_mean())} [{_pct(min(s.hit_rate))}, {_pct(max(s.hit_rate))}] |"
+        )
+    return "\n".join(lines)
+
+
+def write_seeds_csv(path: Path, spreads: Sequence[SeedSpread]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            [
+                "variant",
+                "condition",
+                "seeds",
+                "gate_success_rates",
+                "gate_success_mean",
+                "hit_rates",
+                "hit_rate_mean",
+            ]
+        )
+        for s in spreads:
+            w.writerow(
+                [
+                    s.variant,
+                    s.condition,
+                    " ".join(s.seeds),
+                    " ".join(f"{x:.4f}" for x in s.gate_success),
+                    f"{s.gate_mean():.4f}",
+                    " ".join(f"{x:.4f}" for x in s.hit_rate),
+                    f"{s.hit_mean():.4f}",
+                ]
+            )
 
 
 def paired_rows(
@@ -701,10 +851,16 @@ def write_outputs(
         reference=config.get("reference_episodes"),
         a_suffix=config.get("a_suffix", ""),
     )
+    if config.get("reference_episodes") is None:
+        pairs += family_paired_rows(episodes, conditions)
     write_paired_csv(out / "paired.csv", pairs)
     pmd = paired_markdown(pairs, config.get("paired_title", "Paired differences:"))
     if pmd:
         note += "\n\n" + pmd
+    spreads = seed_spreads(rows, conditions)
+    if spreads:
+        write_seeds_csv(out / "seeds.csv", spreads)
+        note += "\n\n" + seeds_markdown(spreads)
     (out / "results.md").write_text(md + note + "\n")
     (out / "eval.json").write_text(
         json.dumps(
