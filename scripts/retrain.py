@@ -41,7 +41,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "train" / "configs"
 CONDITIONS = ("nominal", "wind", "lighting", "scenery")
 #: Training seeds: the vision-only agent and B2 (the closest baseline) are trained
-#: three times (issue 22), every other agent once.
+#: three times (issue 22), every other agent once; seed 1 ships as the agent,
+#: seeds 2 and 3 as <agent>_s2, <agent>_s3 (the table's training-seed rows).
 SEEDS_3 = (1, 2, 3)
 #: Recorded phase-2 bags: episodes per preset and the first seed (seeds.toml "rollouts").
 BAG_EPISODES, BAG_SEED = 10, 100
@@ -113,7 +114,7 @@ def steps() -> dict[str, Step]:
                     "data.bags": bags(bag),
                     "dynamics.init": "rma/checkpoints/latest",
                 },
-                ship=("vision", "") if k == 1 else None,
+                ship=("vision" if k == 1 else vis, ""),
                 extras=[
                     ("heads_s1", ["anticipation.json", "anticipation.safetensors"]),
                     ("tracks_s1", ["decoder.json"]),
@@ -122,9 +123,9 @@ def steps() -> dict[str, Step]:
                 else [],
             )
         )
-        # the module's anticipation heads (research/0035), carried by the shipped agent
-        s.append(Step(f"heads_s{k}", "anticipation", [vis], source=vis))
-    # the view's token decoder for the shipped vision agent (docs/view.md)
+    # the shipped vision agent's anticipation heads (research/0035) and the view's
+    # token decoder (docs/view.md); seeds 2 and 3 fly the table only
+    s.append(Step("heads_s1", "anticipation", ["vision_s1"], source="vision_s1"))
     s.append(Step("tracks_s1", "tracks", ["vision_s1"], source="vision_s1"))
     # the baselines: B1 once, B2 x3, B3 (phase 1 on truth without images, then its module)
     s.append(Step("b1", "phase1", config="phase1_b1_heading", ship=("b1", "imitation-final")))
@@ -135,7 +136,7 @@ def steps() -> dict[str, Step]:
                 "phase1",
                 config="phase1_b2_heading",
                 seed=k,
-                ship=("b2", "imitation-final") if k == 1 else None,
+                ship=("b2" if k == 1 else f"b2_s{k}", "imitation-final"),
             )
         )
     s.append(Step("b3_policy", "phase1", config="phase1_b3_heading"))

@@ -19,12 +19,13 @@ retrain = importlib.util.module_from_spec(spec)
 sys.modules["retrain"] = retrain
 spec.loader.exec_module(retrain)
 
-SHIPPED_VARIANTS = {"privileged", "rma", "vision", "b1", "b2", "b3"}
+from visdyn_bridge.evaluation import LEARNED  # noqa: E402
 
 
 def test_every_evaluated_agent_is_rebuilt_and_the_seeded_ones_three_times():
     steps = retrain.steps()
-    assert {st.ship[0] for st in steps.values() if st.ship} == SHIPPED_VARIANTS
+    # every learned row of the table, each training seed included
+    assert sorted(st.ship[0] for st in steps.values() if st.ship) == sorted(LEARNED)
     for family in ("vision_s", "b2_s", "tolerant_s"):
         seeds = sorted(st.seed for n, st in steps.items() if n.startswith(family))
         assert seeds == [1, 2, 3], family
