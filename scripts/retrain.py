@@ -307,7 +307,11 @@ def run(r: Runner, todo: list[Step], jobs: int, log_dir: Path) -> None:
             if rc != 0 or not r.done(st):
                 for p in running.values():
                     p.terminate()
-                raise SystemExit(f"retrain: step {name} failed (rc {rc}): {log_dir / name}.log")
+                why = f"failed (rc {rc})" if rc != 0 else "stopped before its last checkpoint"
+                raise SystemExit(
+                    f"retrain: step {name} {why}: {log_dir / name}.log"
+                    " (`retrain.py run` continues it)"
+                )
             finished.add(name)
             print(f"retrain: {name} done", flush=True)
         ready = [st for st in pending if all(n in finished for n in st.needs)]
