@@ -354,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs-dir", type=Path, default=ROOT / "runs")
     ap.add_argument("--prefix", default="retrain_", help="run folder prefix (default retrain_)")
     ap.add_argument("--jobs", type=int, default=1)
-    a = ap.parse_args(argv)
+    a = ap.parse_intermixed_args(argv)
     all_steps = steps()
     r = Runner(a.runs_dir.resolve(), a.prefix)
     todo = order(all_steps, a.steps or list(all_steps))

@@ -148,3 +148,10 @@ def test_a_failed_step_stops_the_run_naming_its_log(tmp_path, monkeypatch):
     monkeypatch.setattr(r, "command", lambda s: ["false"])
     with pytest.raises(SystemExit, match=r"step b1 failed \(rc 1\).*b1\.log"):
         retrain.run(r, [st], 1, tmp_path / "logs")
+
+
+def test_options_and_step_names_mix_on_the_command_line(tmp_path, capsys):
+    assert retrain.main(["list", "--runs-dir", str(tmp_path), "b1", "--prefix", "x_"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 1 and out[0].split()[:3] == ["b1", "phase1", "-"]
+    assert str(tmp_path / "x_b1") in out[0]
