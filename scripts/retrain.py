@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shutil
 import subprocess
 import sys
@@ -36,6 +35,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import toml
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bridge_py"))
+from visdyn_bridge import seeds  # noqa: E402
+from visdyn_bridge.evaluation import train_binary  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "train" / "configs"
@@ -164,11 +167,15 @@ def bags(step: str) -> list[str]:
 
 
 class Runner:
+    @property
+    def exe(self) -> Path:
+        """The trainer: ``$VISDYN_TRAIN_BIN``, else this target folder's (the
+        evaluation harness's rule, ``train_binary``)."""
+        return train_binary()
+
     def __init__(self, runs: Path, prefix: str):
         self.runs = runs
         self.prefix = prefix
-        self.exe = Path(os.environ.get("CARGO_TARGET_DIR", Path.home() / ".cache/visdyn/target"))
-        self.exe = self.exe / "release" / "train"
 
     # where a step's output lives
     def run_dir(self, st: Step) -> Path:
@@ -258,7 +265,7 @@ class Runner:
                 "--agent",
                 self.agent_dir(st.source),
                 "--seed",
-                "5000",
+                str(seeds.block("validation").first),
                 "--probe-episodes",
                 "20",
                 "--out",
@@ -272,8 +279,7 @@ class Runner:
         return [str(self.exe), phase, "--config", str(path), "--name", d.name, *common]
 
     def agent_dir(self, step: str) -> str:
-        d = self.runs / f"{self.prefix}{step}" / "checkpoints"
-        return str(d / (d / "latest").read_text().strip())
+        return self.path(f"{step}/checkpoints/latest")
 
 
 def order(all_steps: dict[str, Step], wanted: list[str]) -> list[Step]:
