@@ -3,7 +3,8 @@
     python scripts/retrain.py list              # the steps, their runs, and which are done
     python scripts/retrain.py run [STEP ...]    # run the steps not done yet (all by default),
                                                 # each with the steps it needs first
-    python scripts/retrain.py ship              # copy the finished agents into models/shipped
+    python scripts/retrain.py ship [STEP ...]   # copy the finished agents (all by default)
+                                                # into models/shipped
 
 Every step is a command of the project (``train phase1``, ``train phase2``,
 ``scripts/record_rollouts.sh``, ``train anticipation``) on a config built from
@@ -278,6 +279,16 @@ class Runner:
         path, _ = self.config(st)
         return [str(self.exe), phase, "--config", str(path), "--name", d.name, *common]
 
+    def shown(self, p: Path) -> str:
+        """``p`` relative to the repository root when it is under its runs/
+        folder (a symlink there included), else as it is."""
+        for base, name in ((ROOT.resolve(), ""), ((ROOT / "runs").resolve(), "runs")):
+            try:
+                return str(Path(name) / p.resolve().relative_to(base))
+            except ValueError:
+                continue
+        return str(p)
+
     def agent_dir(self, step: str) -> str:
         return self.path(f"{step}/checkpoints/latest")
 
@@ -333,24 +344,46 @@ def run(r: Runner, todo: list[Step], jobs: int, log_dir: Path) -> None:
         time.sleep(2)
 
 
-def ship(r: Runner, all_steps: dict[str, Step]) -> None:
-    shipped = [st for st in all_steps.values() if st.ship is not None]
+def ship(
+    r: Runner,
+    all_steps: dict[str, Step],
+    names: list[str] | None = None,
+    dest_root: Path | None = None,
+) -> list[str]:
+    """Copies the finished agents into ``dest_root`` (models/shipped) with
+    ship_model.sh: every shipped step, or only the named ones (step names, as
+    ``list`` shows them). Nothing is copied while any of them, or a step whose
+    files go into one (the vision agent's heads and decoder), is unfinished.
+    Returns the agent folders written."""
+    dest_root = dest_root or ROOT / "models" / "shipped"
+    if names:
+        unknown = [n for n in names if n not in all_steps or all_steps[n].ship is None]
+        if unknown:
+            agents = [n for n, st in all_steps.items() if st.ship is not None]
+            raise SystemExit(f"retrain: {unknown} ship nothing; the shipped steps: {agents}")
+        shipped = [all_steps[n] for n in names]
+    else:
+        shipped = [st for st in all_steps.values() if st.ship is not None]
     for st in shipped:
         for n in [st.name, *(e for e, _ in st.extras)]:
             if not r.done(all_steps[n]):
                 raise SystemExit(f"retrain: {n} is not done, nothing shipped")
+    written = []
     for st in shipped:
         dest, ck = st.ship
         args = [
             str(ROOT / "scripts" / "ship_model.sh"),
-            str(r.run_dir(st)),
-            str(ROOT / "models" / "shipped" / dest),
+            r.shown(r.run_dir(st)),
+            str(dest_root / dest),
         ]
-        subprocess.run(args + ([ck] if ck else []), check=True)
+        # from the repository root, so that provenance.json names runs/... not this machine's path
+        subprocess.run(args + ([ck] if ck else []), check=True, cwd=ROOT)
         for step, files in st.extras:
             src = r.run_dir(all_steps[step])
             for f in files:
-                shutil.copy(src / f, ROOT / "models" / "shipped" / dest / f)
+                shutil.copy(src / f, dest_root / dest / f)
+        written.append(dest)
+    return written
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -360,6 +393,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs-dir", type=Path, default=ROOT / "runs")
     ap.add_argument("--prefix", default="retrain_", help="run folder prefix (default retrain_)")
     ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument(
+        "--shipped-dir",
+        type=Path,
+        default=ROOT / "models" / "shipped",
+        help="where `ship` copies the agents (default models/shipped)",
+    )
     a = ap.parse_intermixed_args(argv)
     all_steps = steps()
     r = Runner(a.runs_dir.resolve(), a.prefix)
@@ -374,7 +413,8 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit("retrain: --jobs must be >= 1")
         run(r, todo, a.jobs, r.runs / "retrain" / "logs")
         return 0
-    ship(r, all_steps)
+    for dest in ship(r, all_steps, a.steps, a.shipped_dir):
+        print(f"retrain: shipped {a.shipped_dir / dest}")
     return 0
 
 

@@ -142,6 +142,35 @@ def test_nothing_is_shipped_while_a_shipped_step_is_unfinished(tmp_path, monkeyp
     assert calls == []
 
 
+def test_ship_copies_only_the_named_finished_agents(tmp_path):
+    # a finished B1 run: its last checkpoint and the imitation-final it ships
+    r = retrain.Runner(tmp_path / "runs", "retrain_")
+    steps = retrain.steps()
+    _, cfg = r.config(steps["b1"])
+    run = tmp_path / "runs" / "retrain_b1"
+    _fake_checkpoint(run, "iter-000151", {"iteration": 151}, cfg)
+    ck = run / "checkpoints" / "imitation-final"
+    ck.mkdir()
+    (ck / "policy.safetensors").write_bytes(b"weights")
+    (ck / "policy.json").write_text("{}")
+    (ck / "provenance.json").write_text(json.dumps({"run": "runs/retrain_b1", "seed": 1}))
+    shipped = tmp_path / "shipped"
+    # a step that ships nothing, and one whose extras (the heads) are not done
+    with pytest.raises(SystemExit, match=r"\['bags_b3'\] ship nothing"):
+        retrain.ship(r, steps, ["bags_b3"], shipped)
+    with pytest.raises(SystemExit, match="vision_s1 is not done, nothing shipped"):
+        retrain.ship(r, steps, ["b1", "vision_s1"], shipped)
+    assert not shipped.exists()
+    assert retrain.ship(r, steps, ["b1"], shipped) == ["b1"]
+    assert (shipped / "b1" / "policy.safetensors").read_bytes() == b"weights"
+    prov = json.loads((shipped / "b1" / "provenance.json").read_text())
+    assert prov["seed"] == 1
+    assert prov["shipped"]["checkpoint_dir"] == str(ck)
+    assert sorted(p.name for p in shipped.iterdir()) == ["b1"]
+    # under the repository's runs/ the record names runs/..., not this machine's path
+    assert r.shown(retrain.ROOT / "runs" / "no_such_run") == "runs/no_such_run"
+
+
 def test_a_failed_step_stops_the_run_naming_its_log(tmp_path, monkeypatch):
     r = retrain.Runner(tmp_path, "retrain_")
     st = retrain.steps()["b1"]
