@@ -382,6 +382,10 @@ def ship(
             src = r.run_dir(all_steps[step])
             for f in files:
                 shutil.copy(src / f, dest_root / dest / f)
+        # the shipped record names runs/NAME, not this machine's runs folder
+        for f in [*(dest_root / dest).glob("*.toml"), dest_root / dest / "provenance.json"]:
+            text = f.read_text()
+            f.write_text(text.replace(f"{r.runs}/", "runs/"))
         written.append(dest)
     return written
 

@@ -153,7 +153,7 @@ def test_ship_copies_only_the_named_finished_agents(tmp_path):
     ck.mkdir()
     (ck / "policy.safetensors").write_bytes(b"weights")
     (ck / "policy.json").write_text("{}")
-    (ck / "provenance.json").write_text(json.dumps({"run": "runs/retrain_b1", "seed": 1}))
+    (ck / "provenance.json").write_text(json.dumps({"run": str(run), "seed": 1}))
     shipped = tmp_path / "shipped"
     # a step that ships nothing, and one whose extras (the heads) are not done
     with pytest.raises(SystemExit, match=r"\['bags_b3'\] ship nothing"):
@@ -165,7 +165,10 @@ def test_ship_copies_only_the_named_finished_agents(tmp_path):
     assert (shipped / "b1" / "policy.safetensors").read_bytes() == b"weights"
     prov = json.loads((shipped / "b1" / "provenance.json").read_text())
     assert prov["seed"] == 1
-    assert prov["shipped"]["checkpoint_dir"] == str(ck)
+    # the record names the runs folder as runs/, not where it lies on this machine
+    assert prov["run"] == "runs/retrain_b1"
+    assert prov["shipped"]["checkpoint_dir"] == "runs/retrain_b1/checkpoints/imitation-final"
+    assert str(tmp_path) not in (shipped / "b1" / "phase1_config.toml").read_text()
     assert sorted(p.name for p in shipped.iterdir()) == ["b1"]
     # under the repository's runs/ the record names runs/..., not this machine's path
     assert r.shown(retrain.ROOT / "runs" / "no_such_run") == "runs/no_such_run"
