@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import shlex
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,8 +86,12 @@ def command(config: dict, section: Section) -> str:
     ablation = config.get("ablation", "")
     if ablation:
         parts.append(f"--ablation {ablation}")
+    if config.get("episodes_from"):
+        parts.append(f"--episodes-from {config['episodes_from']}")
     if config.get("reference"):
         parts.append(f"--reference {config['reference']}")
+    if config.get("label"):
+        parts.append(f"--label {shlex.quote(config['label'])}")
     implied = _ablation_overrides(ablation)
     for key, value in config.get("overrides", {}).items():
         if implied.get(key, object()) != value:
@@ -110,7 +115,8 @@ def section_text(root: Path, section: Section) -> str:
     flown = datetime.datetime.fromtimestamp(config["unix_s"], datetime.UTC)
     lines = [
         f"**{section.title}**: {config['episodes_per_condition']} seeded episodes per preset"
-        f" (seeds {config['seeds'][0]}..{config['seeds'][-1]}), flown"
+        f" (seeds {config['seeds'][0]}..{config['seeds'][-1]}),"
+        f" {'paired' if config.get('episodes_from') else 'flown'}"
         f" {flown:%Y-%m-%d %H:%M} UTC by",
         f"`{command(config, section)}`",
         f"(outputs in [{section.out}]({section.out})):",

@@ -159,6 +159,43 @@ def test_the_oracle_yaw_is_flown_only_as_its_named_ablation(tmp_path):
     assert "`expert (oracle_yaw)` - `expert`" in text
 
 
+def test_two_earlier_outputs_are_paired_without_flying(tmp_path):
+    """--episodes-from: the oracle's worth as trained agents against retrained
+    ones (issue 22 item 5) pairs two recorded outputs; a missing or repeated
+    episode is an error, and nothing is flown to fill it."""
+    small = {"course.num_gates": 2, "time_limit_s": 6.0}
+    a_dir, b_dir = tmp_path / "a", tmp_path / "b"
+    a, _, _ = evaluate(["expert"], ["nominal"], [3, 4], a_dir, workers=1, overrides=small,
+                       plots=False, ablation="oracle_yaw")  # fmt: skip
+    b, _, _ = evaluate(["expert"], ["nominal"], [3, 4], b_dir, workers=1, overrides=small,
+                       plots=False)  # fmt: skip
+    eps, _, text = evaluate(["expert"], ["nominal"], [3, 4], tmp_path / "ab", plots=False,
+                            episodes_from=a_dir, reference=b_dir,
+                            label="trained with face_gate")  # fmt: skip
+    assert [(e.seed, e.gates_passed, e.hits) for e in eps] == [
+        (e.seed, e.gates_passed, e.hits) for e in a
+    ]
+    cfg = json.loads((tmp_path / "ab" / "eval.json").read_text())["config"]
+    assert (cfg["episodes_from"], cfg["reference"]) == (str(a_dir), str(b_dir))
+    with open(tmp_path / "ab" / "paired.csv") as f:
+        (row,) = list(csv.DictReader(f))
+    assert (row["a"], row["b"]) == ("expert (trained with face_gate)", "expert")
+    want = sum(x.gates_passed - y.gates_passed for x, y in zip(a, b, strict=True)) / 10
+    assert float(row["gate_success_diff"]) == pytest.approx(want)
+    assert "each row trained with face_gate minus the same agent in" in text
+    with pytest.raises(
+        EvaluationError, match=r"lacks 1 of expert's episodes \(first: nominal, seed 5\)"
+    ):
+        evaluate(["expert"], ["nominal"], [3, 4, 5], tmp_path / "x", plots=False,
+                 episodes_from=a_dir)  # fmt: skip
+    rows = (a_dir / "episodes.csv").read_text().splitlines()
+    (a_dir / "episodes.csv").write_text("\n".join([*rows, rows[-1]]) + "\n")
+    with pytest.raises(EvaluationError, match="repeats expert's episodes"):
+        evaluate(["expert"], ["nominal"], [3, 4], tmp_path / "x", plots=False,
+                 episodes_from=a_dir)  # fmt: skip
+    assert not (tmp_path / "x").exists(), "nothing written on an error"
+
+
 def test_a_learned_agent_is_flown_by_the_rust_evaluator_and_counted_the_same_way(tmp_path):
     import shutil
     from pathlib import Path

@@ -1064,13 +1064,18 @@ def evaluate(
     reuse: bool = False,
     ablation: str = "",
     reference: Path | None = None,
+    episodes_from: Path | None = None,
+    label: str = "",
 ) -> tuple[list[Episode], dict[tuple[str, str], Summary | str], str]:
     """Flies (or, with ``reuse``, takes from ``out/.cache`` what an earlier run
     flew for the same weights, seeds, conditions and overrides) and writes the
     outputs. ``ablation`` = "oracle_yaw" flies the named ablation (the yaw
     towards the true gate, ORACLE_YAW_OVERRIDES); with ``reference`` (an
     earlier output folder on the same seeds) the paired differences are each
-    variant against itself there, else the comparisons the targets name."""
+    variant against itself there, else the comparisons the targets name.
+    ``episodes_from`` (an earlier output folder) flies nothing: every variant's
+    episodes come from its ``episodes.csv`` (with ``reference``: two earlier
+    outputs paired, ``label`` naming this side's rows)."""
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise EvaluationError(f"unknown variants {unknown}; known: {list(VARIANTS)}")
@@ -1093,6 +1098,11 @@ def evaluate(
     except ValueError as e:
         raise EvaluationError(f"--set: {e}") from e
     ref_eps = read_episodes_csv(reference / "episodes.csv") if reference else None
+    from_eps = (
+        read_episodes_csv(episodes_from / "episodes.csv", "--episodes-from")
+        if episodes_from
+        else None
+    )
     episodes: list[Episode] = []
     rows: dict[tuple[str, str], Summary | str] = {}
     tracks: dict[str, dict[str, Any]] = {}
@@ -1107,7 +1117,9 @@ def evaluate(
         }
 
     for v in variants:
-        if v == "expert":
+        if from_eps is not None:
+            eps = recorded_episodes(from_eps, v, conditions, seeds, episodes_from)
+        elif v == "expert":
             k = key(v, None)
             eps = cached_episodes(out, v, k) if reuse else None
             if eps is None:
@@ -1148,13 +1160,17 @@ def evaluate(
         "ablation": ablation,
         "seed_block": _seed_block(seeds),
     }
+    if episodes_from is not None:
+        config["episodes_from"] = str(episodes_from)
     if ref_eps is not None:
         config["reference"] = str(reference)
         config["reference_episodes"] = ref_eps
         config["comparisons"] = [(v, v) for v in variants if v not in ("human",)]
-        config["a_suffix"] = f" ({ablation})" if ablation else " (this run)"
+        config["a_suffix"] = f" ({label or ablation or 'this run'})"
+        if label:
+            config["label"] = label
         config["paired_title"] = (
-            f"Paired differences, each row {ablation or 'here'} minus the same agent in"
+            f"Paired differences, each row {label or ablation or 'here'} minus the same agent in"
             f" `{reference}` (same seeds):"
         )
     else:
@@ -1181,17 +1197,42 @@ def _seed_block(seeds: Sequence[int]) -> str | None:
     return None if b is None else f"the {b.name!r} block"
 
 
-def read_episodes_csv(path: Path) -> list[Episode]:
+def read_episodes_csv(path: Path, what: str = "--reference") -> list[Episode]:
     """The episodes of an earlier output's ``episodes.csv``."""
     try:
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
     except OSError as e:
-        raise EvaluationError(f"--reference: {path} unreadable: {e}") from e
+        raise EvaluationError(f"{what}: {path} unreadable: {e}") from e
     try:
         return [episode_from_record(r["variant"], r) for r in rows]
     except (KeyError, ValueError) as e:
-        raise EvaluationError(f"--reference: {path}: not an episodes.csv ({e})") from e
+        raise EvaluationError(f"{what}: {path}: not an episodes.csv ({e})") from e
+
+
+def recorded_episodes(
+    recorded: Sequence[Episode],
+    variant: str,
+    conditions: Sequence[str],
+    seeds: Sequence[int],
+    source: Path | None,
+) -> list[Episode]:
+    """``variant``'s episodes among ``recorded``, one per condition and seed:
+    an EvaluationError names what is missing (nothing is flown to fill it)."""
+    want = {(c, int(s)) for c in conditions for s in seeds}
+    eps = [e for e in recorded if e.variant == variant and (e.condition, e.seed) in want]
+    missing = want - {(e.condition, e.seed) for e in eps}
+    if len(eps) != len(want) and not missing:
+        raise EvaluationError(
+            f"--episodes-from: {source}/episodes.csv repeats {variant}'s episodes"
+        )
+    if missing:
+        c, s = min(missing)
+        raise EvaluationError(
+            f"--episodes-from: {source}/episodes.csv lacks {len(missing)} of {variant}'s"
+            f" episodes (first: {c}, seed {s})"
+        )
+    return sorted(eps, key=lambda e: (list(conditions).index(e.condition), e.seed))
 
 
 def flight_inputs(agent: Path | None) -> list[tuple[str, Path]]:
@@ -1302,6 +1343,14 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="an earlier output folder on the same seeds: paired differences against it",
     )
+    ap.add_argument(
+        "--episodes-from",
+        type=Path,
+        default=None,
+        help="fly nothing: take every variant's episodes from this earlier output folder"
+        " (with --reference, two earlier outputs paired)",
+    )
+    ap.add_argument("--label", default="", help="this side's name in the paired rows")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--out", type=Path, default=Path("results/eval"))
     ap.add_argument("--human", type=Path, default=Path("runs/human"), help="teleop run logs")
@@ -1333,6 +1382,8 @@ def main(argv: list[str] | None = None) -> int:
             reuse=args.reuse,
             ablation=args.ablation,
             reference=args.reference,
+            episodes_from=args.episodes_from,
+            label=args.label,
         )
     except EvaluationError as e:
         print(f"evaluation: {e}", file=sys.stderr)
