@@ -2,9 +2,10 @@
 seeds are flown again, from the shipped weights, by the code of this checkout
 (the harness's own entry points: the Python expert on World, `train evaluate`
 for the learned agents), and each episode must end exactly as the committed
-`results/eval/episodes.csv` says (and, for the oracle-yaw ablation,
-`results/eval_oracle_yaw/episodes.csv`): outcome, gates passed, hits and the
-time to the step. A change that was meant to change no flight (a refactor, a new
+`results/eval/episodes.csv` says: outcome, gates passed, hits and the time to
+the step. (`results/eval_oracle_yaw` is the flights of the agents of
+2026-12-21, trained with the oracle yaw and no longer shipped: a record, not
+re-flown here.) A change that was meant to change no flight (a refactor, a new
 layer) cannot pass unnoticed, and a change that does change flights says so
 here until the table is flown again (`make evaluate`).
 
@@ -17,25 +18,23 @@ import pytest
 from conftest import ROOT
 
 from visdyn_bridge import seeds
-from visdyn_bridge.evaluation import run_expert, run_learned
-from visdyn_bridge.sim.config import ORACLE_YAW_OVERRIDES
+from visdyn_bridge.evaluation import LEARNED, run_expert, run_learned
 
 TABLE = ROOT / "results" / "eval" / "episodes.csv"
-ORACLE_TABLE = ROOT / "results" / "eval_oracle_yaw" / "episodes.csv"
 SHIPPED = ROOT / "models" / "shipped"
 #: The table's first seeds (the test block); nominal and wind (wind changes the physics).
 SEEDS = tuple(seeds.block("test").seeds[:2])
 CONDITIONS = ("nominal", "wind")
 
 
-def table_rows(variant: str, table=TABLE) -> dict[tuple[str, int], dict[str, str]]:
-    with open(table) as f:
+def table_rows(variant: str) -> dict[tuple[str, int], dict[str, str]]:
+    with open(TABLE) as f:
         rows = [r for r in csv.DictReader(f) if r["variant"] == variant]
     return {(r["condition"], int(r["seed"])): r for r in rows}
 
 
-def check(variant: str, episodes, table_path=TABLE) -> None:
-    table = table_rows(variant, table_path)
+def check(variant: str, episodes) -> None:
+    table = table_rows(variant)
     assert len(episodes) == len(SEEDS) * len(CONDITIONS)
     for e in episodes:
         want = table[(e.condition, e.seed)]
@@ -52,15 +51,7 @@ def test_the_expert_flies_the_tables_episodes():
     check("expert", run_expert(CONDITIONS, SEEDS, 1, {}))
 
 
-@pytest.mark.parametrize("variant", ["privileged", "rma", "vision", "b1", "b2", "b3"])
+@pytest.mark.parametrize("variant", LEARNED)
 def test_a_shipped_agent_flies_the_tables_episodes(variant, tmp_path):
     eps = run_learned(variant, SHIPPED / variant, CONDITIONS, SEEDS, 2, {}, tmp_path)
     check(variant, eps)
-
-
-@pytest.mark.parametrize("variant", ["privileged", "vision"])
-def test_the_oracle_yaw_ablation_flies_its_tables_episodes(variant, tmp_path):
-    eps = run_learned(
-        variant, SHIPPED / variant, CONDITIONS, SEEDS, 2, dict(ORACLE_YAW_OVERRIDES), tmp_path
-    )
-    check(variant, eps, ORACLE_TABLE)
