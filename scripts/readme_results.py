@@ -39,28 +39,43 @@ class Section:
     note: str = ""  # what a reader must know before reading the table
 
 
-ORACLE_NOTE = (
-    "Every shipped agent was trained with the yaw that turned the camera towards the"
-    " true gate (`face_gate`, an oracle; [research/0026](research/0026-yaw-rule.md))."
-    " They fly here under the rule that reads nothing but the pilot's own command"
-    ' (`control.yaw_mode = "command"`, the default since 2026-12-21), which they never'
-    " saw in training; the agents retrained under it replace them (issue 22)."
+TABLE_NOTE = (
+    "Every agent here was trained, and is flown, under the yaw rule that reads nothing"
+    ' but the pilot\'s own command (`control.yaw_mode = "command"`;'
+    " [research/0026](research/0026-yaw-rule.md)), rebuilt by `python scripts/retrain.py`"
+    " ([docs/training.md](docs/training.md); where each agent's weights came from:"
+    " its `provenance.json`). `vision_s2`, `vision_s3`, `b2_s2`, `b2_s3` are the same"
+    " recipes with training seeds 2 and 3; the `vision*` and `b2*` rows of the paired"
+    " table compare their mean over the three training seeds."
+)
+
+WORTH_NOTE = (
+    "The agents of 2026-12-21, trained and flown with the yaw that turned the camera"
+    " towards the true gate (`face_gate`, an oracle; their flights:"
+    " [results/eval_oracle_yaw](results/eval_oracle_yaw), their weights: `models/shipped/`"
+    " at commit 6671e7d), against the same rows of the table above on the same seeds."
+    " A positive difference is what the recipe took from the oracle. The recipe was also"
+    " re-chosen under the new rule, on validation seeds (16-pixel patches and N = 8:"
+    " [research/0032](research/0032-fewer-tokens.md),"
+    " [0036](research/0036-retrain.md)), so the difference is the oracle and that"
+    " change together."
 )
 
 SECTIONS = (
-    Section("Full task (5 gates, projectiles)", "results/eval", DEFAULT_WEIGHTS, ORACLE_NOTE),
+    Section("Full task (5 gates, projectiles)", "results/eval", DEFAULT_WEIGHTS, TABLE_NOTE),
     Section(
-        "What the oracle yaw was worth (the same agents and seeds, flown with `face_gate`)",
-        "results/eval_oracle_yaw",
+        "What the oracle yaw was worth (the recipe trained and flown with `face_gate`,"
+        " against its agents retrained without it)",
+        "results/oracle_yaw_worth",
         DEFAULT_WEIGHTS,
-        "The named ablation `oracle_yaw`, against the table above; a positive"
-        " difference is what the agents took from the oracle.",
+        WORTH_NOTE,
     ),
     Section(
         "Reduced task (one gate, no projectiles)",
         "results/eval_reduced",
         "models/shipped/reduced",
-        "Trained with the oracle yaw too, in the world frame.",
+        "Trained with the oracle yaw, in the world frame, and flown here under the"
+        " command yaw (not retrained: the retrain rebuilds the full task's agents).",
     ),
 )
 
