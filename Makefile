@@ -16,7 +16,7 @@ help:
 	@echo "make bench-inference  policy + dynamics and DINOv2 in Rust vs PyTorch (bench/results/inference.json)"
 	@echo "make bench-latency [ARGS=--flight-ablation oracle_yaw]  transport (with and without the view), every learned variant real time vs lockstep (bench/results/latency.json)"
 	@echo "make expert-eval  the scripted expert on 100 seeds x presets (docs/sim.md)"
-	@echo "make evaluate  variants x condition presets -> results/eval (table, CSV, plots); EPISODES=100"
+	@echo "make evaluate  variants x condition presets -> results/eval (table, CSV, plots); EPISODES=100, ARGS=--reuse"
 	@echo "make pictures  course overviews and onboard strips per preset (docs/img)"
 	@echo "make train-phase1 CONFIG=train/configs/phase1_reduced.toml [NAME=...] [ARGS=...]  phase-1 PPO (docs/training.md)"
 	@echo "make bench-ppo  phase-1 PPO steps/s vs the raw env and SB3 (bench/results/ppo.json)"
@@ -75,7 +75,7 @@ EPISODES ?= 100
 evaluate: setup
 	@$(ENV) cargo build --release --locked -p visdyn-train --bin train && \
 	  VISDYN_TRAIN_BIN="$$CARGO_TARGET_DIR/release/train" \
-	  python -m visdyn_bridge.evaluation --episodes $(EPISODES) --out results/eval
+	  python -m visdyn_bridge.evaluation --episodes $(EPISODES) --out results/eval $(ARGS)
 
 bags: setup
 	@$(ENV) cargo build --locked -p visdyn_bag_tools -p visdyn-bags -p visdyn_nodes --bins && \
