@@ -33,7 +33,8 @@ seed=${VISDYN_DEMO_SEED:-3}
 episodes=${VISDYN_DEMO_EPISODES:-1}
 out=${VISDYN_DEMO_OUT:-runs/demo}
 mkdir -p "$out"
-rm -rf "$out/bag"
+# the previous demo's outputs (bag_view refuses to overwrite a scene file)
+rm -rf "$out/bag" "$out/scene.mcap"
 vision=(objects:=predicted dynamics_model:=learned policy:=learned)
 if [ "${VISDYN_DEMO_POLICY:-auto}" = expert ]; then
   policy_args=(policy:=scripted_expert)
