@@ -26,7 +26,10 @@ def test_the_privileged_policy_and_the_rma_module_compose_into_the_rma_agent(tmp
     out = tmp_path / "agent"
     compose_agent.compose(SHIPPED / "privileged", RMA, out)
     assert _digests(out) == _digests(RMA)
-    assert {f.name for f in out.glob("*.json")} == {f.name for f in (RMA).glob("*.json")}
+    # the models' files; where a trained agent's weights came from
+    # (provenance.json) is not composed: COMPOSED.txt names the two folders
+    models = {f.name for f in RMA.glob("*.json")} - {"provenance.json"}
+    assert {f.name for f in out.glob("*.json")} == models
     assert "privileged" in (out / "COMPOSED.txt").read_text()
 
 

@@ -66,11 +66,17 @@ def test_the_readme_table_says_what_summary_csv_says():
     with open(ROOT / "results" / "eval" / "summary.csv") as f:
         rows = list(csv.DictReader(f))
     assert {r["variant"] for r in rows} >= {"expert", "privileged", "vision", "b1", "b2", "b3"}
-    header = next(line for line in table.splitlines() if line.startswith("| variant |"))
-    conditions = [c.strip() for c in header.strip("|").split("|")[1:]]
-    lines = {
-        line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("|")
-    }
+    # the main table: from its header to the first line that is not a row (the
+    # paired and training-seed tables below it repeat the labels)
+    all_lines = table.splitlines()
+    start = next(i for i, line in enumerate(all_lines) if line.startswith("| variant |"))
+    main = []
+    for line in all_lines[start:]:
+        if not line.startswith("|"):
+            break
+        main.append(line)
+    conditions = [c.strip() for c in main[0].strip("|").split("|")[1:]]
+    lines = {line.split("|")[1].strip(): line for line in main}
     pct = lambda x: f"{100 * float(x):.0f}%"  # noqa: E731
     for r in rows:
         cells = [c.strip() for c in lines[LABELS[r["variant"]]].strip("|").split("|")[1:]]
