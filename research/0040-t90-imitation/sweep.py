@@ -6,6 +6,7 @@ it can run beside other work.
 
   python research/0040-t90-imitation/sweep.py OUT.json NAME=k:v,k:v ...
 """
+
 import json
 import subprocess
 import sys
@@ -20,19 +21,33 @@ sys.path.insert(0, str(ROOT / "bench"))
 import ppo_time_to_90 as t90  # noqa: E402
 
 
-
 def run(exe: Path, runs: Path, name: str, imitation: dict, iterations: int) -> list:
     cfg = tomllib.loads(t90.REDUCED.read_text())
-    cfg["run"].update(name=name, total_steps=iterations * 512, update_threads=2,
-                      checkpoint_every=1_000_000)
+    cfg["run"].update(
+        name=name, total_steps=iterations * 512, update_threads=2, checkpoint_every=1_000_000
+    )
     cfg["eval"] = {"every": 1, "episodes": t90.EVAL_EPISODES, "seed": t90.EVAL_SEED}
     cfg["model"] = tomllib.loads(t90.BENCH.read_text())["model"]
     cfg["imitation"] = {"iterations": t90.IMITATION_ITERATIONS, "beta_start": 1.0, **imitation}
     path = runs / f"{name}.toml"
     path.write_text(toml.dumps(cfg))
-    subprocess.run([str(exe), "phase1", "--config", str(path), "--runs-dir", str(runs),
-                    "--name", name, "--no-plot", "--log-every", "0"], check=True,
-                   stdout=subprocess.DEVNULL)
+    subprocess.run(
+        [
+            str(exe),
+            "phase1",
+            "--config",
+            str(path),
+            "--runs-dir",
+            str(runs),
+            "--name",
+            name,
+            "--no-plot",
+            "--log-every",
+            "0",
+        ],
+        check=True,
+        stdout=subprocess.DEVNULL,
+    )
     rows = t90._rows(runs / name / "eval.csv")
     return [[int(r["global_step"]), float(r["success_rate"])] for r in rows]
 

@@ -49,6 +49,8 @@ for p in sys.argv[1:]:
     print(f"{'/'.join(p.split('/')[-3:-1])}: passes {len(az)}, next gate in view {inv}/{len(az)}")
 allaz.sort()
 n = len(allaz)
-print(f"all: passes {n}, next gate in view {sum(a < 30 for a in allaz) / n:.2f}, "
-      f"|az| median {allaz[n // 2]:.0f} deg, p90 {allaz[int(0.9 * n)]:.0f} deg, "
-      f"within 45 deg {sum(a < 45 for a in allaz) / n:.2f}")
+print(
+    f"all: passes {n}, next gate in view {sum(a < 30 for a in allaz) / n:.2f}, "
+    f"|az| median {allaz[n // 2]:.0f} deg, p90 {allaz[int(0.9 * n)]:.0f} deg, "
+    f"within 45 deg {sum(a < 45 for a in allaz) / n:.2f}"
+)
