@@ -224,13 +224,20 @@ fn a_policy_flies_with_the_speed_cap_its_checkpoint_carries() {
 
 #[test]
 fn checkpoints_older_than_the_speed_cap_field_load_with_the_cap_they_were_trained_with() {
+    // the shipped privileged policy as a trainer before the field wrote it:
+    // the same weights, its policy.json without config.speed_cap_mps
     let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/shipped/privileged");
-    let json = std::fs::read_to_string(shipped.join("policy.json")).unwrap();
-    assert!(
-        !json.contains("speed_cap_mps"),
-        "the shipped agent predates the field"
-    );
-    let a = LearnedPolicy::load_trained(&shipped, ObjectSource::Privileged, None).unwrap();
+    let dir = folder("before_speed_cap");
+    for f in ["policy.safetensors", "encoder.json", "encoder.safetensors"] {
+        std::fs::copy(shipped.join(f), dir.path().join(f)).unwrap();
+    }
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shipped.join("policy.json")).unwrap())
+            .unwrap();
+    let config = json["config"].as_object_mut().unwrap();
+    assert_eq!(config.remove("speed_cap_mps"), Some(serde_json::json!(3.0)));
+    std::fs::write(dir.path().join("policy.json"), json.to_string()).unwrap();
+    let a = LearnedPolicy::load_trained(dir.path(), ObjectSource::Privileged, None).unwrap();
     assert_eq!(
         a.trained_speed_cap_mps(),
         visdyn_models::SPEED_CAP_BEFORE_FIELD_MPS
