@@ -32,7 +32,9 @@ faster of the two, named in ``sb3_time_to_90_policy``);
 (``..._at_least`` then bounds it).
 
 Ours runs rollouts with ``run.torch_threads`` (the env workers need the other
-core) and the update with ``run.update_threads`` (the workers are idle then).
+core) and the update with ``run.update_threads`` (the workers are idle then);
+with ``ppo.overlap`` (both configs) each PPO update runs on one thread beside
+the next iteration's rollout (docs/training.md, "Overlapped updates").
 
 Prints human lines, then ONE JSON line (also ``bench/results/ppo.json``):
 medians, ``overhead_vs_raw_env = 1 - steps_per_s / raw_env_steps_per_s``,
@@ -267,6 +269,7 @@ def main() -> int:
             "env_steps_per_rep": run["total_steps"],
             "torch_threads": run["torch_threads"],
             "update_threads": run.get("update_threads", run["torch_threads"]),
+            "overlap": ppo.get("overlap", False),
         },
         "targets": {
             "overhead_vs_raw_env_max": 0.5,

@@ -62,6 +62,8 @@ def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
     cfg["run"]["total_steps"] = 10_000_000  # the budget stops it
     cfg["run"]["update_threads"] = 2
     cfg["run"]["checkpoint_every"] = 1_000_000
+    # each PPO update beside the next rollout, as bench_ppo.toml's
+    cfg["ppo"]["overlap"] = tomllib.loads(BENCH.read_text())["ppo"].get("overlap", False)
     cfg["eval"] = {"every": EVAL_EVERY_ITERATIONS, "episodes": EVAL_EPISODES, "seed": EVAL_SEED}
     # the model of the benchmark's image task (bench_ppo.toml: 16 image tokens)
     cfg["model"] = tomllib.loads(BENCH.read_text())["model"]

@@ -79,6 +79,39 @@ impl SelfAttention {
         ); // (batch, heads, tokens, head_dim)
         o.transpose(1, 2).reshape([b, t, d]).apply(&self.proj)
     }
+
+    /// [`Self::forward`]'s output for the first token only, `(batch, 1, dim)`:
+    /// its query against every token's key and value. The same function for
+    /// that row (the fused `qkv` weight split into its q and kv rows); rounding
+    /// differs, matmul shapes do.
+    pub(crate) fn forward_first(&self, x: &Tensor, mask: Option<&Tensor>) -> Tensor {
+        let s = x.size();
+        let (b, t, d) = (s[0], s[1], s[2]);
+        let hd = d / self.heads;
+        let (w, bias) = (&self.qkv.ws, self.qkv.bs.as_ref());
+        // (batch, heads, 1, head_dim)
+        let q = x
+            .narrow(1, 0, 1)
+            .linear(&w.narrow(0, 0, d), bias.map(|b| b.narrow(0, 0, d)))
+            .reshape([b, 1, self.heads, hd])
+            .transpose(1, 2);
+        // (2, batch, heads, tokens, head_dim)
+        let kv = x
+            .linear(&w.narrow(0, d, 2 * d), bias.map(|b| b.narrow(0, d, 2 * d)))
+            .reshape([b, t, 2, self.heads, hd])
+            .permute([2, 0, 3, 1, 4]);
+        let o = Tensor::scaled_dot_product_attention(
+            &q,
+            &kv.get(0),
+            &kv.get(1),
+            mask,
+            0.0,
+            false,
+            None,
+            false,
+        ); // (batch, heads, 1, head_dim)
+        o.transpose(1, 2).reshape([b, 1, d]).apply(&self.proj)
+    }
 }
 
 /// Multi-head cross-attention: queries from `x`, keys/values from `memory`.
@@ -150,6 +183,15 @@ impl Block {
     pub(crate) fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> Tensor {
         let x = x + self.attn.forward(&x.apply(&self.norm1), mask);
         &x + self.mlp.forward(&x.apply(&self.norm2))
+    }
+
+    /// [`Self::forward`]'s first token only, `(batch, 1, dim)`: what a readout
+    /// of the last block's first token needs (its attention over every token,
+    /// its residual and MLP), ~1/tokens of the block's query, projection and
+    /// MLP work.
+    pub(crate) fn forward_first(&self, x: &Tensor, mask: Option<&Tensor>) -> Tensor {
+        let x0 = x.narrow(1, 0, 1) + self.attn.forward_first(&x.apply(&self.norm1), mask);
+        &x0 + self.mlp.forward(&x0.apply(&self.norm2))
     }
 }
 

@@ -394,6 +394,20 @@ impl Policy {
 
     /// [`Self::forward`] without the input checks (inputs must be valid).
     pub fn forward_unchecked(&self, input: &PolicyInput<'_>) -> PolicyOutput {
+        self.forward_impl(input, false)
+    }
+
+    /// [`Self::forward_unchecked`] with the last block computed for the readout
+    /// token only (the heads read nothing else): the same function, to float
+    /// rounding, for ~40% less transformer work at 22 tokens, forward and
+    /// backward. The trainer's path (rollouts and updates, issue 26); the
+    /// nodes fly [`Self::forward`], so a shipped agent's flights stay
+    /// bit-identical to those its results were measured on.
+    pub fn forward_readout(&self, input: &PolicyInput<'_>) -> PolicyOutput {
+        self.forward_impl(input, true)
+    }
+
+    fn forward_impl(&self, input: &PolicyInput<'_>, readout_only: bool) -> PolicyOutput {
         let d = self.config.d_model;
         let b = input.prev_action.size()[0];
         let te = &self.type_embed.ws; // (types, d)
@@ -442,8 +456,13 @@ impl Policy {
         keep.push(Tensor::ones([b, 1], opts));
         let mut x = Tensor::cat(&parts, 1); // (batch, tokens, d)
         let mask = masked.then(|| attention_mask(&Tensor::cat(&keep, 1)));
-        for blk in &self.blocks {
-            x = blk.forward(&x, mask.as_ref());
+        let last = self.blocks.len().saturating_sub(1);
+        for (i, blk) in self.blocks.iter().enumerate() {
+            x = if readout_only && i == last {
+                blk.forward_first(&x, mask.as_ref())
+            } else {
+                blk.forward(&x, mask.as_ref())
+            };
         }
         let h = x.select(1, 0).apply(&self.norm); // (batch, d)
         let mean = h.apply(&self.actor_mean);

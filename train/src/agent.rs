@@ -93,6 +93,24 @@ impl Agent {
         trained
     }
 
+    /// `src`'s weights (an agent of the same config) copied into this one:
+    /// the policy, and the patch encoder where it has one (a frozen DINOv2 is
+    /// the same in both).
+    pub fn copy_weights_from(&self, src: &Agent) {
+        fn copy(dst: &tch::nn::VarStore, src: &tch::nn::VarStore) {
+            let from = src.variables();
+            for (name, mut t) in dst.variables() {
+                t.copy_(&from[&name]);
+            }
+        }
+        tch::no_grad(|| {
+            copy(&self.policy.vs, &src.policy.vs);
+            if let (Encoder::Patch(d), Encoder::Patch(s)) = (&self.encoder, &src.encoder) {
+                copy(&d.vs, &s.vs);
+            }
+        });
+    }
+
     /// Named trainable parameters, sorted by name (`policy/...`, `encoder/...`).
     pub fn named_parameters(&self) -> Vec<(String, Tensor)> {
         let mut out: Vec<(String, Tensor)> = self
@@ -177,7 +195,7 @@ impl Agent {
             }),
             futures,
         };
-        self.policy.model.forward_unchecked(&input)
+        self.policy.model.forward_readout(&input)
     }
 
     /// [`Self::forward`] with `imitation.token_noise`: the privileged MLP's object
@@ -229,7 +247,7 @@ impl Agent {
             objects: uses_objects.then_some(objects),
             futures: futures.as_ref(),
         };
-        self.policy.model.forward_unchecked(&input)
+        self.policy.model.forward_readout(&input)
     }
 }
 

@@ -149,6 +149,17 @@ pub struct PpoConfig {
     /// Adam epsilon (CleanRL: 1e-5).
     #[serde(default = "adam_eps")]
     pub adam_eps: f64,
+    /// Overlap each PPO update with the next iteration's rollout: the rollout
+    /// flies a copy of the policy from before the update, so the batch it
+    /// collects is one update behind the policy that learns from it (lag 1),
+    /// and that update uses the decoupled PPO objective (Hilton et al. 2022):
+    /// the clip is around the policy at the update's start, the samples
+    /// weighted by its probability over the rollout policy's. Iterations that
+    /// end in a checkpoint, the imitation iterations and the switch do not
+    /// overlap (a resumed run repeats the unbroken one). Off: CleanRL's PPO,
+    /// every batch on-policy.
+    #[serde(default)]
+    pub overlap: bool,
 }
 
 /// The models: policy variant and sizes, vision encoder.

@@ -26,7 +26,7 @@ use crate::run::{
 };
 use visdyn_nodes::learned::ObjectSource;
 
-pub const METRICS_COLUMNS: [&str; 27] = [
+pub const METRICS_COLUMNS: [&str; 30] = [
     "iteration",
     "global_step",
     "charts/learning_rate",
@@ -54,6 +54,11 @@ pub const METRICS_COLUMNS: [&str; 27] = [
     "losses/kl_ref",
     "charts/kl_coef",
     "charts/actor_lr_frac",
+    // ppo.overlap: 1 where the batch was collected by the policy from before
+    // the last update; then the mean and max of pi_prox / pi_behaviour
+    "ppo/lagged",
+    "ppo/behaviour_weight_mean",
+    "ppo/behaviour_weight_max",
 ];
 /// Columns that depend on the wall clock (excluded when runs are compared).
 pub const WALL_CLOCK_COLUMNS: [&str; 5] = [
@@ -279,13 +284,13 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
     if let (Some(d), Some(init)) = (&cfg.finetune.dynamics, &cfg.model.init_from) {
         crate::in_loop::check_token_space(init, d)?;
     }
-    let agent = Agent::new(cfg, Device::Cpu)?;
+    let mut agent = Agent::new(cfg, Device::Cpu)?;
     if let (Some(init), None) = (&cfg.model.init_from, &resume_from) {
         load_weights(&agent, init)
             .with_context(|| format!("model.init_from {}", init.display()))?;
     }
     let named = agent.trained_parameters(&cfg.model.freeze);
-    let params: Vec<Tensor> = named.iter().map(|(_, t)| t.shallow_clone()).collect();
+    let mut params: Vec<Tensor> = named.iter().map(|(_, t)| t.shallow_clone()).collect();
     let mut adam = Adam::new(&params, cfg.ppo.adam_eps);
     let state = match &resume_from {
         Some(ck) => Some(resume(ck, run_dir, &agent, &named, &mut adam)?),
@@ -301,6 +306,15 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
     let mut im_data = imitation_data(cfg, run_dir, &envs, state.as_ref(), iteration0)?;
     let mut eval_pool: Option<EnvPool> = None;
     let mut reference: Option<Agent> = None;
+    // ppo.overlap: the rollout's copy of the policy (made before any
+    // iteration's seed: its initialisation draws from libtorch's generator),
+    // and the batch it collected during the last update
+    let actor = if cfg.ppo.overlap {
+        Some(Agent::new(cfg, Device::Cpu)?)
+    } else {
+        None
+    };
+    let mut prefetched: Option<Prefetched> = None;
 
     let bar = progress_bar(
         opts.progress,
@@ -336,7 +350,10 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         if finetune.is_some() && cfg.finetune.active() && reference.is_none() {
             reference = Some(start_finetune(cfg, run_dir, &agent)?);
         }
-        tch::manual_seed(iteration_seed(cfg.run.seed, iteration));
+        // a batch collected during the last update (ppo.overlap) was seeded then
+        if prefetched.is_none() {
+            tch::manual_seed(iteration_seed(cfg.run.seed, iteration));
+        }
         if !schedule.imitating {
             envs.drop_expert_labels(cfg)?;
         }
@@ -359,31 +376,46 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         });
 
         // ---- rollout ---------------------------------------------------------
-        let batch = collect(
-            cfg,
-            &agent,
-            &mut envs,
-            &schedule,
-            &mut global_step,
-            &mut logs.episodes,
-        )?;
-        let rollout_s = it_start.elapsed().as_secs_f64();
+        let (mut batch, rollout_s) = match prefetched.take() {
+            Some(p) => {
+                global_step = p.global_step;
+                (p.batch, p.rollout_s)
+            }
+            None => {
+                let b = collect(
+                    cfg,
+                    &agent,
+                    &mut envs,
+                    &schedule,
+                    &mut global_step,
+                    &mut logs.episodes,
+                    None,
+                )?;
+                (b, it_start.elapsed().as_secs_f64())
+            }
+        };
+        let update_start = Instant::now();
 
         // ---- optimize the policy and value network ----------------------------
-        let update_threads = cfg.run.update_threads.unwrap_or(cfg.run.torch_threads);
-        tch::set_num_threads(update_threads);
-        let mut step = |loss: &Tensor| {
-            optimizer_step_scaled(
-                &params,
-                &mut adam,
-                loss,
-                cfg.ppo.max_grad_norm,
-                schedule.lr,
-                lr_scale.as_deref(),
-            )
+        // ppo.overlap: the next iteration's rollout runs beside this update,
+        // on a copy of the policy as it is before it (see PpoConfig::overlap)
+        let overlap = match &actor {
+            Some(a) if overlaps(cfg, iteration) && !opts.stop.load(Ordering::SeqCst) => Some(a),
+            _ => None,
         };
         let update = if schedule.imitating {
-            imitation_update(
+            tch::set_num_threads(cfg.run.update_threads.unwrap_or(cfg.run.torch_threads));
+            let mut step = |loss: &Tensor| {
+                optimizer_step_scaled(
+                    &params,
+                    &mut adam,
+                    loss,
+                    cfg.ppo.max_grad_norm,
+                    schedule.lr,
+                    lr_scale.as_deref(),
+                )
+            };
+            let u = imitation_update(
                 cfg,
                 &agent,
                 &batch,
@@ -391,19 +423,83 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                 iteration,
                 run_dir,
                 &mut step,
-            )?
-        } else {
-            let ph = finetune.expect("a PPO iteration");
-            let reg = match &reference {
-                Some(r) if ph.kl_coef > 0.0 => {
-                    Some((reference_outputs(cfg, r, &batch), ph.kl_coef))
-                }
-                _ => None,
+            )?;
+            tch::set_num_threads(cfg.run.torch_threads);
+            u
+        } else if let Some(actor) = overlap {
+            let next = iteration + 1;
+            actor.copy_weights_from(&agent);
+            // the next iteration's seed, and its rollout's draws, now: the
+            // update beside it draws from libtorch's generator too
+            tch::manual_seed(iteration_seed(cfg.run.seed, next));
+            let noise = Tensor::randn(
+                [cfg.ppo.num_steps as i64, cfg.env.num_envs as i64, 3],
+                (Kind::Float, Device::Cpu),
+            );
+            let next_schedule = Schedule::of(cfg, next);
+            let mut next_step = global_step;
+            let update_in = UpdateIn {
+                cfg,
+                agent: &mut agent,
+                batch: &mut batch,
+                reference: reference.as_mut(),
+                params: &mut params,
+                adam: &mut adam,
+                iteration,
+                run_dir,
+                lr: schedule.lr,
+                lr_scale: lr_scale.as_deref(),
+                finetune: finetune.expect("a PPO iteration"),
             };
-            ppo_update(cfg, &agent, &batch, iteration, run_dir, ph, reg, &mut step)?
+            let (update, next_batch) = std::thread::scope(|s| {
+                let worker = s.spawn(move || {
+                    // both sides on one thread each: the cores are the env
+                    // workers', the rollout's and this update's
+                    tch::set_num_threads(1);
+                    update_in.run()
+                });
+                let t0 = Instant::now();
+                let b = collect(
+                    cfg,
+                    actor,
+                    &mut envs,
+                    &next_schedule,
+                    &mut next_step,
+                    &mut logs.episodes,
+                    Some(&noise),
+                );
+                let secs = t0.elapsed().as_secs_f64();
+                let u = worker.join().expect("the update thread panicked");
+                (u, b.map(|b| (b, secs)))
+            });
+            let (mut next_batch, secs) = next_batch?;
+            next_batch.lagged = true;
+            prefetched = Some(Prefetched {
+                batch: next_batch,
+                rollout_s: secs,
+                global_step: next_step,
+            });
+            update?
+        } else {
+            tch::set_num_threads(cfg.run.update_threads.unwrap_or(cfg.run.torch_threads));
+            let u = UpdateIn {
+                cfg,
+                agent: &mut agent,
+                batch: &mut batch,
+                reference: reference.as_mut(),
+                params: &mut params,
+                adam: &mut adam,
+                iteration,
+                run_dir,
+                lr: schedule.lr,
+                lr_scale: lr_scale.as_deref(),
+                finetune: finetune.expect("a PPO iteration"),
+            }
+            .run()?;
+            tch::set_num_threads(cfg.run.torch_threads);
+            u
         };
-        tch::set_num_threads(cfg.run.torch_threads);
-        let update_s = it_start.elapsed().as_secs_f64() - rollout_s;
+        let update_s = update_start.elapsed().as_secs_f64();
 
         // ---- record -----------------------------------------------------------
         let wall = wall_before + start.elapsed().as_secs_f64();
@@ -438,6 +534,14 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         // ---- checkpoint ---------------------------------------------------------
         summary.iterations = iteration;
         summary.global_step = global_step;
+        // a stop with the next batch already collected waits for its update
+        // (the checkpoint's env cursors are past it)
+        let stop = stop && prefetched.is_none();
+        debug_assert!(
+            prefetched.is_none()
+                || !(iteration % cfg.run.checkpoint_every == 0 || last_iter || switch_iter),
+            "no overlap into a checkpoint"
+        );
         if iteration % cfg.run.checkpoint_every == 0 || last_iter || stop || switch_iter {
             let mut csv_bytes = logs.flush()?;
             if let (Some(d), true) = (im_data.as_mut(), schedule.imitating) {
@@ -492,6 +596,79 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         p.close();
     }
     Ok(summary)
+}
+
+/// A batch collected during the last iteration's update (`ppo.overlap`).
+struct Prefetched {
+    batch: Batch,
+    rollout_s: f64,
+    /// The env steps counted once it is in.
+    global_step: u64,
+}
+
+/// Whether iteration `it`'s update overlaps iteration `it + 1`'s rollout
+/// (`ppo.overlap`): both are PPO iterations and `it` ends in no checkpoint (a
+/// checkpoint holds no batch in flight). An evaluation after `it` flies the
+/// updated policy on its own pool once the update is done, the next batch
+/// waiting. A function of the config and the iteration alone, so a resumed
+/// run overlaps where the unbroken one did.
+pub fn overlaps(cfg: &TrainConfig, it: u64) -> bool {
+    let k_im = cfg.imitation.iterations;
+    cfg.ppo.overlap
+        && it > k_im
+        && it < cfg.num_iterations()
+        && !it.is_multiple_of(cfg.run.checkpoint_every)
+}
+
+/// One PPO update's inputs, movable to the thread it runs on beside an
+/// overlapped rollout (libtorch's tensors are `Send`, not `Sync`: the thread
+/// holds them by `&mut`).
+struct UpdateIn<'a> {
+    cfg: &'a TrainConfig,
+    agent: &'a mut Agent,
+    batch: &'a mut Batch,
+    reference: Option<&'a mut Agent>,
+    params: &'a mut Vec<Tensor>,
+    adam: &'a mut Adam,
+    iteration: u64,
+    run_dir: &'a Path,
+    lr: f64,
+    lr_scale: Option<&'a [f64]>,
+    finetune: FinetunePhase,
+}
+
+impl UpdateIn<'_> {
+    fn run(self) -> anyhow::Result<UpdateStats> {
+        let (cfg, ph) = (self.cfg, self.finetune);
+        let params: &[Tensor] = self.params;
+        let adam = self.adam;
+        let mut step = |loss: &Tensor| {
+            optimizer_step_scaled(
+                params,
+                adam,
+                loss,
+                cfg.ppo.max_grad_norm,
+                self.lr,
+                self.lr_scale,
+            )
+        };
+        let reg = match &self.reference {
+            Some(r) if ph.kl_coef > 0.0 => {
+                Some((reference_outputs(cfg, r, self.batch), ph.kl_coef))
+            }
+            _ => None,
+        };
+        ppo_update(
+            cfg,
+            self.agent,
+            self.batch,
+            self.iteration,
+            self.run_dir,
+            ph,
+            reg,
+            &mut step,
+        )
+    }
 }
 
 /// The in-run evaluation (`eval.*` seeds, on `pool`, made at the first one)
@@ -651,6 +828,9 @@ impl Logs {
             fmt_f(mean(&u.kl_ref)),
             fmt_f(schedule.finetune.map(|f| f.kl_coef)),
             fmt_f(schedule.finetune.map(|f| f.actor_lr_frac)),
+            (batch.lagged as u8).to_string(),
+            fmt_f(u.behaviour_weight.map(|w| w.0)),
+            fmt_f(u.behaviour_weight.map(|w| w.1)),
         ])?;
         Ok(format!(
             "return {} success {} episodes {} sps {sps:.0} wall {wall:.0}s",
@@ -854,6 +1034,9 @@ pub struct Batch {
     values: Vec<f32>,
     returns: Vec<f32>,
     finished: Vec<EpisodeStats>,
+    /// Collected by the policy from before the last update (`ppo.overlap`):
+    /// the update takes the decoupled objective.
+    lagged: bool,
 }
 
 /// `num_steps` steps of every env: PPO's rollout (the policy's Gaussian
@@ -861,6 +1044,10 @@ pub struct Batch {
 /// the expert with probability beta, every visited observation labelled, the
 /// student on noisy object tokens where `imitation.token_noise` says); GAE on
 /// the rewards.
+/// `noise` `(num_steps, envs, 3)`: the standard-normal draws of the action
+/// samples, drawn before (an overlapped rollout: the update beside it draws
+/// from libtorch's generator too); none: one `randn_like` per step.
+#[allow(clippy::too_many_arguments)]
 fn collect(
     cfg: &TrainConfig,
     agent: &Agent,
@@ -868,6 +1055,7 @@ fn collect(
     schedule: &Schedule,
     global_step: &mut u64,
     episodes_csv: &mut Csv,
+    noise: Option<&Tensor>,
 ) -> anyhow::Result<Batch> {
     let num_envs = cfg.env.num_envs;
     let num_steps = cfg.ppo.num_steps;
@@ -901,7 +1089,7 @@ fn collect(
         in_loop,
         cmd_vel,
     } = envs;
-    for _step in 0..num_steps {
+    for step in 0..num_steps {
         *global_step += num_envs as u64;
         if let Some(h) = &history.hist {
             b_hist.push(h.shallow_clone());
@@ -937,7 +1125,11 @@ fn collect(
                 ),
             };
             let std = out.log_std.exp();
-            let action = &out.mean + &std * out.mean.randn_like();
+            let z = match noise {
+                Some(z) => z.get(step as i64),
+                None => out.mean.randn_like(),
+            };
+            let action = &out.mean + &std * z;
             let logp = gaussian_log_prob(&action, &out.mean, &out.log_std);
             (action, logp, out.value, out.mean)
         });
@@ -1059,6 +1251,7 @@ fn collect(
         values,
         returns,
         finished,
+        lagged: false,
     })
 }
 
@@ -1123,6 +1316,8 @@ struct UpdateStats {
     on_policy: OnPolicyError,
     /// Fine-tuning: KL(pi || pi_ref) of each minibatch.
     kl_ref: Vec<f64>,
+    /// A lagged batch: the mean and max of pi_prox / pi_behaviour over it.
+    behaviour_weight: Option<(f64, f64)>,
 }
 
 /// The imitation iterations' update: the policy's mean fitted to the expert's
@@ -1240,6 +1435,20 @@ fn ppo_update(
         norm_adv: cfg.ppo.norm_adv,
     };
     let mut stats = UpdateStats::default();
+    // a lagged batch (ppo.overlap): the clip is around the policy as it is now
+    // (proximal), each sample weighted by pi_prox / pi_behaviour (Hilton et
+    // al. 2022, decoupled PPO); an on-policy batch: pi_prox is pi_behaviour
+    let (old_logp, weights) = if b.lagged {
+        let prox = proximal_log_prob(cfg, agent, b);
+        let w = (&prox - &b.logp).exp();
+        stats.behaviour_weight = Some((
+            w.mean(Kind::Float).double_value(&[]),
+            w.max().double_value(&[]),
+        ));
+        (prox, Some(w))
+    } else {
+        (b.logp.shallow_clone(), None)
+    };
     'epochs: for epoch in 0..cfg.ppo.update_epochs {
         let perm = Tensor::randperm(batch_size as i64, (Kind::Int64, Device::Cpu));
         for (mb, start_i) in (0..batch_size).step_by(minibatch_size).enumerate() {
@@ -1250,12 +1459,13 @@ fn ppo_update(
             let entropy = gaussian_entropy(&out.log_std);
             let mut parts = ppo_loss(
                 &new_logp,
-                &b.logp.index_select(0, &idx),
+                &old_logp.index_select(0, &idx),
                 &b.advantages.index_select(0, &idx),
                 &out.value,
                 &b.values_t.index_select(0, &idx),
                 &b.returns_t.index_select(0, &idx),
                 &entropy,
+                weights.as_ref().map(|w| w.index_select(0, &idx)).as_ref(),
                 coefs,
             );
             if phase.critic_only {
@@ -1336,6 +1546,28 @@ fn start_finetune(cfg: &TrainConfig, run_dir: &Path, agent: &Agent) -> anyhow::R
 
 /// `<run>/reference/`: the policy PPO started from (fine-tuning's pi_ref).
 pub const REFERENCE: &str = "reference";
+
+/// log pi(action) of every sample of the batch under `agent` as it is now (no
+/// gradient), in minibatch-sized chunks: the proximal policy of a lagged
+/// batch's update.
+fn proximal_log_prob(cfg: &TrainConfig, agent: &Agent, b: &Batch) -> Tensor {
+    let n = b.actions.size()[0];
+    let chunk = cfg.minibatch_size() as i64;
+    let mut out = Vec::new();
+    tch::no_grad(|| {
+        for start in (0..n).step_by(chunk as usize) {
+            let len = chunk.min(n - start);
+            let idx = Tensor::arange_start(start, start + len, (Kind::Int64, Device::Cpu));
+            let o = b.forward(agent, &idx);
+            out.push(gaussian_log_prob(
+                &b.actions.index_select(0, &idx),
+                &o.mean,
+                &o.log_std,
+            ));
+        }
+    });
+    Tensor::cat(&out, 0)
+}
 
 /// pi_ref's mean and log std on every sample of the batch (no gradient), in
 /// minibatch-sized chunks.

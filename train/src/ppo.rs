@@ -94,6 +94,9 @@ pub struct LossCoefs {
 }
 
 /// CleanRL's PPO loss for one minibatch (all `(batch,)`; `entropy` per sample).
+/// `weights`: per-sample weights of the clipped surrogate (decoupled PPO's
+/// pi_prox / pi_behaviour, with `old_logprob` the proximal policy's); none:
+/// CleanRL's, every weight 1.
 #[allow(clippy::too_many_arguments)]
 pub fn ppo_loss(
     new_logprob: &Tensor,
@@ -103,6 +106,7 @@ pub fn ppo_loss(
     old_value: &Tensor,
     returns: &Tensor,
     entropy: &Tensor,
+    weights: Option<&Tensor>,
     c: LossCoefs,
 ) -> LossParts {
     let logratio = new_logprob - old_logprob;
@@ -124,7 +128,11 @@ pub fn ppo_loss(
     };
     let pg1 = -&adv * &ratio;
     let pg2 = -&adv * ratio.clamp(1.0 - c.clip_coef, 1.0 + c.clip_coef);
-    let pg_loss = pg1.maximum(&pg2).mean(Kind::Float);
+    let pg = pg1.maximum(&pg2);
+    let pg_loss = match weights {
+        Some(w) => (pg * w).mean(Kind::Float),
+        None => pg.mean(Kind::Float),
+    };
     let v_loss = if c.clip_vloss {
         let unclipped = (new_value - returns).square();
         let clipped = old_value + (new_value - old_value).clamp(-c.clip_coef, c.clip_coef);

@@ -117,8 +117,41 @@ fn ppo_loss_matches_cleanrl() {
             &t("old_value"),
             &t("returns"),
             &ent,
+            None,
             coefs,
         );
+        // decoupled PPO's weights: all 1 is CleanRL's loss; 2 doubles the surrogate
+        let ones = Tensor::ones_like(&new_lp);
+        let w1 = ppo_loss(
+            &new_lp,
+            &old_lp,
+            &t("advantages"),
+            &t("new_value"),
+            &t("old_value"),
+            &t("returns"),
+            &ent,
+            Some(&ones),
+            coefs,
+        );
+        let w2 = ppo_loss(
+            &new_lp,
+            &old_lp,
+            &t("advantages"),
+            &t("new_value"),
+            &t("old_value"),
+            &t("returns"),
+            &ent,
+            Some(&(&ones * 2.0)),
+            coefs,
+        );
+        assert_eq!(w1.pg_loss.double_value(&[]), p.pg_loss.double_value(&[]));
+        assert_eq!(w1.loss.double_value(&[]), p.loss.double_value(&[]));
+        let (pg, pg2) = (p.pg_loss.double_value(&[]), w2.pg_loss.double_value(&[]));
+        assert!(
+            (pg2 - 2.0 * pg).abs() <= 1e-6 * (1.0 + pg.abs()),
+            "{pg2} vs 2 x {pg}"
+        );
+        assert_eq!(w2.v_loss.double_value(&[]), p.v_loss.double_value(&[]));
         let e = &case["expected"];
         for (name, got) in [
             ("loss", &p.loss),
