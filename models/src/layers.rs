@@ -43,6 +43,12 @@ pub(crate) fn attention_mask(keep: &Tensor) -> Tensor {
     keep.unsqueeze(1).unsqueeze(1)
 }
 
+/// Scaled dot-product attention, `(batch, heads, queries | keys, head_dim)`,
+/// no dropout, not causal; `mask` from [`attention_mask`].
+fn attend(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Tensor {
+    Tensor::scaled_dot_product_attention(q, k, v, mask, 0.0, false, None, false)
+}
+
 /// Multi-head self-attention with a fused `qkv` projection.
 #[derive(Debug)]
 pub(crate) struct SelfAttention {
@@ -67,16 +73,7 @@ impl SelfAttention {
             .apply(&self.qkv)
             .reshape([b, t, 3, self.heads, d / self.heads])
             .permute([2, 0, 3, 1, 4]);
-        let o = Tensor::scaled_dot_product_attention(
-            &qkv.get(0),
-            &qkv.get(1),
-            &qkv.get(2),
-            mask,
-            0.0,
-            false,
-            None,
-            false,
-        ); // (batch, heads, tokens, head_dim)
+        let o = attend(&qkv.get(0), &qkv.get(1), &qkv.get(2), mask); // (batch, heads, tokens, head_dim)
         o.transpose(1, 2).reshape([b, t, d]).apply(&self.proj)
     }
 
@@ -100,16 +97,7 @@ impl SelfAttention {
             .linear(&w.narrow(0, d, 2 * d), bias.map(|b| b.narrow(0, d, 2 * d)))
             .reshape([b, t, 2, self.heads, hd])
             .permute([2, 0, 3, 1, 4]);
-        let o = Tensor::scaled_dot_product_attention(
-            &q,
-            &kv.get(0),
-            &kv.get(1),
-            mask,
-            0.0,
-            false,
-            None,
-            false,
-        ); // (batch, heads, 1, head_dim)
+        let o = attend(&q, &kv.get(0), &kv.get(1), mask); // (batch, heads, 1, head_dim)
         o.transpose(1, 2).reshape([b, 1, d]).apply(&self.proj)
     }
 }
@@ -146,16 +134,7 @@ impl CrossAttention {
             .apply(&self.kv)
             .reshape([b, keys, 2, self.heads, hd])
             .permute([2, 0, 3, 1, 4]);
-        let o = Tensor::scaled_dot_product_attention(
-            &q,
-            &kv.get(0),
-            &kv.get(1),
-            mask,
-            0.0,
-            false,
-            None,
-            false,
-        );
+        let o = attend(&q, &kv.get(0), &kv.get(1), mask);
         o.transpose(1, 2).reshape([b, t, d]).apply(&self.proj)
     }
 }

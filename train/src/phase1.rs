@@ -426,18 +426,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             )?;
             tch::set_num_threads(cfg.run.torch_threads);
             u
-        } else if let Some(actor) = overlap {
-            let next = iteration + 1;
-            actor.copy_weights_from(&agent);
-            // the next iteration's seed, and its rollout's draws, now: the
-            // update beside it draws from libtorch's generator too
-            tch::manual_seed(iteration_seed(cfg.run.seed, next));
-            let noise = Tensor::randn(
-                [cfg.ppo.num_steps as i64, cfg.env.num_envs as i64, 3],
-                (Kind::Float, Device::Cpu),
-            );
-            let next_schedule = Schedule::of(cfg, next);
-            let mut next_step = global_step;
+        } else {
             let update_in = UpdateIn {
                 cfg,
                 agent: &mut agent,
@@ -451,53 +440,56 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                 lr_scale: lr_scale.as_deref(),
                 finetune: finetune.expect("a PPO iteration"),
             };
-            let (update, next_batch) = std::thread::scope(|s| {
-                let worker = s.spawn(move || {
-                    // both sides on one thread each: the cores are the env
-                    // workers', the rollout's and this update's
-                    tch::set_num_threads(1);
-                    update_in.run()
-                });
-                let t0 = Instant::now();
-                let b = collect(
-                    cfg,
-                    actor,
-                    &mut envs,
-                    &next_schedule,
-                    &mut next_step,
-                    &mut logs.episodes,
-                    Some(&noise),
-                );
-                let secs = t0.elapsed().as_secs_f64();
-                let u = worker.join().expect("the update thread panicked");
-                (u, b.map(|b| (b, secs)))
-            });
-            let (mut next_batch, secs) = next_batch?;
-            next_batch.lagged = true;
-            prefetched = Some(Prefetched {
-                batch: next_batch,
-                rollout_s: secs,
-                global_step: next_step,
-            });
-            update?
-        } else {
-            tch::set_num_threads(cfg.run.update_threads.unwrap_or(cfg.run.torch_threads));
-            let u = UpdateIn {
-                cfg,
-                agent: &mut agent,
-                batch: &mut batch,
-                reference: reference.as_mut(),
-                params: &mut params,
-                adam: &mut adam,
-                iteration,
-                run_dir,
-                lr: schedule.lr,
-                lr_scale: lr_scale.as_deref(),
-                finetune: finetune.expect("a PPO iteration"),
+            match overlap {
+                Some(actor) => {
+                    let next = iteration + 1;
+                    actor.copy_weights_from(update_in.agent);
+                    // the next iteration's seed, and its rollout's draws, now:
+                    // the update beside it draws from libtorch's generator too
+                    tch::manual_seed(iteration_seed(cfg.run.seed, next));
+                    let noise = Tensor::randn(
+                        [cfg.ppo.num_steps as i64, cfg.env.num_envs as i64, 3],
+                        (Kind::Float, Device::Cpu),
+                    );
+                    let next_schedule = Schedule::of(cfg, next);
+                    let mut next_step = global_step;
+                    let (update, next_batch) = std::thread::scope(|s| {
+                        let worker = s.spawn(move || {
+                            // one thread each: the cores are the env workers',
+                            // the rollout's and this update's
+                            tch::set_num_threads(1);
+                            update_in.run()
+                        });
+                        let t0 = Instant::now();
+                        let b = collect(
+                            cfg,
+                            actor,
+                            &mut envs,
+                            &next_schedule,
+                            &mut next_step,
+                            &mut logs.episodes,
+                            Some(&noise),
+                        );
+                        let secs = t0.elapsed().as_secs_f64();
+                        let u = worker.join().expect("the update thread panicked");
+                        (u, b.map(|b| (b, secs)))
+                    });
+                    let (mut next_batch, secs) = next_batch?;
+                    next_batch.lagged = true;
+                    prefetched = Some(Prefetched {
+                        batch: next_batch,
+                        rollout_s: secs,
+                        global_step: next_step,
+                    });
+                    update?
+                }
+                None => {
+                    tch::set_num_threads(cfg.run.update_threads.unwrap_or(cfg.run.torch_threads));
+                    let u = update_in.run()?;
+                    tch::set_num_threads(cfg.run.torch_threads);
+                    u
+                }
             }
-            .run()?;
-            tch::set_num_threads(cfg.run.torch_threads);
-            u
         };
         let update_s = update_start.elapsed().as_secs_f64();
 

@@ -109,41 +109,23 @@ fn ppo_loss_matches_cleanrl() {
             vf_coef: k["vf_coef"].as_f64().unwrap(),
             norm_adv: k["norm_adv"].as_bool().unwrap(),
         };
-        let p = ppo_loss(
-            &new_lp,
-            &old_lp,
-            &t("advantages"),
-            &t("new_value"),
-            &t("old_value"),
-            &t("returns"),
-            &ent,
-            None,
-            coefs,
-        );
+        let loss = |weights: Option<&Tensor>| {
+            ppo_loss(
+                &new_lp,
+                &old_lp,
+                &t("advantages"),
+                &t("new_value"),
+                &t("old_value"),
+                &t("returns"),
+                &ent,
+                weights,
+                coefs,
+            )
+        };
+        let p = loss(None);
         // decoupled PPO's weights: all 1 is CleanRL's loss; 2 doubles the surrogate
         let ones = Tensor::ones_like(&new_lp);
-        let w1 = ppo_loss(
-            &new_lp,
-            &old_lp,
-            &t("advantages"),
-            &t("new_value"),
-            &t("old_value"),
-            &t("returns"),
-            &ent,
-            Some(&ones),
-            coefs,
-        );
-        let w2 = ppo_loss(
-            &new_lp,
-            &old_lp,
-            &t("advantages"),
-            &t("new_value"),
-            &t("old_value"),
-            &t("returns"),
-            &ent,
-            Some(&(&ones * 2.0)),
-            coefs,
-        );
+        let (w1, w2) = (loss(Some(&ones)), loss(Some(&(&ones * 2.0))));
         assert_eq!(w1.pg_loss.double_value(&[]), p.pg_loss.double_value(&[]));
         assert_eq!(w1.loss.double_value(&[]), p.loss.double_value(&[]));
         let (pg, pg2) = (p.pg_loss.double_value(&[]), w2.pg_loss.double_value(&[]));
