@@ -1232,7 +1232,8 @@ def recorded_episodes(
             f"--episodes-from: {source}/episodes.csv lacks {len(missing)} of {variant}'s"
             f" episodes (first: {c}, seed {s})"
         )
-    return sorted(eps, key=lambda e: (list(conditions).index(e.condition), e.seed))
+    rank = {c: i for i, c in enumerate(conditions)}
+    return sorted(eps, key=lambda e: (rank[e.condition], e.seed))
 
 
 def flight_inputs(agent: Path | None) -> list[tuple[str, Path]]:

@@ -474,6 +474,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
                         let u = worker.join().expect("the update thread panicked");
                         (u, b.map(|b| (b, secs)))
                     });
+                    // the worker's setting may be process-wide (libtorch's own pool)
+                    tch::set_num_threads(cfg.run.torch_threads);
                     let (mut next_batch, secs) = next_batch?;
                     next_batch.lagged = true;
                     prefetched = Some(Prefetched {

@@ -126,7 +126,7 @@ fn the_policy_acts_in_the_sim_configs_command_frame() {
     )
     .unwrap();
     assert_eq!(heading.policy_config().frame, CommandFrame::Heading);
-    // the reduced task's policy (models/shipped/reduced) predates the heading frame
+    // the reduced task's policy (models/shipped/reduced) flies the world frame
     let world =
         TrainConfig::load(&common::repo_root().join("train/configs/phase1_reduced.toml")).unwrap();
     assert_eq!(world.policy_config().frame, CommandFrame::World);
@@ -235,6 +235,11 @@ fn unknown_keys_name_the_key() {
     assert!(e.contains("extra"), "{e}");
     let e = error_of(&base().replace("[sim.course]\nnum_gates", "[sim.course]\nnum_gatez"));
     assert!(e.contains("SimConfig.course.num_gatez"), "{e}");
+    // a switch that is not a bool (`ppo.overlap = "yes"`)
+    let text = base().replace("clip_coef = 0.2", "clip_coef = 0.2\noverlap = \"yes\"");
+    assert_ne!(text, base());
+    let e = error_of(&text);
+    assert!(e.contains("overlap") && e.contains("bool"), "{e}");
 }
 
 #[test]
