@@ -18,7 +18,7 @@ help:
 	@echo "make expert-eval  the scripted expert on 100 seeds x presets (docs/sim.md)"
 	@echo "make evaluate  variants x condition presets -> results/eval (table, CSV, plots); EPISODES=100, ARGS=--reuse"
 	@echo "make pictures  course overviews and onboard strips per preset (docs/img)"
-	@echo "make train-phase1 CONFIG=train/configs/phase1_reduced.toml [NAME=...] [ARGS=...]  phase-1 PPO (docs/training.md)"
+	@echo "make train-phase1 CONFIG=train/configs/phase1_reduced.toml [NAME=...] [ARGS=...]  phase 1: DAgger and/or PPO, as the config says (docs/training.md)"
 	@echo "make bench-ppo  phase-1 PPO steps/s vs the raw env and SB3 (bench/results/ppo.json)"
 	@echo "make encoder-data  record the encoder's frame datasets once (runs/encoder/frames_*)"
 	@echo "make encoder   pretrain the ViT encoder (DINO + iBOT; train/configs/encoder_dino.toml) [ARGS=--resume runs/encoder_dino]"

@@ -12,7 +12,7 @@
 # models/shipped/vision on the full task (5 gates, projectiles; in the
 # heading frame, read from its policy.json; its scores are the README's
 # table), or with VISDYN_DEMO_TASK=reduced
-# models/shipped/reduced/vision on the reduced task (one gate, no
+# models/shipped/reduced/rma on the reduced task (one gate, no
 # projectiles); without weights the scripted expert; the screen says which. VISDYN_DEMO_POLICY=expert forces
 # the expert on the full task. Everything stays on loopback, in a network namespace of
 # its own where possible. VISDYN_DEMO_OUT moves the output folder (bench/bench_demo.py).
@@ -42,10 +42,10 @@ if [ "${VISDYN_DEMO_POLICY:-auto}" = expert ]; then
 elif [ "${VISDYN_DEMO_TASK:-full}" = full ] && [ -f models/shipped/vision/dynamics.safetensors ]; then
   policy_args=("${vision[@]}" checkpoint:=models/shipped/vision)
   what="the shipped vision-only agent of the full task (models/shipped/vision, heading frame; its scores: the README's table)"
-elif [ -f models/shipped/reduced/vision/dynamics.safetensors ]; then
-  policy_args=("${vision[@]}" checkpoint:=models/shipped/reduced/vision
+elif [ -f models/shipped/reduced/rma/dynamics.safetensors ]; then
+  policy_args=("${vision[@]}" checkpoint:=models/shipped/reduced/rma
     gates:=1 projectiles:=false time_limit_s:=8.0)
-  what="the shipped vision-only agent of the reduced task (models/shipped/reduced/vision: one gate, no projectiles)"
+  what="the shipped vision-only agent of the reduced task (models/shipped/reduced/rma, RMA as written: one gate, no projectiles)"
 else
   policy_args=(policy:=scripted_expert)
   what="the scripted expert (no shipped vision-only weights)"

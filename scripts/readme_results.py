@@ -74,8 +74,10 @@ SECTIONS = (
         "Reduced task (one gate, no projectiles)",
         "results/eval_reduced",
         "models/shipped/reduced",
-        "Trained with the oracle yaw, in the world frame, and flown here under the"
-        " command yaw (not retrained: the retrain rebuilds the full task's agents).",
+        "Trained and flown under the command yaw, in the world frame"
+        " (`retrain.py` steps `reduced_privileged`, `bags_reduced`, `reduced_rma`;"
+        " [research/0045](research/0045-reduced-retrain.md)). The vision-only agent is"
+        " RMA as written: the privileged policy frozen, on its module's predictions.",
     ),
 )
 

@@ -50,6 +50,8 @@ CONDITIONS = ("nominal", "wind", "lighting", "scenery")
 SEEDS_3 = (1, 2, 3)
 #: Recorded phase-2 bags: episodes per preset and the first seed (seeds.toml "rollouts").
 BAG_EPISODES, BAG_SEED = 10, 100
+#: The reduced task, as the graph's launch arguments (phase1_reduced.toml's [sim]).
+REDUCED_LAUNCH = ("gates:=1", "projectiles:=false", "time_limit_s:=8.0")
 
 
 @dataclass
@@ -65,6 +67,8 @@ class Step:
     ship: tuple[str, str] | None = None  # (models/shipped/<dest>, checkpoint name or "")
     # files other steps made that go into the shipped folder too: (step, file names)
     extras: list[tuple[str, list[str]]] = field(default_factory=list)
+    # record: the graph's launch arguments besides the policy's (the task's size)
+    launch: list[str] = field(default_factory=list)
 
 
 def steps() -> dict[str, Step]:
@@ -160,6 +164,36 @@ def steps() -> dict[str, Step]:
             ship=("b3", ""),
         )
     )
+    # the reduced task (one gate, no projectiles): its privileged policy and,
+    # RMA as written, its vision-only agent
+    s.append(
+        Step(
+            "reduced_privileged",
+            "phase1",
+            config="phase1_reduced",
+            ship=("reduced/privileged", "imitation-final"),
+        )
+    )
+    rp = "reduced_privileged/checkpoints/imitation-final"
+    s.append(
+        Step(
+            "bags_reduced",
+            "record",
+            ["reduced_privileged"],
+            source=rp,
+            launch=list(REDUCED_LAUNCH),
+        )
+    )
+    s.append(
+        Step(
+            "reduced_rma",
+            "phase2",
+            ["reduced_privileged", "bags_reduced"],
+            config="phase2_reduced",
+            overrides={"policy.checkpoint": rp, "data.bags": bags("bags_reduced")},
+            ship=("reduced/rma", ""),
+        )
+    )
     return {x.name: x for x in s}
 
 
@@ -249,6 +283,8 @@ class Runner:
                 str(d),
                 str(BAG_EPISODES),
                 str(BAG_SEED),
+                ",".join(CONDITIONS),
+                *st.launch,
             ]
         if st.kind == "anticipation":
             return [
@@ -347,15 +383,14 @@ def run(r: Runner, todo: list[Step], jobs: int, log_dir: Path) -> None:
 def ship(
     r: Runner,
     all_steps: dict[str, Step],
-    names: list[str] | None = None,
-    dest_root: Path | None = None,
+    names: list[str] | None,
+    dest_root: Path,
 ) -> list[str]:
     """Copies the finished agents into ``dest_root`` (models/shipped) with
     ship_model.sh: every shipped step, or only the named ones (step names, as
     ``list`` shows them). Nothing is copied while any of them, or a step whose
     files go into one (the vision agent's heads and decoder), is unfinished.
     Returns the agent folders written."""
-    dest_root = dest_root or ROOT / "models" / "shipped"
     if names:
         unknown = [n for n in names if n not in all_steps or all_steps[n].ship is None]
         if unknown:

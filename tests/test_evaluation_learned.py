@@ -2,7 +2,7 @@
 arrays) flies a learned agent exactly as the lockstep ROS 2 graph does, both
 ways on the same seeds; every episode ends at the same step with the same
 outcome. This is what lets the evaluation harness report learned variants
-without the graph's transport. Two agents: the committed reduced-task policy
+without the graph's transport. Two agents: the shipped reduced-task policy
 (world frame), and the shipped full-task privileged policy (heading frame:
 the graph rotates the message rows by the yaw and the bridge flies /cmd_vel
 in the heading frame, the direct path takes the simulator's rows)."""
@@ -15,7 +15,7 @@ import time
 import pytest
 from conftest import ROOT, NodeProcess, bridge_cmd, rust_bin_dir, sim_node_cmd
 
-REDUCED = ROOT / "train" / "results" / "reduced"
+REDUCED = ROOT / "models" / "shipped" / "reduced" / "privileged"
 HEADING = ROOT / "models" / "shipped" / "privileged"
 
 CASES = {

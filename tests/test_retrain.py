@@ -25,7 +25,11 @@ from visdyn_bridge.evaluation import LEARNED  # noqa: E402
 def test_every_evaluated_agent_is_rebuilt_and_the_seeded_ones_three_times():
     steps = retrain.steps()
     # every learned row of the table, each training seed included
-    assert sorted(st.ship[0] for st in steps.values() if st.ship) == sorted(LEARNED)
+    shipped = [st.ship[0] for st in steps.values() if st.ship]
+    full = [d for d in shipped if not d.startswith("reduced/")]
+    assert sorted(full) == sorted(LEARNED)
+    # the reduced task's agents too (models/shipped/reduced)
+    assert sorted(set(shipped) - set(full)) == ["reduced/privileged", "reduced/rma"]
     for family in ("vision_s", "b2_s", "tolerant_s"):
         seeds = sorted(st.seed for n, st in steps.items() if n.startswith(family))
         assert seeds == [1, 2, 3], family
@@ -138,7 +142,7 @@ def test_nothing_is_shipped_while_a_shipped_step_is_unfinished(tmp_path, monkeyp
     monkeypatch.setattr(retrain.subprocess, "run", lambda *a, **k: calls.append(a))
     r = retrain.Runner(tmp_path, "retrain_")
     with pytest.raises(SystemExit, match="is not done, nothing shipped"):
-        retrain.ship(r, retrain.steps())
+        retrain.ship(r, retrain.steps(), None, tmp_path / "shipped")
     assert calls == []
 
 
@@ -187,3 +191,16 @@ def test_options_and_step_names_mix_on_the_command_line(tmp_path, capsys):
     out = capsys.readouterr().out.splitlines()
     assert len(out) == 1 and out[0].split()[:3] == ["b1", "phase1", "-"]
     assert str(tmp_path / "x_b1") in out[0]
+
+
+def test_the_reduced_bags_fly_the_reduced_task_its_policy_was_trained_on(tmp_path):
+    r = retrain.Runner(tmp_path, "retrain_")
+    steps = retrain.steps()
+    cmd = r.command(steps["bags_reduced"])
+    assert cmd[-len(retrain.REDUCED_LAUNCH) :] == list(retrain.REDUCED_LAUNCH)
+    assert cmd[5] == ",".join(retrain.CONDITIONS)
+    launch = dict(a.split(":=") for a in retrain.REDUCED_LAUNCH)
+    sim = tomllib.loads((retrain.CONFIGS / "phase1_reduced.toml").read_text())["sim"]
+    assert int(launch["gates"]) == sim["course"]["num_gates"]
+    assert (launch["projectiles"] == "true") == sim["projectiles"]["enabled"]
+    assert float(launch["time_limit_s"]) == sim["time_limit_s"]

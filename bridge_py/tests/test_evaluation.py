@@ -202,7 +202,8 @@ def test_a_learned_agent_is_flown_by_the_rust_evaluator_and_counted_the_same_way
 
     root = Path(__file__).resolve().parents[2]
     weights = tmp_path / "weights"
-    shutil.copytree(root / "train" / "results" / "reduced", weights / "privileged")
+    reduced = root / "models" / "shipped" / "reduced"
+    shutil.copytree(reduced / "privileged", weights / "privileged")
     small = {"course.num_gates": 1, "projectiles.enabled": False, "time_limit_s": 8.0}
     eps, rows, text = evaluate(
         ["privileged", "b1"],
@@ -235,7 +236,7 @@ def test_predicted_vs_true_tracks_are_plotted_and_their_errors_recomputed(tmp_pa
 
     root = Path(__file__).resolve().parents[2]
     small = {"course.num_gates": 1, "projectiles.enabled": False, "time_limit_s": 8.0}
-    agent = root / "models" / "shipped" / "reduced" / "vision"
+    agent = root / "models" / "shipped" / "reduced" / "rma"
     summary = run_tracks("vision", agent, 1000, small, tmp_path, probe_episodes=3)
     assert (tmp_path / "tracks_vision.png").stat().st_size > 10_000
     rows = list(csv.DictReader((tmp_path / "tracks_vision" / "tracks.csv").open()))
