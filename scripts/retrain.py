@@ -84,18 +84,8 @@ def steps() -> dict[str, Step]:
         )
     )
     priv = "privileged/checkpoints/imitation-final"
-    s.append(Step("bags_privileged", "record", ["privileged"], source=priv))
     # RMA as written: the policy frozen, the module trained to its tokens (0036)
-    s.append(
-        Step(
-            "rma",
-            "phase2",
-            ["privileged", "bags_privileged"],
-            config="phase2_vision_heading",
-            overrides={"policy.checkpoint": priv, "data.bags": bags("bags_privileged")},
-            ship=("rma", ""),
-        )
-    )
+    s += rma("privileged", "bags_privileged", "rma", "phase2_vision_heading", "rma")
     # the vision-only agent: RMA + the noise-tolerant fine-tune (0017, 0019), x3
     for k in SEEDS_3:
         tol, bag, vis = f"tolerant_s{k}", f"bags_tolerant_s{k}", f"vision_s{k}"
@@ -174,27 +164,35 @@ def steps() -> dict[str, Step]:
             ship=("reduced/privileged", "imitation-final"),
         )
     )
-    rp = "reduced_privileged/checkpoints/imitation-final"
-    s.append(
-        Step(
-            "bags_reduced",
-            "record",
-            ["reduced_privileged"],
-            source=rp,
-            launch=list(REDUCED_LAUNCH),
-        )
-    )
-    s.append(
-        Step(
-            "reduced_rma",
-            "phase2",
-            ["reduced_privileged", "bags_reduced"],
-            config="phase2_reduced",
-            overrides={"policy.checkpoint": rp, "data.bags": bags("bags_reduced")},
-            ship=("reduced/rma", ""),
-        )
+    s += rma(
+        "reduced_privileged",
+        "bags_reduced",
+        "reduced_rma",
+        "phase2_reduced",
+        "reduced/rma",
+        REDUCED_LAUNCH,
     )
     return {x.name: x for x in s}
+
+
+def rma(
+    policy: str, bag: str, name: str, config: str, dest: str, launch: tuple[str, ...] = ()
+) -> list[Step]:
+    """RMA as written for a phase-1 step's ``imitation-final``: the graph records
+    bags flying it (``bag``), then a module is trained to its tokens (``name``,
+    shipped as ``dest``); ``launch``: the graph's task arguments."""
+    ck = f"{policy}/checkpoints/imitation-final"
+    return [
+        Step(bag, "record", [policy], source=ck, launch=list(launch)),
+        Step(
+            name,
+            "phase2",
+            [policy, bag],
+            config=config,
+            overrides={"policy.checkpoint": ck, "data.bags": bags(bag)},
+            ship=(dest, ""),
+        ),
+    ]
 
 
 def bags(step: str) -> list[str]:
