@@ -14,7 +14,7 @@ help:
 	@echo "make fmt       format Rust and Python"
 	@echo "make bench-sim the simulator benchmark (bench/results/sim.json)"
 	@echo "make bench-inference  policy + dynamics and DINOv2 in Rust vs PyTorch (bench/results/inference.json)"
-	@echo "make bench-latency [ARGS=--flight-ablation oracle_yaw]  transport (with and without the view), every learned variant real time vs lockstep (bench/results/latency.json)"
+	@echo "make bench-latency  transport (with and without the view), every learned variant real time vs lockstep (bench/results/latency.json)"
 	@echo "make expert-eval  the scripted expert on 100 seeds x presets (docs/sim.md)"
 	@echo "make evaluate  variants x condition presets -> results/eval (table, CSV, plots); EPISODES=100, ARGS=--reuse"
 	@echo "make pictures  course overviews and onboard strips per preset (docs/img)"

@@ -29,7 +29,7 @@ cmd_vel_node, DDS back.
 Release builds of the nodes for the transport (built here if needed).
 Prints lines, ends with ONE JSON line, writes bench/results/latency.json.
 Usage: python bench/bench_latency.py [--seconds 60] [--profile release]
-       [--loaded-seconds 30] [--flights 20] [--flight-ablation oracle_yaw]
+       [--loaded-seconds 30] [--flights 20]
 """
 
 from __future__ import annotations
@@ -182,7 +182,6 @@ def fly_agent(
     episodes: int,
     profile: str,
     domain: int,
-    ablation: str = "",
     variant: str = "vision",
 ) -> dict:
     """A learned variant's graph (policy_node, with the learned dynamics_node
@@ -225,8 +224,7 @@ def fly_agent(
         [sys.executable, "-m", "visdyn_bridge.bridge_node", "--ros-args",
          "-p", f"mode:={mode}", "-p", f"seed:={seed0}", "-p", f"episodes:={episodes}",
          "-p", f"command_frame:={frame}", "-p", f"scoreboard_path:={board}",
-         "-p", "lockstep_timeout_s:=2.0",
-         *(["-p", "yaw_mode:=face_gate", "-p", f"ablation:={ablation}"] if ablation else [])],
+         "-p", "lockstep_timeout_s:=2.0"],
         env=env, stdout=subprocess.DEVNULL, stderr=open(logs / "bridge.log", "w"),
         timeout=60 + 40 * episodes,
     )  # fmt: skip
@@ -386,12 +384,6 @@ def main() -> int:
         help="the learned variants flown (their agents beside --agent: models/shipped/<variant>)",
     )
     ap.add_argument("--flight-seed0", type=int, default=5000, help="validation block (seeds.toml)")
-    ap.add_argument(
-        "--flight-ablation",
-        default="",
-        help="oracle_yaw: fly the agent with the yaw it was trained under (agents trained"
-        " before 2026-12-21), so the gate rates measure the transport, not the yaw",
-    )
     args = ap.parse_args()
     build = [
         "cargo",
@@ -471,7 +463,6 @@ def main() -> int:
                     args.flights,
                     args.flight_profile,
                     domain + 2 + 2 * j + k,
-                    args.flight_ablation,
                     variant,
                 )
     e = [s * 1e3 for s in expert["latency"]["samples_s"]]
@@ -529,7 +520,6 @@ def main() -> int:
                 "episodes_per_mode": args.flights,
                 "seed0": args.flight_seed0,
                 "profile": args.flight_profile,
-                "ablation": args.flight_ablation,
             },
         },
         "machine": {
