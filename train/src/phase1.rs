@@ -442,48 +442,15 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
             };
             match overlap {
                 Some(actor) => {
-                    let next = iteration + 1;
-                    actor.copy_weights_from(update_in.agent);
-                    // the next iteration's seed, and its rollout's draws, now:
-                    // the update beside it draws from libtorch's generator too
-                    tch::manual_seed(iteration_seed(cfg.run.seed, next));
-                    let noise = Tensor::randn(
-                        [cfg.ppo.num_steps as i64, cfg.env.num_envs as i64, 3],
-                        (Kind::Float, Device::Cpu),
-                    );
-                    let next_schedule = Schedule::of(cfg, next);
-                    let mut next_step = global_step;
-                    let (update, next_batch) = std::thread::scope(|s| {
-                        let worker = s.spawn(move || {
-                            // one thread each: the cores are the env workers',
-                            // the rollout's and this update's
-                            tch::set_num_threads(1);
-                            update_in.run()
-                        });
-                        let t0 = Instant::now();
-                        let b = collect(
-                            cfg,
-                            actor,
-                            &mut envs,
-                            &next_schedule,
-                            &mut next_step,
-                            &mut logs.episodes,
-                            Some(&noise),
-                        );
-                        let secs = t0.elapsed().as_secs_f64();
-                        let u = worker.join().expect("the update thread panicked");
-                        (u, b.map(|b| (b, secs)))
-                    });
-                    // the worker's setting may be process-wide (libtorch's own pool)
-                    tch::set_num_threads(cfg.run.torch_threads);
-                    let (mut next_batch, secs) = next_batch?;
-                    next_batch.lagged = true;
-                    prefetched = Some(Prefetched {
-                        batch: next_batch,
-                        rollout_s: secs,
-                        global_step: next_step,
-                    });
-                    update?
+                    let (update, next) = overlapped_update(
+                        update_in,
+                        actor,
+                        &mut envs,
+                        global_step,
+                        &mut logs.episodes,
+                    )?;
+                    prefetched = Some(next);
+                    update
                 }
                 None => {
                     tch::set_num_threads(cfg.run.update_threads.unwrap_or(cfg.run.torch_threads));
@@ -590,6 +557,64 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> anyhow::Result<Summary> {
         p.close();
     }
     Ok(summary)
+}
+
+/// `ppo.overlap`: iteration `it`'s update (`update_in`) on a thread of its own
+/// (one libtorch thread) while `actor`, a copy of the policy as it is before
+/// the update, collects iteration `it + 1`'s batch on `envs` (its seed and its
+/// action noise drawn first: the update draws from libtorch's generator too).
+/// The batch comes back lagged, with its rollout time and the env steps
+/// counted once it is in; libtorch's threads are reset to `run.torch_threads`.
+fn overlapped_update(
+    update_in: UpdateIn<'_>,
+    actor: &Agent,
+    envs: &mut Envs,
+    global_step: u64,
+    episodes_csv: &mut Csv,
+) -> anyhow::Result<(UpdateStats, Prefetched)> {
+    let cfg = update_in.cfg;
+    let next = update_in.iteration + 1;
+    actor.copy_weights_from(update_in.agent);
+    tch::manual_seed(iteration_seed(cfg.run.seed, next));
+    let noise = Tensor::randn(
+        [cfg.ppo.num_steps as i64, cfg.env.num_envs as i64, 3],
+        (Kind::Float, Device::Cpu),
+    );
+    let next_schedule = Schedule::of(cfg, next);
+    let mut next_step = global_step;
+    let (update, collected) = std::thread::scope(|s| {
+        let worker = s.spawn(move || {
+            // one thread each: the cores are the env workers', the
+            // rollout's and this update's
+            tch::set_num_threads(1);
+            update_in.run()
+        });
+        let t0 = Instant::now();
+        let b = collect(
+            cfg,
+            actor,
+            envs,
+            &next_schedule,
+            &mut next_step,
+            episodes_csv,
+            Some(&noise),
+        );
+        let secs = t0.elapsed().as_secs_f64();
+        let u = worker.join().expect("the update thread panicked");
+        (u, b.map(|b| (b, secs)))
+    });
+    // the worker's setting may be process-wide (libtorch's own pool)
+    tch::set_num_threads(cfg.run.torch_threads);
+    let (mut batch, rollout_s) = collected?;
+    batch.lagged = true;
+    Ok((
+        update?,
+        Prefetched {
+            batch,
+            rollout_s,
+            global_step: next_step,
+        },
+    ))
 }
 
 /// A batch collected during the last iteration's update (`ppo.overlap`).
