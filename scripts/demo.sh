@@ -35,15 +35,16 @@ out=${VISDYN_DEMO_OUT:-runs/demo}
 mkdir -p "$out"
 # the previous demo's outputs (bag_view refuses to overwrite a scene file)
 rm -rf "$out/bag" "$out/scene.mcap"
-vision=(objects:=predicted dynamics_model:=learned policy:=learned)
+# a policy on its dynamics module's estimate: every shipped agent the demo flies
+on_module=(objects:=predicted dynamics_model:=learned policy:=learned)
 if [ "${VISDYN_DEMO_POLICY:-auto}" = expert ]; then
   policy_args=(policy:=scripted_expert)
   what="the scripted expert (VISDYN_DEMO_POLICY=expert)"
 elif [ "${VISDYN_DEMO_TASK:-full}" = full ] && [ -f models/shipped/vision/dynamics.safetensors ]; then
-  policy_args=("${vision[@]}" checkpoint:=models/shipped/vision)
+  policy_args=("${on_module[@]}" checkpoint:=models/shipped/vision)
   what="the shipped vision-only agent of the full task (models/shipped/vision, heading frame; its scores: the README's table)"
 elif [ -f models/shipped/reduced/rma/dynamics.safetensors ]; then
-  policy_args=("${vision[@]}" checkpoint:=models/shipped/reduced/rma
+  policy_args=("${on_module[@]}" checkpoint:=models/shipped/reduced/rma
     gates:=1 projectiles:=false time_limit_s:=8.0)
   what="the shipped vision-only agent of the reduced task (models/shipped/reduced/rma, RMA as written: one gate, no projectiles)"
 else
