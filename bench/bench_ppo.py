@@ -6,7 +6,9 @@ In the same run, interleaved, ``BENCH_REPS`` (default 3) repetitions of:
   ``train/configs/bench_ppo.toml``: the image task (nominal world, 5 gates,
   projectiles, 64x64 camera), the full method with 16 image tokens (16-pixel
   patches), the patch encoder trained, 2 envs, n_steps 256, 4 minibatches of
-  128, 4 epochs; env steps / wall time of the training loop (rollouts +
+  128, 4 epochs, 8,192 env steps (16 iterations: the first and the last, a
+  checkpoint, never overlap, so a shorter window weighs them over a training
+  run's steady state); env steps / wall time of the training loop (rollouts +
   updates + the final checkpoint; worker start-up excluded): ``scratch_*``;
 * ours, as the shipped recipe's PPO phase runs (the headline
   ``steps_per_s``): the same on ``bench/ppo_finetune.toml``, from the
@@ -16,8 +18,8 @@ In the same run, interleaved, ``BENCH_REPS`` (default 3) repetitions of:
   (``train env-rate``), the ceiling the trainer can reach;
 * SB3: stable-baselines3 PPO, ``CnnPolicy``, the same env wrapped to
   image-only observations (64x64), ``SubprocVecEnv`` with the same number of
-  envs, the same n_steps / batch size / epochs / learning rate; run with 1
-  torch thread and with one per core (torch's default), and the faster of
+  envs, the same n_steps / batch size / epochs / learning rate / env steps;
+  run with 1 torch thread and with one per core (torch's default), the faster of
   the two medians is the reference; env steps / wall time of ``learn()``
   (start-up excluded). SB3 trains its CNN: the headline compares a frozen
   encoder's PPO to it, ``scratch_ratio_vs_sb3`` a trained one.
