@@ -54,8 +54,11 @@ def _reduced() -> dict:
     return tomllib.loads(REDUCED.read_text())
 
 
-def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
-    """Our trainer on the reduced task; its eval.csv judged as it is written."""
+def ours_config(imitation: bool) -> dict:
+    """Our side's config: the reduced task's, run until the budget stops it,
+    ``bench_ppo.toml``'s model, and ``IMITATION_ITERATIONS`` DAgger iterations
+    first or none (PPO alone: the reduced config's own ``[imitation]``, the
+    shipped recipe's 40 iterations, replaced too)."""
     cfg = _reduced()
     name = "t90_imitation_ppo" if imitation else "t90_ppo"
     cfg["run"]["name"] = name
@@ -69,6 +72,15 @@ def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
     cfg["model"] = tomllib.loads(BENCH.read_text())["model"]
     if imitation:
         cfg["imitation"] = {"iterations": IMITATION_ITERATIONS, "beta_start": 1.0}
+    else:
+        cfg["imitation"] = {"iterations": 0}
+    return cfg
+
+
+def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
+    """Our trainer on the reduced task; its eval.csv judged as it is written."""
+    cfg = ours_config(imitation)
+    name = cfg["run"]["name"]
     path = runs / f"{name}.toml"
     path.write_text(toml.dumps(cfg))
     run_dir = runs / name

@@ -50,3 +50,19 @@ def test_a_side_out_of_budget_gives_null_and_sb3_out_of_budget_a_bound():
 def test_no_time_to_90_run_gives_nulls():
     k = bench_ppo.time_to_90_keys(None, 0.0)
     assert k == {"time_to_90_s": None, "sb3_time_to_90_s": None, "ratio_time_to_90_vs_sb3": None}
+
+
+def test_ppo_alone_runs_no_imitation_and_differs_from_the_recipe_only_there():
+    # the reduced config's own [imitation] (the shipped recipe's DAgger) must
+    # not leak into the PPO-alone side
+    import ppo_time_to_90
+
+    alone = ppo_time_to_90.ours_config(imitation=False)
+    recipe = ppo_time_to_90.ours_config(imitation=True)
+    assert ppo_time_to_90._reduced()["imitation"]["iterations"] > 0
+    assert alone["imitation"] == {"iterations": 0}
+    assert recipe["imitation"]["iterations"] == ppo_time_to_90.IMITATION_ITERATIONS > 0
+    for cfg in (alone, recipe):
+        cfg.pop("imitation")
+        cfg["run"].pop("name")
+    assert alone == recipe
