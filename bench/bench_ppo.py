@@ -31,7 +31,10 @@ alone: ``time_to_90_ppo_s``) and SB3 (``MultiInputPolicy`` on image +
 privileged vector, ``CnnPolicy`` on the image; ``sb3_time_to_90_s`` is the
 faster of the two, named in ``sb3_time_to_90_policy``);
 ``ratio_time_to_90_vs_sb3`` = SB3 / ours, null where the budget ran out
-(``..._at_least`` then bounds it).
+(``..._at_least`` then bounds it). The same with each side's confirmed time
+(two evaluations in a row >= 0.9, ``ppo_time_to_90.judge``):
+``time_to_90_confirmed_s``, ``sb3_time_to_90_confirmed_s``,
+``ratio_time_to_90_confirmed_vs_sb3``.
 
 Ours runs rollouts with ``run.torch_threads`` (the env workers need the other
 core) and the update with ``run.update_threads`` (the workers are idle then);
@@ -186,6 +189,28 @@ def time_to_90_keys(t90: dict | None, budget: float) -> dict:
         out["ratio_time_to_90_vs_sb3_at_least"] = main["at_least"]
     if "at_least" in alone:
         out["ratio_time_to_90_ppo_vs_sb3_at_least"] = alone["at_least"]
+    # the same, each side's first crossing that its next evaluation confirms
+    key = "time_to_90_confirmed_s"
+    ours_c, ppo_c = t90["ours_imitation_ppo"].get(key), t90["ours_ppo"].get(key)
+    reached = {k: v[key] for k, v in sb3_sides.items() if v.get(key)}
+    sb3_c_policy = min(reached, key=reached.get) if reached else None
+    conf, conf_alone = (
+        _ratio(reached.get(sb3_c_policy), ours_c, budget),
+        _ratio(reached.get(sb3_c_policy), ppo_c, budget),
+    )
+    out.update(
+        {
+            "time_to_90_confirmed_s": ours_c,
+            "time_to_90_ppo_confirmed_s": ppo_c,
+            "sb3_time_to_90_confirmed_s": reached.get(sb3_c_policy),
+            "sb3_time_to_90_confirmed_policy": sb3_c_policy,
+            "ratio_time_to_90_confirmed_vs_sb3": conf["ratio"],
+            "ratio_time_to_90_ppo_confirmed_vs_sb3": conf_alone["ratio"],
+        }
+    )
+    if "at_least" in conf:
+        out["ratio_time_to_90_confirmed_vs_sb3_at_least"] = conf["at_least"]
+    out["time_to_90_detail"] = out.pop("time_to_90_detail")  # last: the long part
     return out
 
 

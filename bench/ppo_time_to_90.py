@@ -8,6 +8,10 @@ policy's deterministic action on ``EVAL_EPISODES`` fixed episodes (seeds of the
 ``phase1_eval`` block, validation data; the same seeds for every side); the
 time is the training wall clock at the first evaluation with success >= 0.9,
 the evaluations' own time taken out. None when the budget ran out first.
+A 20-episode evaluation swings (0.85 -> 0 -> 0.9 in one run, research/0043),
+so each side also gets a confirmed time: the first evaluation >= 0.9 whose next
+evaluation (512 env steps on) is >= 0.9 too, timed at the first of the two;
+every side runs on until it has one or its budget is out (``judge``).
 
 * ours, PPO alone: ``train phase1`` on the reduced config from scratch, with
   ``bench_ppo.toml``'s model (16 image tokens);
@@ -48,6 +52,34 @@ EVAL_EPISODES = 20
 EVAL_EVERY_ITERATIONS = 1
 EVAL_SEED = 1_000_000  # seeds.toml "phase1_eval"
 IMITATION_ITERATIONS = 20
+
+
+def judge(evals: list, budget_s: float) -> dict:
+    """A side's times from its evaluations ``[env_steps, train_s, success]``,
+    in order: the first >= 0.9 (``time_to_90_s``) and the first >= 0.9 that the
+    next evaluation confirms (``time_to_90_confirmed_s``, timed at the first of
+    the two); None where that came after ``budget_s`` of training or never."""
+    out = {"time_to_90_s": None, "env_steps": None}
+    out.update({"time_to_90_confirmed_s": None, "confirmed_env_steps": None})
+    for i, (steps, t, s) in enumerate(evals):
+        if t > budget_s:
+            break
+        if s < 0.9:
+            continue
+        if out["time_to_90_s"] is None:
+            out["time_to_90_s"], out["env_steps"] = t, steps
+        if i + 1 < len(evals) and evals[i + 1][2] >= 0.9:
+            out["time_to_90_confirmed_s"], out["confirmed_env_steps"] = t, steps
+            break
+    return out
+
+
+def finished(evals: list, budget_s: float) -> bool:
+    """Whether a side can stop: it has a confirmed time, or its last evaluation
+    is past the budget (which is the confirming one of any crossing before)."""
+    if judge(evals, budget_s)["time_to_90_confirmed_s"] is not None:
+        return True
+    return bool(evals) and evals[-1][1] > budget_s
 
 
 def _reduced() -> dict:
@@ -92,7 +124,7 @@ def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
         text=True,
     )
     t0 = time.perf_counter()
-    result = {"time_to_90_s": None, "env_steps": None, "evals": []}
+    result = {"evals": []}
     try:
         while True:
             time.sleep(0.5)
@@ -109,10 +141,7 @@ def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
                 train_s = float(m["time/wall_s"]) - (eval_s - float(r["time/eval_s"]))
                 succ = float(r["success_rate"])
                 result["evals"].append([int(r["global_step"]), round(train_s, 1), succ])
-                if succ >= 0.9 and result["time_to_90_s"] is None:
-                    result["time_to_90_s"] = round(train_s, 1)
-                    result["env_steps"] = int(r["global_step"])
-            if result["time_to_90_s"] is not None:
+            if finished(result["evals"], budget_s):
                 break
             if proc.poll() is not None:
                 raise SystemExit(f"train phase1 ({name}) ended:\n{proc.stderr.read()[-4000:]}")
@@ -123,10 +152,7 @@ def ours(exe: Path, runs: Path, budget_s: float, imitation: bool) -> dict:
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
             proc.wait()
-    if result["time_to_90_s"] is not None and result["time_to_90_s"] > budget_s:
-        result["time_to_90_s"] = None
-    result["budget_s"] = budget_s
-    return result
+    return {**judge(result["evals"], budget_s), **result, "budget_s": budget_s}
 
 
 def _rows(path: Path) -> list[dict]:
@@ -186,7 +212,6 @@ class Judge(BaseCallback):
         self.eval_s = 0.0
         self.t0 = time.perf_counter()
         self.evals = []
-        self.hit = None
     def success(self):
         ok = 0
         for k in range(cfg["eval_episodes"]):
@@ -207,10 +232,13 @@ class Judge(BaseCallback):
         self.eval_s += time.perf_counter() - t
         train_s = time.perf_counter() - self.t0 - self.eval_s
         self.evals.append([self.num_timesteps, round(train_s, 1), s])
-        if s >= 0.9:
-            self.hit = (round(train_s, 1), self.num_timesteps)
+        # the parent judges (ppo_time_to_90.judge); this stops as its
+        # finished() does: two in a row >= 0.9 (the first inside the budget),
+        # or an evaluation past the budget (it confirms any crossing before)
+        if len(self.evals) >= 2 and min(e[2] for e in self.evals[-2:]) >= 0.9 \
+                and self.evals[-2][1] <= cfg["budget_s"]:
             return False
-        return train_s < cfg["budget_s"]
+        return train_s <= cfg["budget_s"]
 
 if __name__ == "__main__":
     venv = SubprocVecEnv([make(i) for i in range(cfg["num_envs"])], start_method="spawn")
@@ -231,11 +259,7 @@ if __name__ == "__main__":
     judge = Judge()
     model.learn(total_timesteps=10_000_000, callback=judge)
     venv.close()
-    print(json.dumps({
-        "time_to_90_s": judge.hit[0] if judge.hit else None,
-        "env_steps": judge.hit[1] if judge.hit else None,
-        "evals": judge.evals,
-    }))
+    print(json.dumps({"evals": judge.evals}))
 """
 
 
@@ -291,8 +315,7 @@ def sb3(budget_s: float, image_only: bool, threads: int) -> dict:
         "budget_s": budget_s,
     }
     out = run_sb3_child(child, budget_s * 3 + 300)
-    out["budget_s"] = budget_s
-    return out
+    return {**judge(out["evals"], budget_s), **out, "budget_s": budget_s}
 
 
 def run_all(exe: Path, budget_s: float, sb3_threads: int) -> dict:
@@ -306,6 +329,10 @@ def run_all(exe: Path, budget_s: float, sb3_threads: int) -> dict:
     res["sb3_multi_input"] = sb3(budget_s, image_only=False, threads=sb3_threads)
     res["sb3_cnn"] = sb3(budget_s, image_only=True, threads=sb3_threads)
     for k, v in res.items():
-        t = v["time_to_90_s"]
-        print(f"time to 90%: {k} {t if t is not None else f'> {budget_s:.0f}'} s", flush=True)
+        t, c = v["time_to_90_s"], v["time_to_90_confirmed_s"]
+        print(
+            f"time to 90%: {k} {t if t is not None else f'> {budget_s:.0f}'} s, "
+            f"confirmed {c if c is not None else f'> {budget_s:.0f}'} s",
+            flush=True,
+        )
     return res
