@@ -314,7 +314,11 @@ def sb3(budget_s: float, image_only: bool, threads: int) -> dict:
         "eval_seed": EVAL_SEED,
         "budget_s": budget_s,
     }
-    out = run_sb3_child(child, budget_s * 3 + 300)
+    # a guard against a hung child only: the child stops itself at the budget
+    # of training time, but its evaluations come on top (a side that never
+    # confirms runs all of its budget: the 04:25 run's CnnPolicy side passed
+    # the old budget x 3 + 300 s in its evaluations and the run was lost)
+    out = run_sb3_child(child, budget_s * 8 + 1800)
     return {**judge(out["evals"], budget_s), **out, "budget_s": budget_s}
 
 
