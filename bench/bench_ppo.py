@@ -158,60 +158,49 @@ def _ratio(sb3_t: float | None, ours_t: float | None, budget: float) -> dict:
     return out
 
 
+def _compared(t90: dict, tag: str, budget: float) -> dict:
+    """One way of timing (``tag``: "" the first crossing, "_confirmed" the
+    confirmed one; each side's ``time_to_90{tag}_s``) turned into keys: ours
+    both ways, the faster SB3 policy and the ratios."""
+    side_key = f"time_to_90{tag}_s"
+    ours_t = t90["ours_imitation_ppo"].get(side_key)
+    ppo_t = t90["ours_ppo"].get(side_key)
+    sb3_sides = {"MultiInputPolicy": t90["sb3_multi_input"], "CnnPolicy": t90["sb3_cnn"]}
+    reached = {k: v[side_key] for k, v in sb3_sides.items() if v.get(side_key)}
+    sb3_policy = min(reached, key=reached.get) if reached else None
+    sb3_t = reached.get(sb3_policy)
+    main, alone = _ratio(sb3_t, ours_t, budget), _ratio(sb3_t, ppo_t, budget)
+    out = {
+        f"time_to_90{tag}_s": ours_t,
+        f"time_to_90_ppo{tag}_s": ppo_t,
+        f"sb3_time_to_90{tag}_s": sb3_t,
+        f"sb3_time_to_90{tag}_policy": sb3_policy,
+        f"ratio_time_to_90{tag}_vs_sb3": main["ratio"],
+        f"ratio_time_to_90_ppo{tag}_vs_sb3": alone["ratio"],
+    }
+    if "at_least" in main:
+        out[f"ratio_time_to_90{tag}_vs_sb3_at_least"] = main["at_least"]
+    if "at_least" in alone:
+        out[f"ratio_time_to_90_ppo{tag}_vs_sb3_at_least"] = alone["at_least"]
+    return out
+
+
 def time_to_90_keys(t90: dict | None, budget: float) -> dict:
     """The time-to-competence keys. Ours = imitation then PPO (the shipped
     recipe; the scripted expert is its teacher) and, apart, PPO alone; SB3 =
     the faster of its two policies (MultiInput on our inputs, Cnn on the
     image; the one that got there, or the earlier); ratio = SB3 / ours
-    (> 1: ours faster)."""
+    (> 1: ours faster). The same again with each side's confirmed time."""
     if t90 is None:
         return {"time_to_90_s": None, "sb3_time_to_90_s": None, "ratio_time_to_90_vs_sb3": None}
-    ours_t = t90["ours_imitation_ppo"]["time_to_90_s"]
-    ppo_t = t90["ours_ppo"]["time_to_90_s"]
-    sb3_sides = {"MultiInputPolicy": t90["sb3_multi_input"], "CnnPolicy": t90["sb3_cnn"]}
-    reached = {k: v["time_to_90_s"] for k, v in sb3_sides.items() if v["time_to_90_s"]}
-    sb3_policy = min(reached, key=reached.get) if reached else None
-    sb3_t = reached.get(sb3_policy)
-    main, alone = _ratio(sb3_t, ours_t, budget), _ratio(sb3_t, ppo_t, budget)
-    out = {
-        "time_to_90_s": ours_t,
-        "time_to_90_ppo_s": ppo_t,
-        "sb3_time_to_90_s": sb3_t,
-        "sb3_time_to_90_policy": sb3_policy,
-        "sb3_multi_input_time_to_90_s": sb3_sides["MultiInputPolicy"]["time_to_90_s"],
-        "sb3_cnn_time_to_90_s": sb3_sides["CnnPolicy"]["time_to_90_s"],
-        "ratio_time_to_90_vs_sb3": main["ratio"],
-        "ratio_time_to_90_ppo_vs_sb3": alone["ratio"],
+    return {
+        **_compared(t90, "", budget),
+        "sb3_multi_input_time_to_90_s": t90["sb3_multi_input"]["time_to_90_s"],
+        "sb3_cnn_time_to_90_s": t90["sb3_cnn"]["time_to_90_s"],
+        **_compared(t90, "_confirmed", budget),
         "time_to_90_budget_s": budget,
-        "time_to_90_detail": t90,
+        "time_to_90_detail": t90,  # last: the long part
     }
-    if "at_least" in main:
-        out["ratio_time_to_90_vs_sb3_at_least"] = main["at_least"]
-    if "at_least" in alone:
-        out["ratio_time_to_90_ppo_vs_sb3_at_least"] = alone["at_least"]
-    # the same, each side's first crossing that its next evaluation confirms
-    key = "time_to_90_confirmed_s"
-    ours_c, ppo_c = t90["ours_imitation_ppo"].get(key), t90["ours_ppo"].get(key)
-    reached = {k: v[key] for k, v in sb3_sides.items() if v.get(key)}
-    sb3_c_policy = min(reached, key=reached.get) if reached else None
-    conf, conf_alone = (
-        _ratio(reached.get(sb3_c_policy), ours_c, budget),
-        _ratio(reached.get(sb3_c_policy), ppo_c, budget),
-    )
-    out.update(
-        {
-            "time_to_90_confirmed_s": ours_c,
-            "time_to_90_ppo_confirmed_s": ppo_c,
-            "sb3_time_to_90_confirmed_s": reached.get(sb3_c_policy),
-            "sb3_time_to_90_confirmed_policy": sb3_c_policy,
-            "ratio_time_to_90_confirmed_vs_sb3": conf["ratio"],
-            "ratio_time_to_90_ppo_confirmed_vs_sb3": conf_alone["ratio"],
-        }
-    )
-    if "at_least" in conf:
-        out["ratio_time_to_90_confirmed_vs_sb3_at_least"] = conf["at_least"]
-    out["time_to_90_detail"] = out.pop("time_to_90_detail")  # last: the long part
-    return out
 
 
 def main() -> int:

@@ -171,6 +171,8 @@ import numpy as np
 import torch
 cfg = json.loads(sys.argv[1])
 torch.set_num_threads(cfg["threads"])
+sys.path.insert(0, cfg["bench_dir"])
+from ppo_time_to_90 import finished
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import SubprocVecEnv
@@ -232,13 +234,8 @@ class Judge(BaseCallback):
         self.eval_s += time.perf_counter() - t
         train_s = time.perf_counter() - self.t0 - self.eval_s
         self.evals.append([self.num_timesteps, round(train_s, 1), s])
-        # the parent judges (ppo_time_to_90.judge); this stops as its
-        # finished() does: two in a row >= 0.9 (the first inside the budget),
-        # or an evaluation past the budget (it confirms any crossing before)
-        if len(self.evals) >= 2 and min(e[2] for e in self.evals[-2:]) >= 0.9 \
-                and self.evals[-2][1] <= cfg["budget_s"]:
-            return False
-        return train_s <= cfg["budget_s"]
+        # the parent judges (ppo_time_to_90.judge): stop by the same rule
+        return not finished(self.evals, cfg["budget_s"])
 
 if __name__ == "__main__":
     venv = SubprocVecEnv([make(i) for i in range(cfg["num_envs"])], start_method="spawn")
@@ -270,7 +267,12 @@ def run_sb3_child(child: dict, timeout_s: float) -> dict:
         script = f.name
     try:
         proc = subprocess.run(
-            [sys.executable, script, json.dumps(child)],
+            # bench_dir: the child stops by this module's finished()
+            [
+                sys.executable,
+                script,
+                json.dumps({**child, "bench_dir": str(Path(__file__).parent)}),
+            ],
             capture_output=True,
             text=True,
             timeout=timeout_s,

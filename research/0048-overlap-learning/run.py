@@ -18,6 +18,7 @@ import argparse
 import csv
 import json
 import os
+import shutil
 import subprocess
 import tomllib
 from pathlib import Path
@@ -87,7 +88,7 @@ def main() -> int:
                 where = ["--resume", str(run_dir)]
             else:
                 # killed before any checkpoint: nothing to keep
-                subprocess.run(["rm", "-rf", str(run_dir)], check=True)
+                shutil.rmtree(run_dir, ignore_errors=True)
                 where = ["--config", str(path), "--runs-dir", str(args.runs_dir), "--name", name]
             subprocess.run(
                 [str(exe), "phase1", *where, "--no-plot", "--log-every", "0"],
