@@ -52,6 +52,10 @@ EVAL_EPISODES = 20
 EVAL_EVERY_ITERATIONS = 1
 EVAL_SEED = 1_000_000  # seeds.toml "phase1_eval"
 IMITATION_ITERATIONS = 20
+# 8 epochs over the aggregated data per DAgger iteration, not ppo.update_epochs'
+# 4: two in a row >= 0.9 by iteration 5 in 3 of 3 training seeds, against 1 of
+# 3 by iteration 10 at 4 (research/0049)
+IMITATION_EPOCHS = 8
 
 
 def judge(evals: list, budget_s: float) -> dict:
@@ -89,8 +93,9 @@ def _reduced() -> dict:
 def ours_config(imitation: bool) -> dict:
     """Our side's config: the reduced task's, run until the budget stops it,
     ``bench_ppo.toml``'s model, and ``IMITATION_ITERATIONS`` DAgger iterations
-    first or none (PPO alone: the reduced config's own ``[imitation]``, the
-    shipped recipe's 40 iterations, replaced too)."""
+    (``IMITATION_EPOCHS`` epochs each) first or none (PPO alone: the reduced
+    config's own ``[imitation]``, the shipped recipe's 40 iterations, replaced
+    too)."""
     cfg = _reduced()
     name = "t90_imitation_ppo" if imitation else "t90_ppo"
     cfg["run"]["name"] = name
@@ -103,7 +108,11 @@ def ours_config(imitation: bool) -> dict:
     # the model of the benchmark's image task (bench_ppo.toml: 16 image tokens)
     cfg["model"] = tomllib.loads(BENCH.read_text())["model"]
     if imitation:
-        cfg["imitation"] = {"iterations": IMITATION_ITERATIONS, "beta_start": 1.0}
+        cfg["imitation"] = {
+            "iterations": IMITATION_ITERATIONS,
+            "beta_start": 1.0,
+            "epochs": IMITATION_EPOCHS,
+        }
     else:
         cfg["imitation"] = {"iterations": 0}
     return cfg

@@ -62,6 +62,7 @@ def test_ppo_alone_runs_no_imitation_and_differs_from_the_recipe_only_there():
     assert ppo_time_to_90._reduced()["imitation"]["iterations"] > 0
     assert alone["imitation"] == {"iterations": 0}
     assert recipe["imitation"]["iterations"] == ppo_time_to_90.IMITATION_ITERATIONS > 0
+    assert recipe["imitation"]["epochs"] == ppo_time_to_90.IMITATION_EPOCHS
     for cfg in (alone, recipe):
         cfg.pop("imitation")
         cfg["run"].pop("name")
