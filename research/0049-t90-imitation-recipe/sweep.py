@@ -20,6 +20,9 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "bench"))
 import ppo_time_to_90 as t90  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "research" / "0040-t90-imitation"))
+from sweep import parse  # noqa: E402  (NAME=k:v,k:v, as research/0040's sweep)
+
 
 def run(exe: Path, runs: Path, name: str, imitation: dict, iterations: int, seed: int) -> list:
     cfg = t90.ours_config(imitation=True)
@@ -51,15 +54,6 @@ def run(exe: Path, runs: Path, name: str, imitation: dict, iterations: int, seed
         eval_s += float(r["time/eval_s"])
         out.append([int(r["global_step"]), round(train_s, 1), float(r["success_rate"])])
     return out
-
-
-def parse(spec: str) -> tuple[str, dict]:
-    name, _, kv = spec.partition("=")
-    out = {}
-    for item in filter(None, kv.split(",")):
-        k, v = item.split(":")
-        out[k] = int(v) if v.isdigit() else float(v)
-    return name, out
 
 
 if __name__ == "__main__":
