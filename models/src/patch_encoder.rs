@@ -98,31 +98,105 @@ impl PatchEncoder {
     /// [`Self::forward`] without the input checks (for training loops whose inputs are
     /// known good).
     pub fn forward_unchecked(&self, images: &Tensor) -> Tensor {
-        let x = imagenet_normalize(images).apply(&self.conv1).gelu("none");
-        let x = self.conv2_as_matmul(&x) + &self.pos_embed;
-        x.apply(&self.norm)
+        let x = imagenet_normalize(images).apply(&self.conv1);
+        // The GELU after the patch gather, not before: elementwise, so the same
+        // values (bit for bit, `tests::gelu_after_the_gather_is_bit_identical`),
+        // and its backward gets the matmul's contiguous gradient (libtorch's
+        // vectorized kernel) instead of the gather's strided one, which ran its
+        // scalar loop (one libm erff per element: ~19% of a DAgger iteration's
+        // trainer samples, research/0050).
+        let x = self.conv2_on_patches(&Self::patches(&x, self.config.patch_size).gelu("none"));
+        (x + &self.pos_embed).apply(&self.norm)
     }
 
     /// conv2 (kernel = stride = k, no padding: non-overlapping patches) as one
-    /// matmul over the flattened patches, straight into token order:
-    /// `(batch, stem, h', w')` -> `(batch, tokens, dim)`, tokens row-major as
-    /// the conv's `flatten(2).transpose(1, 2)` gives them. The same function
-    /// of the same `conv2.*` weights (to float rounding); libtorch's CPU conv
-    /// took 4x longer for this shape (issue 26: 2.5 ms against 0.6 ms for a
-    /// batch of 2 at 16-pixel patches).
-    fn conv2_as_matmul(&self, x: &Tensor) -> Tensor {
+    /// matmul over the flattened patches, straight into token order. The same
+    /// function of the same `conv2.*` weights (to float rounding); libtorch's
+    /// CPU conv took 4x longer for this shape (issue 26: 2.5 ms against 0.6 ms
+    /// for a batch of 2 at 16-pixel patches). First the gather:
+    /// `(batch, stem, h', w')` -> `(batch, tokens, stem k k)`, tokens row-major
+    /// as the conv's `flatten(2).transpose(1, 2)` gives them (a contiguous copy).
+    fn patches(x: &Tensor, patch_size: i64) -> Tensor {
         let s = x.size(); // (b, c, h', w')
-        let k = self.config.patch_size / 2;
+        let k = patch_size / 2;
         let (gh, gw) = (s[2] / k, s[3] / k);
-        let patches = x
-            .view([s[0], s[1], gh, k, gw, k])
+        x.view([s[0], s[1], gh, k, gw, k])
             .permute([0, 2, 4, 1, 3, 5])
-            .reshape([s[0], gh * gw, s[1] * k * k]);
+            .reshape([s[0], gh * gw, s[1] * k * k])
+    }
+
+    /// Then the matmul: `(batch, tokens, stem k k)` -> `(batch, tokens, dim)`.
+    fn conv2_on_patches(&self, patches: &Tensor) -> Tensor {
         let w = self.conv2.ws.view([self.config.dim, -1]); // (dim, c k k)
         let y = patches.matmul(&w.tr());
         match &self.conv2.bs {
             Some(b) => y + b,
             None => y,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{nn::VarStore, Device, Kind};
+
+    fn encoder(vs: &VarStore) -> PatchEncoder {
+        let c = PatchEncoderConfig {
+            image_height: 64,
+            image_width: 64,
+            patch_size: 16,
+            stem_channels: 32,
+            dim: 64,
+        };
+        PatchEncoder::new(&vs.root(), &c).unwrap()
+    }
+
+    /// The order before research/0050: GELU on conv1's output, then the gather.
+    fn forward_gelu_first(e: &PatchEncoder, images: &Tensor) -> Tensor {
+        let x = imagenet_normalize(images).apply(&e.conv1).gelu("none");
+        let x = e.conv2_on_patches(&PatchEncoder::patches(&x, e.config.patch_size));
+        (x + &e.pos_embed).apply(&e.norm)
+    }
+
+    #[test]
+    fn gelu_after_the_gather_is_bit_identical() {
+        tch::manual_seed(7);
+        let vs = VarStore::new(Device::Cpu);
+        let e = encoder(&vs);
+        // the nodes' batch (1), the rollout's (2), odd, and a minibatch (128)
+        for b in [1, 2, 3, 128] {
+            let images = Tensor::rand([b, 3, 64, 64], (Kind::Float, Device::Cpu));
+            let (new, old) = tch::no_grad(|| {
+                (
+                    e.forward_unchecked(&images),
+                    forward_gelu_first(&e, &images),
+                )
+            });
+            assert_eq!(new.size(), [b, 16, 64]);
+            assert!(new.equal(&old), "batch {b}: the forward changed");
+        }
+    }
+
+    #[test]
+    fn gelu_after_the_gather_has_the_same_gradient() {
+        tch::manual_seed(8);
+        let vs = VarStore::new(Device::Cpu);
+        let e = encoder(&vs);
+        let images = Tensor::rand([16, 3, 64, 64], (Kind::Float, Device::Cpu));
+        // d(sum of squares)/d(conv1's weight), without touching any stored grad
+        let grads = |f: &dyn Fn() -> Tensor| {
+            let loss = f().square().sum(Kind::Float);
+            Tensor::run_backward(&[loss], &[&e.conv1.ws], false, false).remove(0)
+        };
+        let new = grads(&|| e.forward_unchecked(&images));
+        let old = grads(&|| forward_gelu_first(&e, &images));
+        // the two backward kernels round erf differently: equal to float rounding
+        let scale = old.abs().max().double_value(&[]);
+        let diff = (&new - &old).abs().max().double_value(&[]);
+        assert!(
+            scale > 0.0 && diff <= 1e-4 * scale,
+            "diff {diff} of scale {scale}"
+        );
     }
 }

@@ -18,7 +18,8 @@
 //! - [`tracks`]: predicted vs true object tracks of an agent's dynamics module;
 //! - [`frames`]: the encoder's recorded image datasets;
 //! - [`pretrain`]: self-supervised pretraining of the ViT encoder (DINO + iBOT);
-//! - [`probe`]: linear probes of what an encoder's tokens say about the scene.
+//! - [`probe`]: linear probes of what an encoder's tokens say about the scene;
+//! - [`memory`]: the C heap kept from unmapping the minibatches' blocks.
 
 pub mod agent;
 pub mod anticipation;
@@ -29,6 +30,7 @@ pub mod evaluate;
 pub mod frames;
 pub mod imitation;
 pub mod in_loop;
+pub mod memory;
 pub mod phase1;
 pub mod phase2;
 pub mod ppo;

@@ -475,6 +475,8 @@ fn parse_sim(text: &str) -> anyhow::Result<serde_json::Value> {
 }
 
 fn main() -> anyhow::Result<()> {
+    // freed minibatch tensors stay in the heap instead of mmap/munmap each time
+    visdyn_train::memory::keep_freed_memory();
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Evaluate {
