@@ -25,7 +25,10 @@ every side runs on until it has one or its budget is out (``judge``).
 
 Our evaluation flies the policy as the nodes do (the mean action through
 ``cmd_vel``'s safety: speed clamp and acceleration limit); SB3's sends its
-deterministic action to the env (which clamps to the speed cap).
+deterministic action to the env (which clamps to the speed cap). Both deal
+the episodes over ``num_envs`` env processes (ours: the trainer's evaluation
+pool; SB3's: ``sb3_env.fly``, one batched predict a step), so an evaluation
+costs each side about the same wall time; it is not counted as training.
 """
 
 from __future__ import annotations
@@ -84,6 +87,15 @@ def finished(evals: list, budget_s: float) -> bool:
     if judge(evals, budget_s)["time_to_90_confirmed_s"] is not None:
         return True
     return bool(evals) and evals[-1][1] > budget_s
+
+
+def eval_shares(first_seed: int, episodes: int, num_envs: int) -> list[list[int]]:
+    """The evaluation's seeds ``first_seed .. first_seed + episodes - 1`` dealt
+    round-robin to ``min(num_envs, episodes)`` envs (SB3's evaluation processes)."""
+    if episodes < 1 or num_envs < 1:
+        raise ValueError(f"episodes {episodes} and num_envs {num_envs} must be >= 1")
+    n = min(num_envs, episodes)
+    return [list(range(first_seed + i, first_seed + episodes, n)) for i in range(n)]
 
 
 def _reduced() -> dict:
@@ -174,66 +186,39 @@ def _rows(path: Path) -> list[dict]:
 
 
 SB3_CHILD = r"""
-import json, sys, time, warnings
-import gymnasium as gym
-import numpy as np
+import json, sys, time
 import torch
 cfg = json.loads(sys.argv[1])
 torch.set_num_threads(cfg["threads"])
 sys.path.insert(0, cfg["bench_dir"])
-from ppo_time_to_90 import finished
+import sb3_env
+from ppo_time_to_90 import eval_shares, finished
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
-class ImageOnly(gym.ObservationWrapper):
-    def __init__(self, env):
-        super().__init__(env)
-        self.observation_space = env.observation_space["image"]
-    def observation(self, obs):
-        return obs["image"]
-
-class KeepStats(gym.Wrapper):
-    # SB3's Monitor owns info["episode"]: the simulator's goes to visdyn_episode
-    def step(self, action):
-        obs, r, term, trunc, info = self.env.step(action)
-        if "episode" in info:
-            info = dict(info)
-            info["visdyn_episode"] = info.pop("episode")
-        return obs, r, term, trunc, info
-
-def env(image_only):
-    warnings.simplefilter("ignore")
-    from visdyn_bridge.sim.config import SimConfig
-    from visdyn_bridge.sim.env import VisdynEnv
-    e = KeepStats(VisdynEnv(SimConfig.from_dict(cfg["sim"])))
-    return ImageOnly(e) if image_only else e
-
 def make(i):
     def f():
         from stable_baselines3.common.monitor import Monitor
-        return Monitor(env(cfg["image_only"]))
+        return Monitor(sb3_env.env(cfg["sim"], cfg["image_only"]))
     return f
 
 class Judge(BaseCallback):
+    # the evaluation episodes dealt over num_envs processes, as ours are (each
+    # episode is its seed's: the same episodes as flown one by one)
     def __init__(self):
         super().__init__()
-        self.eval_env = env(cfg["image_only"])
+        self.shares = eval_shares(cfg["eval_seed"], cfg["eval_episodes"], cfg["num_envs"])
+        self.eval_env = SubprocVecEnv(
+            [sb3_env.eval_env_factory(cfg["sim"], cfg["image_only"], s) for s in self.shares],
+            start_method="spawn")
         self.next_eval = cfg["eval_every"]
         self.eval_s = 0.0
         self.t0 = time.perf_counter()
         self.evals = []
     def success(self):
-        ok = 0
-        for k in range(cfg["eval_episodes"]):
-            obs, _ = self.eval_env.reset(seed=cfg["eval_seed"] + k)
-            while True:
-                a, _ = self.model.predict(obs, deterministic=True)
-                obs, r, term, trunc, info = self.eval_env.step(a)
-                if term or trunc:
-                    ok += info["visdyn_episode"]["outcome"] == "success"
-                    break
-        return ok / cfg["eval_episodes"]
+        flown = sb3_env.fly(self.model, self.eval_env, self.shares)
+        return sum(e["outcome"] == "success" for e in flown.values()) / cfg["eval_episodes"]
     def _on_step(self):
         if self.num_timesteps < self.next_eval:
             return True
@@ -265,6 +250,7 @@ if __name__ == "__main__":
     judge = Judge()
     model.learn(total_timesteps=10_000_000, callback=judge)
     venv.close()
+    judge.eval_env.close()
     print(json.dumps({"evals": judge.evals}))
 """
 

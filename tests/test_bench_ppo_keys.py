@@ -126,3 +126,18 @@ def test_confirmed_keys_take_the_faster_confirmed_sb3_policy():
     assert k["ratio_time_to_90_confirmed_vs_sb3"] == 4.5
     assert k["ratio_time_to_90_ppo_confirmed_vs_sb3"] is None
     assert list(k)[-1] == "time_to_90_detail"
+
+
+def test_sb3_evaluation_seeds_are_dealt_once_each_over_the_envs():
+    import ppo_time_to_90 as t
+    import pytest
+
+    shares = t.eval_shares(1_000_000, 20, 2)
+    assert shares == [list(range(1_000_000, 1_000_020, 2)), list(range(1_000_001, 1_000_020, 2))]
+    # fewer episodes than envs: one env per episode; every seed exactly once
+    assert t.eval_shares(5, 3, 8) == [[5], [6], [7]]
+    flat = sorted(x for s in t.eval_shares(0, 21, 4) for x in s)
+    assert flat == list(range(21))
+    for bad in ((0, 0, 2), (0, 20, 0)):
+        with pytest.raises(ValueError, match="must be >= 1"):
+            t.eval_shares(*bad)
