@@ -100,11 +100,13 @@ impl PatchEncoder {
     pub fn forward_unchecked(&self, images: &Tensor) -> Tensor {
         let x = imagenet_normalize(images).apply(&self.conv1);
         // The GELU after the patch gather, not before: elementwise, so the same
-        // values (bit for bit, `tests::gelu_after_the_gather_is_bit_identical`),
-        // and its backward gets the matmul's contiguous gradient (libtorch's
-        // vectorized kernel) instead of the gather's strided one, which ran its
-        // scalar loop (one libm erff per element: ~19% of a DAgger iteration's
-        // trainer samples, research/0050).
+        // function (the nodes' contiguous input: the same tokens bit for bit; the
+        // trainer's channels-last frames: to float rounding,
+        // `tests::gelu_after_the_gather_keeps_the_nodes_tokens`), and its
+        // backward gets the matmul's contiguous gradient (libtorch's vectorized
+        // kernel) instead of the gather's strided one, which ran its scalar loop
+        // (one libm erff per element: ~19% of a DAgger iteration's trainer
+        // samples, research/0050).
         let x = self.conv2_on_patches(&Self::patches(&x, self.config.patch_size).gelu("none"));
         (x + &self.pos_embed).apply(&self.norm)
     }
@@ -142,10 +144,14 @@ mod tests {
     use tch::{nn::VarStore, Device, Kind};
 
     fn encoder(vs: &VarStore) -> PatchEncoder {
+        encoder_p(vs, 16)
+    }
+
+    fn encoder_p(vs: &VarStore, patch_size: i64) -> PatchEncoder {
         let c = PatchEncoderConfig {
             image_height: 64,
             image_width: 64,
-            patch_size: 16,
+            patch_size,
             stem_channels: 32,
             dim: 64,
         };
@@ -159,22 +165,40 @@ mod tests {
         (x + &e.pos_embed).apply(&e.norm)
     }
 
+    /// The nodes' input (`images_from_rgb8`: contiguous NCHW) gives the same
+    /// tokens as before the move, bit for bit. The trainer's (HWC bytes
+    /// permuted: channels-last) rounds differently: libtorch's GELU on a
+    /// channels-last tensor is not the kernel it runs on the contiguous patches
+    /// (and conv1 already rounds by layout: trainer and nodes never agreed bit
+    /// for bit).
     #[test]
-    fn gelu_after_the_gather_is_bit_identical() {
+    fn gelu_after_the_gather_keeps_the_nodes_tokens() {
         tch::manual_seed(7);
-        let vs = VarStore::new(Device::Cpu);
-        let e = encoder(&vs);
-        // the nodes' batch (1), the rollout's (2), odd, and a minibatch (128)
-        for b in [1, 2, 3, 128] {
-            let images = Tensor::rand([b, 3, 64, 64], (Kind::Float, Device::Cpu));
-            let (new, old) = tch::no_grad(|| {
-                (
-                    e.forward_unchecked(&images),
-                    forward_gelu_first(&e, &images),
-                )
-            });
-            assert_eq!(new.size(), [b, 16, 64]);
-            assert!(new.equal(&old), "batch {b}: the forward changed");
+        for threads in [1, 2] {
+            tch::set_num_threads(threads);
+            for p in [16, 8] {
+                let vs = VarStore::new(Device::Cpu);
+                let e = encoder_p(&vs, p);
+                // the nodes' batch (1), the rollout's (2), odd, and a minibatch (128)
+                for b in [1, 2, 3, 128] {
+                    let hwc = Tensor::rand([b, 64, 64, 3], (Kind::Float, Device::Cpu));
+                    let channels_last = hwc.permute([0, 3, 1, 2]);
+                    let nchw = channels_last.contiguous();
+                    let [new, old, new_cl, old_cl] = tch::no_grad(|| {
+                        [
+                            e.forward_unchecked(&nchw),
+                            forward_gelu_first(&e, &nchw),
+                            e.forward_unchecked(&channels_last),
+                            forward_gelu_first(&e, &channels_last),
+                        ]
+                    });
+                    let at = format!("{threads} threads, patch {p}, batch {b}");
+                    assert_eq!(new.size(), [b, (64 / p) * (64 / p), 64]);
+                    assert!(new.equal(&old), "{at}: the nodes' tokens changed");
+                    let diff = (&new_cl - &old_cl).abs().max().double_value(&[]);
+                    assert!(diff < 1e-5, "{at}: the trainer's tokens moved by {diff}");
+                }
+            }
         }
     }
 

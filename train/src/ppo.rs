@@ -383,10 +383,17 @@ pub fn optimizer_step_scaled(
 
 /// Scales the gradients so their global L2 norm is at most `max_norm` (as
 /// `torch.nn.utils.clip_grad_norm_`); returns the norm before clipping.
+///
+/// Only the parameters that take a gradient now count: a parameter frozen for
+/// this step (`requires_grad` off: the actor in a fine-tune's critic-only
+/// phase) keeps the zeroed gradient of an earlier step in a run that went on,
+/// and none in a resumed one. Its zeros change no sum, but a longer vector of
+/// norms rounds differently, and `--resume` must be bit-exact.
 pub fn clip_grad_norm(params: &[Tensor], max_norm: f64) -> f64 {
     tch::no_grad(|| {
         let grads: Vec<Tensor> = params
             .iter()
+            .filter(|p| p.requires_grad())
             .map(|p| p.grad())
             .filter(|g| g.defined())
             .collect();
@@ -404,4 +411,48 @@ pub fn clip_grad_norm(params: &[Tensor], max_norm: f64) -> f64 {
         }
         total.double_value(&[])
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `a.grad += ga`, `b.grad += gb` (a backward of `sum(a * ga) + sum(b * gb)`).
+    fn grads(a: &Tensor, b: &Tensor, ga: &[f32], gb: &[f32]) {
+        let loss = (a * Tensor::from_slice(ga)).sum(Kind::Float)
+            + (b * Tensor::from_slice(gb)).sum(Kind::Float);
+        loss.backward();
+    }
+
+    #[test]
+    fn a_frozen_parameter_counts_in_no_norm_whatever_its_old_gradient() {
+        let a = Tensor::zeros([3], (Kind::Float, tch::Device::Cpu)).set_requires_grad(true);
+        let b = Tensor::zeros([2], (Kind::Float, tch::Device::Cpu)).set_requires_grad(true);
+        // a step with both trained leaves b a gradient
+        grads(&a, &b, &[0.0, 3.0, 4.0], &[100.0, 0.0]);
+        let params = [a.shallow_clone(), b.shallow_clone()];
+        assert!((clip_grad_norm(&params, 1e9) - 10_025.0f64.sqrt()).abs() < 1e-3);
+        // b frozen (a critic-only phase), its stale gradient kept: a's alone
+        let _ = a.grad().zero_();
+        let _ = b.shallow_clone().set_requires_grad(false);
+        (&a * Tensor::from_slice(&[0.0f32, 3.0, 4.0]))
+            .sum(Kind::Float)
+            .backward();
+        assert!(b.grad().defined());
+        assert_eq!(clip_grad_norm(&params, 1e9), 5.0);
+        // the same as a fresh process whose b never had one (a resumed run)
+        let a2 = Tensor::zeros([3], (Kind::Float, tch::Device::Cpu)).set_requires_grad(true);
+        let b2 = Tensor::zeros([2], (Kind::Float, tch::Device::Cpu));
+        (&a2 * Tensor::from_slice(&[0.0f32, 3.0, 4.0]))
+            .sum(Kind::Float)
+            .backward();
+        assert!(!b2.grad().defined());
+        assert_eq!(clip_grad_norm(&[a2, b2], 1e9), 5.0);
+        // clipping scales the counted gradients and leaves the frozen one
+        let n = clip_grad_norm(&params, 1.0);
+        assert_eq!(n, 5.0);
+        let g = a.grad();
+        assert!((g.norm().double_value(&[]) - 1.0).abs() < 1e-5);
+        assert_eq!(b.grad().double_value(&[0]), 100.0);
+    }
 }
