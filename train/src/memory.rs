@@ -47,9 +47,28 @@ mod tests {
         unsafe { libc::mallinfo2().hblks }
     }
 
+    /// The check below in a process of its own: the allocator's counters are
+    /// the whole process's, and the other tests allocate beside it.
     #[test]
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     fn a_minibatch_sized_block_comes_from_the_heap() {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["memory::tests::heap_check_alone", "--exact", "--ignored"])
+            .args(["--test-threads=1", "--nocapture"])
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success() && stdout.contains("1 passed"),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+
+    #[test]
+    #[ignore = "run alone, in its own process, by a_minibatch_sized_block_comes_from_the_heap"]
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    fn heap_check_alone() {
         assert!(keep_freed_memory());
         // SAFETY: a plain malloc/free pair of a block this test owns; the pages
         // are written so that they are really in use.
