@@ -131,6 +131,15 @@ def ours(exe: Path, runs: Path, rep: int, config: Path = CONFIG) -> tuple[float,
     return float(last_json(proc.stdout)["steps_per_s"]), rollout, update
 
 
+def trainer_sides(exe: Path, runs: Path, rep: int) -> tuple[tuple, tuple]:
+    """``ours`` from scratch (``CONFIG``), then the fine-tune
+    (``FINETUNE_TEMPLATE``) from that run's last checkpoint."""
+    scratch = ours(exe, runs, rep)
+    ckpts = runs / f"{CONFIG.stem}_rep{rep}" / "checkpoints"
+    start = ckpts / (ckpts / "latest").read_text().strip()
+    return scratch, ours(exe, runs, rep, finetune_config(runs, start))
+
+
 def raw(exe: Path, steps: int) -> float:
     proc = subprocess.run(
         [str(exe), "env-rate", "--config", str(CONFIG), "--steps", str(steps)],
@@ -219,13 +228,11 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as runs:
         for r in range(reps):
             per["raw"].append(raw(exe, run["total_steps"] // env["num_envs"]))
-            total, rollout, update = ours(exe, Path(runs), r)
+            (total, rollout, update), finetune = trainer_sides(exe, Path(runs), r)
             per["scratch"].append(total)
             per["scratch_rollout"].append(rollout)
             per["scratch_update_s"].append(update)
-            ckpts = Path(runs) / f"{CONFIG.stem}_rep{r}" / "checkpoints"
-            start = ckpts / (ckpts / "latest").read_text().strip()
-            total, rollout, update = ours(exe, Path(runs), r, finetune_config(Path(runs), start))
+            total, rollout, update = finetune
             per["ours"].append(total)
             per["ours_rollout"].append(rollout)
             per["ours_update_s"].append(update)

@@ -24,10 +24,7 @@ import bench_ppo  # noqa: E402
 def arm(exe: Path, runs: Path, name: str, rep: int) -> dict:
     d = runs / f"{name}{rep}"
     d.mkdir()
-    scratch, _, s_upd = bench_ppo.ours(exe, d, rep)
-    ckpts = d / f"{bench_ppo.CONFIG.stem}_rep{rep}" / "checkpoints"
-    start = ckpts / (ckpts / "latest").read_text().strip()
-    ft, _, f_upd = bench_ppo.ours(exe, d, rep, bench_ppo.finetune_config(d, start))
+    (scratch, _, s_upd), (ft, _, f_upd) = bench_ppo.trainer_sides(exe, d, rep)
     return {"scratch": scratch, "scratch_update_s": s_upd, "ours": ft, "ours_update_s": f_upd}
 
 
